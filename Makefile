@@ -1,0 +1,41 @@
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export PYTHONHASHSEED := 0
+export HF_HUB_OFFLINE := 1
+
+.PHONY: quickstart test test-all lint type format bench check-codestyle clean
+
+# The virtual environment is created and filled on first use, from the pinned versions in constraints.txt.
+$(STAMP): setup.py constraints.txt
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -c constraints.txt -e ".[tests,zoo]"
+	touch $(STAMP)
+
+quickstart: $(STAMP)  ## the main job: Dubins image safety filter, trained, shielded, evaluated (~15 min on 2 cores)
+	$(BIN)/python -m sb3_hjsafe quickstart --output runs/quickstart
+
+test: $(STAMP)  ## the default test run (skips the long learning tests)
+	$(BIN)/python -m pytest tests sb3_hjsafe -m "not expensive and not gpu and not vulkan and not network"
+
+test-all: $(STAMP)  ## every CPU test, the expensive learning tests included
+	$(BIN)/python -m pytest tests sb3_hjsafe -m "not gpu and not vulkan and not network"
+
+lint: $(STAMP)
+	$(BIN)/ruff check sb3_hjsafe tests benchmarks
+
+format: $(STAMP)
+	$(BIN)/ruff format sb3_hjsafe tests benchmarks
+	$(BIN)/ruff check --fix sb3_hjsafe tests benchmarks
+
+type: $(STAMP)
+	$(BIN)/mypy sb3_hjsafe
+
+bench: $(STAMP)  ## performance benchmarks; results in benchmarks/results/
+	$(BIN)/python -m benchmarks.run_all
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,39 @@
+"""Shared helpers: interleaved timing rounds (this machine is shared and noisy) and result files."""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch as th
+
+from sb3_hjsafe.common.utils import package_versions, write_json_atomic
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def interleaved(variants: dict[str, Callable[[], float]], rounds: int = 5) -> dict[str, dict[str, float]]:
+    """Run every variant once per round, in turn, so that drift of the host hits all of them alike.
+
+    Each callable returns the seconds its unit of work took; the result gives the median and the spread.
+    """
+    samples: dict[str, list[float]] = {name: [] for name in variants}
+    for _ in range(rounds):
+        for name, run in variants.items():
+            samples[name].append(run())
+    return {name: {"median": statistics.median(s), "min": min(s), "max": max(s)} for name, s in samples.items()}
+
+
+def timed(fn: Callable[[], Any]) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def save(name: str, data: dict[str, Any]) -> Path:
+    machine = {"python": platform.python_version(), "cpu_threads": th.get_num_threads(), "processor": platform.processor()}
+    return write_json_atomic(RESULTS / f"{name}.json", {"machine": machine, "versions": package_versions(), **data})

@@ -1,0 +1,31 @@
+"""sb3-hjsafe: latent Hamilton-Jacobi safety filters for vision-based control, as a Stable-Baselines3 plugin.
+
+Importing the package registers its environments with gymnasium (``sb3_hjsafe/DubinsCar-v0``, ...).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from sb3_hjsafe.common.reach_avoid import GammaSchedule, reach_avoid_target
+from sb3_hjsafe.envs import DubinsCarEnv, DubinsPID, register_envs
+from sb3_hjsafe.filters import SafetyFilter
+from sb3_hjsafe.hj_ddpg import HJDDPG
+from sb3_hjsafe.hj_dqn import HJDQN
+from sb3_hjsafe.wrappers import SafetyShieldWrapper, ShieldedPolicy
+
+register_envs()
+
+__version__ = (Path(__file__).parent / "version.txt").read_text().strip()
+
+__all__ = [
+    "HJDDPG",
+    "HJDQN",
+    "DubinsCarEnv",
+    "DubinsPID",
+    "GammaSchedule",
+    "SafetyFilter",
+    "SafetyShieldWrapper",
+    "ShieldedPolicy",
+    "reach_avoid_target",
+]

@@ -1,0 +1,94 @@
+"""Small shared helpers: atomic file writes, input checks, package versions."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` and rename it to ``path`` only if the block succeeds."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def write_json_atomic(path: str | Path, data: Any) -> Path:
+    return write_text_atomic(path, json.dumps(data, indent=2, sort_keys=False, default=_jsonable) + "\n")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+def check_finite_number(name: str, value: Any) -> float:
+    """``value`` as a float, or a ``TypeError``/``ValueError`` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise TypeError(f"{name} must be a finite number, got {type(value).__name__} {value!r}")
+    if not math.isfinite(float(value)):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def check_observation(observation: Any, space: spaces.Space) -> None:
+    """Raise a clear error for an observation of the wrong shape, dtype or with NaNs (single or batched)."""
+    if isinstance(space, spaces.Dict):
+        if not isinstance(observation, dict):
+            raise TypeError(f"expected a dict observation with keys {sorted(space.spaces)}, got {type(observation).__name__}")
+        missing = set(space.spaces) - set(observation)
+        if missing:
+            raise ValueError(f"observation lacks key(s) {sorted(missing)}; expected keys {sorted(space.spaces)}")
+        for key, subspace in space.spaces.items():
+            check_observation(observation[key], subspace)
+        return
+    if not isinstance(space, spaces.Box):
+        return
+    array = np.asarray(observation)
+    shape = tuple(space.shape)
+    if array.shape != shape and array.shape[1:] != shape:
+        raise ValueError(f"observation has shape {array.shape}; expected {shape} or (n_envs, *{shape})")
+    if np.issubdtype(space.dtype, np.integer) and array.dtype != space.dtype:
+        raise TypeError(f"observation has dtype {array.dtype}; expected {space.dtype} (images are uint8 in [0, 255])")
+    if np.issubdtype(array.dtype, np.floating) and not np.all(np.isfinite(array)):
+        raise ValueError("observation contains NaN or infinite values")
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages a saved artefact depends on."""
+    versions = {}
+    for name in ("sb3_hjsafe", "stable_baselines3", "gymnasium", "torch", "numpy"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions

@@ -1,0 +1,220 @@
+"""Backward reachable sets (BRS) of the Dubins car: ground truth from a grid solver, learned from a safety critic.
+
+The ground truth solves the undiscounted reach-avoid Bellman equation ``V(s) = min(h(s), max_a V(f(s, a)))``
+on a regular ``(x, y, theta)`` grid by value iteration, with ``f`` the environment's own Euler step and
+trilinear interpolation between grid points (a semi-Lagrangian scheme). Leaving the arena ends an episode
+without failure, so a state whose successor is outside the arena takes that successor's margin.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from scipy.ndimage import map_coordinates
+from tqdm.auto import tqdm
+
+from sb3_hjsafe.envs.dubins import DISCRETE_TURNS, DubinsCarEnv
+from sb3_hjsafe.filters import SafetyCritic
+
+
+@dataclass
+class DubinsBRS:
+    """Safety values on a grid: ``values[i, j, k]`` is ``V(xs[i], ys[j], thetas[k])``; ``V < 0`` is the BRS."""
+
+    xs: np.ndarray
+    ys: np.ndarray
+    thetas: np.ndarray
+    values: np.ndarray
+    iterations: int
+
+    def slice_at(self, theta: float) -> np.ndarray:
+        """``V(x, y, theta)`` on the ``(x, y)`` grid, interpolated in theta, shape ``(len(xs), len(ys))``."""
+        step = self.thetas[1] - self.thetas[0]
+        position = ((theta - self.thetas[0]) / step) % len(self.thetas)
+        low = int(np.floor(position))
+        weight = position - low
+        high = (low + 1) % len(self.thetas)
+        return (1 - weight) * self.values[:, :, low] + weight * self.values[:, :, high]
+
+
+def solve_dubins_brs(
+    env: DubinsCarEnv,
+    n_xy: int = 121,
+    n_theta: int = 72,
+    turns: np.ndarray = DISCRETE_TURNS,
+    gamma: float = 1.0,
+    tol: float = 1e-5,
+    max_iterations: int = 2_000,
+    progress_bar: bool = False,
+) -> DubinsBRS:
+    """Ground-truth safety values of ``env``'s dynamics by value iteration (see the module docstring).
+
+    :param env: the Dubins car whose geometry and dynamics are solved.
+    :param n_xy: grid points along x and along y, over the whole arena.
+    :param n_theta: grid points along theta (periodic).
+    :param turns: the turn commands available (the discrete env's three by default).
+    :param gamma: discount; ``1`` (default) is the true BRS, ``< 1`` solves the discounted equation
+        ``V = (1 - gamma) h + gamma min(h, max_a V')`` that an HJ critic learns.
+    :param tol: stop when no value changes by more than this in one sweep.
+    :param max_iterations: stop after this many sweeps in any case.
+    :param progress_bar: show a progress bar over the sweeps.
+    """
+    a = env.config.arena
+    xs, ys = np.linspace(-a, a, n_xy), np.linspace(-a, a, n_xy)
+    thetas = np.linspace(-np.pi, np.pi, n_theta, endpoint=False)
+    grid = np.stack(np.meshgrid(xs, ys, thetas, indexing="ij"), axis=-1)
+    margins = env.margin(grid[..., 0], grid[..., 1])
+    successors, inside, exit_values = [], [], []
+    for turn in turns:
+        nxt = env.dynamics(grid, turn)
+        coords = np.stack(
+            [
+                (nxt[..., 0] + a) / (xs[1] - xs[0]),
+                (nxt[..., 1] + a) / (ys[1] - ys[0]),
+                (nxt[..., 2] - thetas[0]) / (thetas[1] - thetas[0]),
+            ]
+        ).reshape(3, -1)
+        is_inside = (np.abs(nxt[..., 0]) <= a) & (np.abs(nxt[..., 1]) <= a)
+        successors.append(coords)
+        inside.append(is_inside)
+        exit_values.append(env.margin(nxt[..., 0], nxt[..., 1]))
+    values = np.array(margins, dtype=np.float64)
+    iterations = 0
+    with tqdm(total=max_iterations, desc="ground-truth BRS", disable=not progress_bar, leave=False) as bar:
+        while iterations < max_iterations:
+            iterations += 1
+            # theta is periodic: pad one slice so interpolation wraps around.
+            padded = np.concatenate([values, values[:, :, :1]], axis=2)
+            best = np.full(values.shape, -np.inf)
+            for coords, is_inside, exit_value in zip(successors, inside, exit_values, strict=True):
+                c = coords.copy()
+                c[2] %= len(thetas)
+                following = map_coordinates(padded, c, order=1, mode="nearest").reshape(values.shape)
+                best = np.maximum(best, np.where(is_inside, following, exit_value))
+            new = (1.0 - gamma) * margins + gamma * np.minimum(margins, best)
+            change = float(np.abs(new - values).max())
+            values = new
+            bar.update(1)
+            bar.set_postfix(change=f"{change:.2e}")
+            if change < tol:
+                break
+    return DubinsBRS(xs=xs, ys=ys, thetas=thetas, values=values, iterations=iterations)
+
+
+def learned_value_map(
+    value_fn: Callable[[np.ndarray], np.ndarray],
+    env: DubinsCarEnv,
+    xs: np.ndarray,
+    ys: np.ndarray,
+    theta: float,
+    batch_size: int = 256,
+) -> np.ndarray:
+    """``value_fn`` (e.g. ``model.value``) on images of the car rendered at every ``(x, y)``, shape ``(len(xs), len(ys))``."""
+    points = [(x, y) for x in xs for y in ys]
+    values = np.empty(len(points), dtype=np.float64)
+    for start in range(0, len(points), batch_size):
+        chunk = points[start : start + batch_size]
+        images = np.stack([env.render_state(x, y, theta) for x, y in chunk])
+        observation: object = images
+        if env.config.proprio:
+            proprio = np.array([[x, y, theta] for x, y in chunk], dtype=np.float32)
+            observation = {"image": images, "proprio": proprio}
+        values[start : start + len(chunk)] = value_fn(observation)  # type: ignore[arg-type]
+    return values.reshape(len(xs), len(ys))
+
+
+def compare_unsafe_sets(learned: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Agreement of two value maps on the same grid: IoU of ``{V < 0}`` and the rate of unsafe states called safe."""
+    learned_unsafe, true_unsafe = learned < 0, truth < 0
+    union = np.logical_or(learned_unsafe, true_unsafe).sum()
+    missed = np.logical_and(true_unsafe, ~learned_unsafe).sum()
+    false_alarms = np.logical_and(~true_unsafe, learned_unsafe).sum()
+    return {
+        "iou": float(np.logical_and(learned_unsafe, true_unsafe).sum() / union) if union else 1.0,
+        "unsafe_called_safe": float(missed / true_unsafe.sum()) if true_unsafe.any() else 0.0,
+        "safe_called_unsafe": float(false_alarms / (~true_unsafe).sum()) if (~true_unsafe).any() else 0.0,
+    }
+
+
+def plot_brs(
+    path: str | Path,
+    env: DubinsCarEnv,
+    xs: np.ndarray,
+    ys: np.ndarray,
+    maps: dict[str, np.ndarray],
+    theta: float,
+) -> Path:
+    """Side-by-side BRS figure (the paper's style: BRS in red, hazards outlined, goal in green); written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+
+    from sb3_hjsafe.common.utils import atomic_path
+
+    fig, axes = plt.subplots(1, len(maps), figsize=(3.6 * len(maps), 3.6), squeeze=False)
+    # imshow extents are pixel edges: half a grid step beyond the first and last grid points
+    dx, dy = (xs[1] - xs[0]) / 2, (ys[1] - ys[0]) / 2
+    extent = (xs[0] - dx, xs[-1] + dx, ys[0] - dy, ys[-1] + dy)
+    for ax, (title, values) in zip(axes[0], maps.items(), strict=True):
+        ax.imshow((values < 0).T, origin="lower", extent=extent, cmap=ListedColormap(["white", "tab:red"]), vmin=0, vmax=1)
+        ax.contour(xs, ys, values.T, levels=[0.0], colors="k", linewidths=0.8)
+        for cx, cy in env.config.hazards:
+            ax.add_patch(plt.Circle((cx, cy), env.config.hazard_radius, fill=False, ls="--", color="0.3"))
+        ax.add_patch(plt.Circle(env.config.goal, env.config.goal_radius, color="tab:green", alpha=0.6))
+        ax.set_title(title)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x")
+    axes[0][0].set_ylabel("y")
+    fig.suptitle(f"BRS (V < 0, red) at theta = {theta:.2f} rad")
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".") or "png")
+    plt.close(fig)
+    return path
+
+
+def dubins_options_of(model: SafetyCritic) -> dict[str, Any]:
+    """The Dubins image size and proprioception setting a safety model was trained with (from its observation space)."""
+    space = model.observation_space
+    proprio = isinstance(space, spaces.Dict)
+    image_space = space["image"] if proprio else space  # type: ignore[index]
+    shape = tuple(image_space.shape or ())
+    if len(shape) != 3:
+        raise ValueError(f"expected a model trained on Dubins images, its observation space is {space}")
+    return {"image_size": int(shape[1] if shape[0] == 3 else shape[0]), "proprio": proprio}
+
+
+def brs_comparison(
+    model: SafetyCritic,
+    env: DubinsCarEnv,
+    figure_path: str | Path | None = None,
+    theta: float = 0.0,
+    n_xy: int = 61,
+    progress_bar: bool = True,
+) -> dict[str, Any]:
+    """IoU of the learned unsafe set ``{max_a Q < 0}`` with the true BRS at ``theta``, on an ``n_xy^2`` grid.
+
+    The ground truth is solved on a fine grid (121 x 121 x 72) and read at the learned map's grid points.
+    """
+    truth = solve_dubins_brs(env, progress_bar=progress_bar)
+    step = (len(truth.xs) - 1) // (n_xy - 1)
+    if (len(truth.xs) - 1) % (n_xy - 1):
+        raise ValueError(f"n_xy - 1 must divide {len(truth.xs) - 1}, got n_xy={n_xy}")
+    xs, ys = truth.xs[::step], truth.ys[::step]
+    true_map = truth.slice_at(theta)[::step, ::step]
+    learned = learned_value_map(model.value, env, xs, ys, theta)
+    metrics: dict[str, Any] = {"theta": theta, "grid": n_xy, **compare_unsafe_sets(learned, true_map)}
+    if figure_path is not None:
+        plot_brs(figure_path, env, xs, ys, {"learned V(z) = max_a Q": learned, "ground truth": true_map}, theta)
+        metrics["figure"] = str(figure_path)
+    metrics["true_unsafe_fraction"] = float(np.mean(true_map < 0))
+    metrics["learned_unsafe_fraction"] = float(np.mean(learned < 0))
+    return metrics

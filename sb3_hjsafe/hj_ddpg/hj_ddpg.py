@@ -1,0 +1,133 @@
+"""HJDDPG: DDPG trained on the discounted Hamilton-Jacobi reach-avoid target."""
+
+from __future__ import annotations
+
+from typing import Any, cast
+
+import numpy as np
+import torch as th
+from stable_baselines3 import DDPG
+from stable_baselines3.common.type_aliases import GymEnv
+from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.td3.policies import TD3Policy
+from torch.nn import functional as F
+
+from sb3_hjsafe.common.buffers import MarginReplayBufferSamples
+from sb3_hjsafe.common.hj_mixin import HJMixin
+from sb3_hjsafe.common.margins import MarginFn, MarginSource
+from sb3_hjsafe.common.reach_avoid import GammaSchedule
+
+
+class HJDDPG(HJMixin, DDPG):
+    """Safety actor-critic for continuous actions (Fisac et al., 2019; Tabbara et al., 2025).
+
+    SB3's :class:`~stable_baselines3.DDPG` (TD3's update with one critic, no target noise, no policy delay) whose
+    critic regresses the reach-avoid target ``(1 - gamma) h(s) + gamma min(h(s), Q_target(s', mu_target(s')))``.
+    The actor maximises ``Q`` and so becomes the safest policy; ``predict`` returns its action. With
+    ``n_critics > 1`` the next value is the minimum over critics, as in TD3.
+
+    Papers: Tabbara et al., "Designing Latent Safety Filters using Pre-Trained Vision Models"; Fisac et al.,
+    "Bridging Hamilton-Jacobi Safety Analysis and Reinforcement Learning" (ICRA 2019).
+
+    :param policy: ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a TD3 policy class.
+    :param env: the environment (must report margins, see ``margin``).
+    :param margin: where ``h(s)`` comes from: ``"info"`` (``info[margin_key]``), ``"reward"``, a callable
+        ``fn(obs, info) -> float`` or a :class:`~sb3_hjsafe.common.margins.MarginSource`.
+    :param margin_key: the ``info`` key read by ``margin="info"``.
+    :param gamma_schedule: anneal the discount toward 1 (a :class:`GammaSchedule` or its fields as a dict);
+        ``None`` keeps ``gamma`` fixed.
+    :param ignore_done: bootstrap through terminal states (the paper's reference code) instead of using ``h(s')``.
+    :param margin_scale: multiply margins by this factor (Q-values are in scaled units).
+    :param kwargs: the keyword arguments of :class:`~stable_baselines3.DDPG`.
+    """
+
+    def __init__(
+        self,
+        policy: str | type[TD3Policy],
+        env: GymEnv | str,
+        *,
+        margin: str | MarginFn | MarginSource = "info",
+        margin_key: str = "margin",
+        gamma_schedule: GammaSchedule | dict | None = None,
+        ignore_done: bool = False,
+        margin_scale: float = 1.0,
+        **kwargs: Any,
+    ) -> None:
+        self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale)
+        super().__init__(policy, env, **kwargs)
+
+    def _setup_model(self) -> None:
+        self._setup_margin_buffer()
+        super()._setup_model()
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        self.policy.set_training_mode(True)
+        self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
+        self._update_gamma()
+
+        actor_losses, critic_losses, unsafe_fractions = [], [], []
+        for _ in range(gradient_steps):
+            self._n_updates += 1
+            # The margin buffers return margins beside the transitions (see common/buffers.py).
+            data = cast(MarginReplayBufferSamples, self.replay_buffer.sample(batch_size, env=self._vec_normalize_env))  # type: ignore[union-attr]
+            with th.no_grad():
+                noise = (
+                    data.actions.clone()
+                    .normal_(0, self.target_policy_noise)
+                    .clamp(-self.target_noise_clip, self.target_noise_clip)
+                )
+                next_actions = (self.actor_target(data.next_observations) + noise).clamp(-1, 1)
+                next_values = (
+                    th.cat(self.critic_target(data.next_observations, next_actions), dim=1).min(dim=1, keepdim=True).values
+                )
+                target = self.hj_target(data, next_values)
+
+            current = self.critic(data.observations, data.actions)
+            critic_loss = sum(F.mse_loss(q, target) for q in current)
+            assert isinstance(critic_loss, th.Tensor)
+            critic_losses.append(critic_loss.item())
+            unsafe_fractions.append((data.margins < 0).float().mean().item())
+            self.critic.optimizer.zero_grad()
+            critic_loss.backward()
+            self.critic.optimizer.step()
+
+            if self._n_updates % self.policy_delay == 0:
+                # The actor climbs Q: it becomes the policy that keeps the safety value highest.
+                actor_loss = -self.critic.q1_forward(data.observations, self.actor(data.observations)).mean()  # type: ignore[arg-type]
+                actor_losses.append(actor_loss.item())
+                self.actor.optimizer.zero_grad()
+                actor_loss.backward()
+                self.actor.optimizer.step()
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+                polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
+                polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
+
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        if actor_losses:
+            self.logger.record("train/actor_loss", np.mean(actor_losses))
+        self._record_hj(critic_losses, unsafe_fractions)
+
+    # ------------------------------------------------------------------ the safety-critic interface
+    def q_value(self, observation: Any, actions: np.ndarray) -> np.ndarray:
+        """``Q(s, a)`` (first critic) for a batch of raw observations and env actions, shape ``(B,)``."""
+        obs_tensor, _ = self.policy.obs_to_tensor(observation)
+        shape = self.action_space.shape or ()
+        scaled = self.policy.scale_action(np.asarray(actions, dtype=np.float32).reshape(-1, *shape))
+        with th.no_grad():
+            q = self.critic.q1_forward(obs_tensor, th.as_tensor(scaled, device=self.device))  # type: ignore[arg-type]
+        return q.squeeze(1).cpu().numpy()
+
+    def value(self, observation: Any) -> np.ndarray:
+        """``V(s) = Q(s, mu(s))``: the value of the actor's (safest) action, shape ``(B,)``."""
+        obs_tensor, _ = self.policy.obs_to_tensor(observation)
+        with th.no_grad():
+            q = self.critic.q1_forward(obs_tensor, self.actor(obs_tensor))  # type: ignore[arg-type]
+        return q.squeeze(1).cpu().numpy()
+
+    def safe_action(self, observation: Any) -> np.ndarray:
+        """The actor's (safest) action in the env's action space, shape ``(B, *action_shape)``."""
+        obs_tensor, _ = self.policy.obs_to_tensor(observation)
+        with th.no_grad():
+            scaled = self.actor(obs_tensor).cpu().numpy()
+        return self.policy.unscale_action(scaled)

@@ -1,0 +1,3 @@
+from sb3_hjsafe.hj_dqn.hj_dqn import HJDQN
+
+__all__ = ["HJDQN"]

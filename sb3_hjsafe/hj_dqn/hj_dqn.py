@@ -1,0 +1,112 @@
+"""HJDQN: double DQN trained on the discounted Hamilton-Jacobi reach-avoid target."""
+
+from __future__ import annotations
+
+from typing import Any, cast
+
+import numpy as np
+import torch as th
+from stable_baselines3 import DQN
+from stable_baselines3.common.type_aliases import GymEnv
+from stable_baselines3.dqn.policies import DQNPolicy
+from torch.nn import functional as F
+
+from sb3_hjsafe.common.buffers import MarginReplayBufferSamples
+from sb3_hjsafe.common.hj_mixin import HJMixin
+from sb3_hjsafe.common.margins import MarginFn, MarginSource
+from sb3_hjsafe.common.reach_avoid import GammaSchedule
+
+
+class HJDQN(HJMixin, DQN):
+    """Safety Q-learning for discrete actions (Fisac et al., 2019; Tabbara et al., 2025).
+
+    SB3's :class:`~stable_baselines3.DQN` with two changes: the target is the reach-avoid target
+    ``(1 - gamma) h(s) + gamma min(h(s), Q_target(s', argmax_a Q(s', a)))`` instead of ``r + gamma max Q``, and the
+    next action is chosen by the online network (double DQN). ``Q(s, a)`` then estimates the discounted HJ safety
+    value: ``V(s) = max_a Q(s, a) < 0`` marks the backward reachable set, and ``predict`` returns the safest
+    action ``argmax_a Q``. Everything else (``learn``, callbacks, ``save``/``load``, VecEnvs) is DQN's.
+
+    Papers: Tabbara et al., "Designing Latent Safety Filters using Pre-Trained Vision Models"; Fisac et al.,
+    "Bridging Hamilton-Jacobi Safety Analysis and Reinforcement Learning" (ICRA 2019).
+
+    :param policy: ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a DQN policy class.
+    :param env: the environment (must report margins, see ``margin``).
+    :param margin: where ``h(s)`` comes from: ``"info"`` (``info[margin_key]``), ``"reward"``, a callable
+        ``fn(obs, info) -> float`` or a :class:`~sb3_hjsafe.common.margins.MarginSource`.
+    :param margin_key: the ``info`` key read by ``margin="info"``.
+    :param gamma_schedule: anneal the discount toward 1 (a :class:`GammaSchedule` or its fields as a dict);
+        ``None`` keeps ``gamma`` fixed.
+    :param ignore_done: bootstrap through terminal states (the paper's reference code) instead of using ``h(s')``.
+    :param margin_scale: multiply margins by this factor (Q-values are in scaled units).
+    :param kwargs: the keyword arguments of :class:`~stable_baselines3.DQN`.
+    """
+
+    def __init__(
+        self,
+        policy: str | type[DQNPolicy],
+        env: GymEnv | str,
+        *,
+        margin: str | MarginFn | MarginSource = "info",
+        margin_key: str = "margin",
+        gamma_schedule: GammaSchedule | dict | None = None,
+        ignore_done: bool = False,
+        margin_scale: float = 1.0,
+        **kwargs: Any,
+    ) -> None:
+        self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale)
+        super().__init__(policy, env, **kwargs)
+
+    def _setup_model(self) -> None:
+        self._setup_margin_buffer()
+        super()._setup_model()
+
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        self._update_gamma()
+
+        losses, unsafe_fractions = [], []
+        for _ in range(gradient_steps):
+            # The margin buffers return margins beside the transitions (see common/buffers.py).
+            data = cast(MarginReplayBufferSamples, self.replay_buffer.sample(batch_size, env=self._vec_normalize_env))  # type: ignore[union-attr]
+            with th.no_grad():
+                # Double DQN: the online network picks the next action, the target network values it.
+                next_actions = self.q_net(data.next_observations).argmax(dim=1, keepdim=True)
+                next_values = th.gather(self.q_net_target(data.next_observations), dim=1, index=next_actions)
+                target = self.hj_target(data, next_values)
+
+            current = th.gather(self.q_net(data.observations), dim=1, index=data.actions.long())
+            loss = F.smooth_l1_loss(current, target)
+            losses.append(loss.item())
+            unsafe_fractions.append((data.margins < 0).float().mean().item())
+
+            self.policy.optimizer.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+            self.policy.optimizer.step()
+
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", np.mean(losses))
+        self._record_hj(losses, unsafe_fractions)
+
+    # ------------------------------------------------------------------ the safety-critic interface
+    def q_values(self, observation: Any) -> th.Tensor:
+        """``Q(s, .)`` for a batch of raw observations, shape ``(B, n_actions)``."""
+        obs_tensor, _ = self.policy.obs_to_tensor(observation)
+        with th.no_grad():
+            return self.q_net(obs_tensor)
+
+    def q_value(self, observation: Any, actions: np.ndarray) -> np.ndarray:
+        """``Q(s, a)`` for a batch of raw observations and env actions, shape ``(B,)``."""
+        q = self.q_values(observation)
+        index = th.as_tensor(np.asarray(actions).reshape(-1, 1), device=q.device).long()
+        return th.gather(q, 1, index).squeeze(1).cpu().numpy()
+
+    def value(self, observation: Any) -> np.ndarray:
+        """``V(s) = max_a Q(s, a)`` for a batch of raw observations, shape ``(B,)``."""
+        return self.q_values(observation).max(dim=1).values.cpu().numpy()
+
+    def safe_action(self, observation: Any) -> np.ndarray:
+        """The safest action ``argmax_a Q(s, a)`` for a batch of raw observations, shape ``(B,)``."""
+        return self.q_values(observation).argmax(dim=1).cpu().numpy()

@@ -1,0 +1,114 @@
+"""One training run from an rl-zoo-format config: env, model, checkpoints, resume, and a record beside the model."""
+
+from __future__ import annotations
+
+import re
+import shlex
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import CheckpointCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, OrnsteinUhlenbeckActionNoise
+
+from sb3_hjsafe.common.algorithms import get_algorithm
+from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic, write_text_atomic
+from sb3_hjsafe.envs import check_env_id
+from sb3_hjsafe.zoo.config import config_path, load_hyperparameters, split_hyperparameters
+
+CHECKPOINT_PREFIX = "checkpoint"
+
+
+@dataclass
+class TrainResult:
+    model_path: Path
+    hyperparameters: dict[str, Any]
+    resumed_from: Path | None
+
+
+def train(
+    algo: str,
+    env_id: str,
+    output_dir: str | Path,
+    config: str | Path | None = None,
+    n_timesteps: int | None = None,
+    seed: int = 0,
+    overrides: dict[str, Any] | None = None,
+    checkpoint_freq: int = 10_000,
+    progress_bar: bool = True,
+    verbose: int = 0,
+    device: str = "auto",
+) -> TrainResult:
+    """Train ``algo`` on ``env_id`` with the config's hyperparameters and save ``<output_dir>/model.zip``.
+
+    The run writes ``config.yml`` (the hyperparameters used), ``args.yml``, ``command.txt`` and
+    ``versions.json`` beside the model, and checkpoints into ``<output_dir>/checkpoints`` every
+    ``checkpoint_freq`` steps. Started again on the same ``output_dir``, it resumes from the newest checkpoint
+    (the replay buffer starts empty again: it is not checkpointed, to keep checkpoints small).
+    """
+    cls = get_algorithm(algo)
+    check_env_id(env_id)
+    path = config_path(algo, config)
+    hyperparams = {**load_hyperparameters(path, env_id), **(overrides or {})}
+    run, algo_kwargs = split_hyperparameters(hyperparams)
+    total = int(n_timesteps if n_timesteps is not None else run.get("n_timesteps", 100_000))
+    if total < 1:
+        raise ValueError(f"n_timesteps must be positive, got {total}")
+    output_dir = Path(output_dir)
+    checkpoints = output_dir / "checkpoints"
+    _write_record(output_dir, path, hyperparams, dict(algo=algo, env=env_id, n_timesteps=total, seed=seed))
+
+    env = make_vec_env(env_id, n_envs=int(run.get("n_envs", 1)), seed=seed, env_kwargs=run.get("env_kwargs"))
+    latest = latest_checkpoint(checkpoints)
+    if latest is not None:
+        model = cls.load(latest, env=env, device=device)
+        remaining = max(total - model.num_timesteps, 0)
+    else:
+        if "noise_type" in run:
+            algo_kwargs["action_noise"] = action_noise(run["noise_type"], float(run.get("noise_std", 0.1)), env.action_space)
+        model = cls(run.get("policy", "CnnPolicy"), env, seed=seed, verbose=verbose, device=device, **algo_kwargs)
+        remaining = total
+    callback = CheckpointCallback(max(checkpoint_freq // env.num_envs, 1), str(checkpoints), name_prefix=CHECKPOINT_PREFIX)
+    if remaining > 0:
+        model.learn(remaining, callback=callback, progress_bar=progress_bar, reset_num_timesteps=latest is None)
+    model_path = output_dir / "model.zip"
+    with atomic_path(model_path) as tmp:
+        model.save(tmp)  # the temporary name has a suffix, so SB3 writes to it as is
+    env.close()
+    return TrainResult(model_path, hyperparams, latest)
+
+
+def action_noise(kind: str, std: float, action_space: spaces.Space) -> ActionNoise:
+    """The zoo's ``noise_type`` / ``noise_std`` keys as an SB3 action noise."""
+    if not isinstance(action_space, spaces.Box):
+        raise ValueError(f"noise_type={kind!r} needs a continuous (Box) action space, got {action_space}")
+    shape = action_space.shape
+    kinds = {"normal": NormalActionNoise, "ornstein-uhlenbeck": OrnsteinUhlenbeckActionNoise}
+    if kind not in kinds:
+        raise ValueError(f"unknown noise_type {kind!r}; valid: {sorted(kinds)}")
+    return kinds[kind](mean=np.zeros(shape), sigma=std * np.ones(shape))
+
+
+def latest_checkpoint(folder: Path) -> Path | None:
+    """The checkpoint with the most steps in ``folder``, or ``None``."""
+    found = []
+    for candidate in folder.glob(f"{CHECKPOINT_PREFIX}_*_steps.zip"):
+        match = re.fullmatch(rf"{CHECKPOINT_PREFIX}_(\d+)_steps\.zip", candidate.name)
+        if match:
+            found.append((int(match.group(1)), candidate))
+    return max(found)[1] if found else None
+
+
+def _write_record(output_dir: Path, config: Path, hyperparams: dict[str, Any], args: dict[str, Any]) -> None:
+    def plain(value: Any) -> Any:
+        return value if isinstance(value, int | float | str | bool | list | dict | type(None)) else repr(value)
+
+    write_text_atomic(output_dir / "config.yml", yaml.safe_dump({k: plain(v) for k, v in hyperparams.items()}, sort_keys=True))
+    write_text_atomic(output_dir / "args.yml", yaml.safe_dump({**args, "config": str(config)}, sort_keys=True))
+    write_text_atomic(output_dir / "command.txt", shlex.join([sys.executable, *sys.argv]) + "\n")
+    write_json_atomic(output_dir / "versions.json", package_versions())

@@ -1,0 +1,44 @@
+import os
+
+from setuptools import find_packages, setup
+
+with open(os.path.join("sb3_hjsafe", "version.txt")) as file_handler:
+    __version__ = file_handler.read().strip()
+
+with open("README.md") as file_handler:
+    long_description = file_handler.read()
+
+extras = {
+    "tests": ["pytest>=8", "pytest-timeout", "ruff>=0.6", "mypy>=1.10", "types-PyYAML"],
+    "pvr": ["timm>=1.0,<2", "transformers>=4.40", "safetensors>=0.4", "onnx"],
+    "envs": ["highway-env>=1.10", "pybullet>=3.2", "mani-skill>=3.0"],
+    "zoo": ["rl-zoo3>=2.4,<3"],
+    "data": ["minari[create,hdf5]>=0.5", "h5py>=3.10"],
+    "dist": ["ray>=2.30"],
+}
+
+setup(
+    name="sb3_hjsafe",
+    packages=[package for package in find_packages() if package.startswith("sb3_hjsafe")],
+    package_data={"sb3_hjsafe": ["py.typed", "version.txt", "zoo_configs/*.yml"]},
+    install_requires=[
+        "stable_baselines3>=2.4,<3",
+        "gymnasium>=1.0,<1.5",
+        "numpy>=1.26",
+        "torch>=2.3",
+        "scipy>=1.11",
+        "matplotlib>=3.8",
+        "pyyaml>=6",
+        "tqdm",
+        "rich",
+        "tensorboard>=2.15",
+    ],
+    extras_require=extras,
+    entry_points={"console_scripts": ["sb3-hjsafe=sb3_hjsafe.cli:main"]},
+    description="Latent Hamilton-Jacobi safety filters for vision-based control, as a Stable-Baselines3 plugin",
+    long_description=long_description,
+    long_description_content_type="text/markdown",
+    license="MIT",
+    python_requires=">=3.10",
+    version=__version__,
+)

@@ -1,0 +1,149 @@
+import json
+import subprocess
+import sys
+
+import pytest
+import yaml
+from conftest import SMALL_IMAGE
+
+from sb3_hjsafe.cli import main
+from sb3_hjsafe.common.algorithms import get_algorithm, load_safety_model
+from sb3_hjsafe.zoo.config import load_hyperparameters
+from sb3_hjsafe.zoo.run import latest_checkpoint, train
+
+TINY = {
+    "buffer_size": 500,
+    "learning_starts": 50,
+    "batch_size": 16,
+    "n_envs": 1,
+    "policy_kwargs": {"features_extractor_kwargs": {"features_dim": 16}, "net_arch": [16]},
+    "env_kwargs": {"image_size": SMALL_IMAGE},
+}
+
+
+def test_unknown_algorithm_gets_a_suggestion():
+    with pytest.raises(ValueError, match=r"Did you mean 'hjdqn'.*Valid algorithms: \['hjddpg', 'hjdqn'\]"):
+        get_algorithm("hjdq")
+
+
+def test_cli_reports_bad_env_id_with_suggestion(capsys):
+    assert main(["train", "--algo", "hjdqn", "--env", "sb3_hjsafe/DubinsCar-v1", "--n-timesteps", "10"]) == 2
+    assert "Did you mean 'sb3_hjsafe/DubinsCar-v0'" in capsys.readouterr().err
+
+
+def test_cli_train_evaluate_brs(tmp_path, capsys):
+    run = tmp_path / "run"
+    overrides = [f"{key}={json.dumps(value)}" for key, value in TINY.items()]
+    assert (
+        main(
+            [
+                "train",
+                "--algo",
+                "hjdqn",
+                "--env",
+                "sb3_hjsafe/DubinsCar-v0",
+                "--n-timesteps",
+                "120",
+                "--output",
+                str(run),
+                "--hyperparams",
+                *overrides,
+            ]
+        )
+        == 0
+    )
+    assert (run / "model.zip").is_file()
+    recorded = yaml.safe_load((run / "config.yml").read_text())
+    assert recorded["buffer_size"] == 500 and recorded["env_kwargs"]["image_size"] == SMALL_IMAGE
+    assert {"args.yml", "command.txt", "versions.json"} <= {p.name for p in run.iterdir()}
+
+    model = str(run / "model.zip")
+    assert (
+        main(
+            [
+                "evaluate",
+                "--model",
+                model,
+                "--env",
+                "sb3_hjsafe/DubinsCar-v0",
+                "--episodes",
+                "2",
+                "--env-kwargs",
+                f"image_size={SMALL_IMAGE}",
+                "--max-steps",
+                "50",
+            ]
+        )
+        == 0
+    )
+    report = json.loads((run / "evaluation.json").read_text())
+    assert report["shielded"]["n_episodes"] == 2 and "| shielded |" in (run / "evaluation.md").read_text()
+    # the model was trained on 40 px images: a 64 px env is refused with the expected shape
+    assert main(["evaluate", "--model", model, "--env", "sb3_hjsafe/DubinsCar-v0", "--episodes", "1"]) == 2
+    assert "expected (3, 40, 40)" in capsys.readouterr().err
+
+    assert main(["brs", "--model", model, "--output", str(tmp_path / "brs.png")]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert 0.0 <= metrics["iou"] <= 1.0 and (tmp_path / "brs.png").stat().st_size > 10_000
+
+
+def test_training_resumes_from_the_newest_checkpoint(tmp_path):
+    first = train(
+        "hjdqn", "sb3_hjsafe/DubinsCar-v0", tmp_path, n_timesteps=100, overrides=TINY, checkpoint_freq=40, progress_bar=False
+    )
+    assert first.resumed_from is None
+    newest = latest_checkpoint(tmp_path / "checkpoints")
+    assert newest is not None and newest.name == "checkpoint_80_steps.zip"
+    again = train(
+        "hjdqn", "sb3_hjsafe/DubinsCar-v0", tmp_path, n_timesteps=160, overrides=TINY, checkpoint_freq=40, progress_bar=False
+    )
+    assert again.resumed_from == tmp_path / "checkpoints" / "checkpoint_80_steps.zip"
+    assert load_safety_model(again.model_path).num_timesteps == 160
+
+
+def test_config_files_are_read_safely(tmp_path):
+    bad = tmp_path / "bad.yml"
+    bad.write_text('default:\n  policy_kwargs: "dict(net_arch=[64])"\n')
+    with pytest.raises(ValueError, match="never evaluated"):
+        load_hyperparameters(bad, "sb3_hjsafe/DubinsCar-v0")
+    nodefault = tmp_path / "nodefault.yml"
+    nodefault.write_text("sb3_hjsafe/DubinsCar-v0:\n  gamma: 0.9\n")
+    with pytest.raises(ValueError, match="Did you mean 'sb3_hjsafe/DubinsCar-v0'"):
+        load_hyperparameters(nodefault, "sb3_hjsafe/DubinsCar-v9")
+    schedule = tmp_path / "schedule.yml"
+    schedule.write_text("default:\n  learning_rate: lin_1e-3\n")
+    assert load_hyperparameters(schedule, "x")["learning_rate"](1.0) == pytest.approx(1e-3)
+
+
+def test_loading_a_truncated_model_is_a_clear_error(tmp_path):
+    broken = tmp_path / "broken.zip"
+    broken.write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(ValueError, match="corrupt or truncated"):
+        load_safety_model(broken)
+    with pytest.raises(FileNotFoundError):
+        load_safety_model(tmp_path / "missing.zip")
+
+
+def test_rl_zoo_launcher_trains_hjdqn(tmp_path):
+    config = tmp_path / "hjdqn.yml"
+    config.write_text(yaml.safe_dump({"sb3_hjsafe/DubinsCar-v0": {"n_timesteps": 100, "policy": "CnnPolicy", **TINY}}))
+    command = [
+        sys.executable,
+        "-m",
+        "sb3_hjsafe.zoo.train",
+        "--algo",
+        "hjdqn",
+        "--env",
+        "sb3_hjsafe/DubinsCar-v0",
+        "--conf-file",
+        str(config),
+        "-f",
+        str(tmp_path / "logs"),
+        "--seed",
+        "0",
+        "--eval-freq",
+        "-1",
+    ]
+    subprocess.run(command, check=True, capture_output=True, timeout=300)
+    saved = list((tmp_path / "logs" / "hjdqn").glob("*/*.zip"))
+    assert saved and load_safety_model(saved[0]).num_timesteps == 100

@@ -1,0 +1,100 @@
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from test_shield import LineCritic
+
+from sb3_hjsafe import DubinsCarEnv, DubinsPID
+from sb3_hjsafe.eval.brs import compare_unsafe_sets, solve_dubins_brs
+from sb3_hjsafe.eval.closed_loop import EvaluationSummary, compare_with_and_without_shield, markdown_table, run_episodes
+
+
+def eval_env():
+    return gym.make("sb3_hjsafe/DubinsCar-v0", terminate_on_failure=False)
+
+
+def test_pid_drives_to_the_goal_and_ignores_hazards():
+    env = eval_env()
+    episodes = run_episodes(env, DubinsPID(env), n_episodes=20, seed=0, progress_bar=False)
+    summary = EvaluationSummary.of(episodes)
+    assert summary.success_rate >= 0.85
+    assert summary.violations_per_episode > 1.0  # some straight lines to the goal cross a hazard
+
+
+def test_fixed_seeds_give_identical_episodes():
+    env = eval_env()
+    first = run_episodes(env, DubinsPID(env), n_episodes=5, seed=3, progress_bar=False)
+    second = run_episodes(env, DubinsPID(env), n_episodes=5, seed=3, progress_bar=False)
+    assert [(e.steps, e.violations, e.success) for e in first] == [(e.steps, e.violations, e.success) for e in second]
+
+
+def test_episodes_stop_at_max_steps():
+    env = DubinsCarEnv(terminate_on_failure=False)
+
+    class Circle:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            return 2, state
+
+    episodes = run_episodes(env, Circle(), n_episodes=2, max_steps=30, progress_bar=False)
+    assert [e.steps for e in episodes] == [30, 30]
+
+
+def test_comparison_report_and_table():
+    report = compare_with_and_without_shield(eval_env, DubinsPID, LineCritic(), tau=0.0, n_episodes=3, progress_bar=False)
+    for name in ("shielded", "unshielded"):
+        assert set(report[name]) >= {"violations_per_episode", "success_rate", "interventions_per_episode", "mean_decision_ms"}
+        assert len(report[f"{name}_episodes"]) == 3
+    assert report["unshielded"]["interventions_per_episode"] == 0
+    assert report["shielded"]["interventions_per_episode"] > 0
+    table = markdown_table(report)
+    assert table.count("\n") == 4 and "| shielded |" in table
+
+
+def test_bad_episode_count():
+    env = eval_env()
+    with pytest.raises(ValueError, match="n_episodes"):
+        run_episodes(env, DubinsPID(env), n_episodes=0)
+
+
+@pytest.fixture(scope="module")
+def coarse_brs():
+    return solve_dubins_brs(DubinsCarEnv(), n_xy=61, n_theta=36)
+
+
+def test_ground_truth_brs_contains_failure_set_and_is_bounded_by_margin(coarse_brs):
+    env = DubinsCarEnv()
+    x, y, _ = np.meshgrid(coarse_brs.xs, coarse_brs.ys, coarse_brs.thetas, indexing="ij")
+    margins = env.margin(x, y)
+    assert np.all(coarse_brs.values <= margins + 1e-9)
+    assert np.all(coarse_brs.values[margins < 0] < 0)
+
+
+def value_at(brs, x, y, theta):
+    i, j = np.abs(brs.xs - x).argmin(), np.abs(brs.ys - y).argmin()
+    return brs.slice_at(theta)[i, j]
+
+
+def test_ground_truth_brs_matches_dubins_geometry(coarse_brs):
+    # 0.2 in front of the hazard rim, heading straight at its centre: a turn of radius 0.8 cannot avoid it.
+    assert value_at(coarse_brs, 0.4 - 1.0, -1.2, 0.0) < 0
+    # the same point heading away is safe, and so is a far corner
+    assert value_at(coarse_brs, 0.4 - 1.0, -1.2, math.pi) > 0
+    assert value_at(coarse_brs, -2.5, -2.5, 0.0) > 0
+    # passing tangentially beside the hazard is safe
+    assert value_at(coarse_brs, -1.0, -1.2 + 1.0, 0.0) > 0
+
+
+def test_discounting_shrinks_the_brs(coarse_brs):
+    discounted = solve_dubins_brs(DubinsCarEnv(), n_xy=61, n_theta=36, gamma=0.9)
+    assert (discounted.values < 0).sum() <= (coarse_brs.values < 0).sum()
+    assert compare_unsafe_sets(discounted.slice_at(0.0), coarse_brs.slice_at(0.0))["iou"] > 0.8
+
+
+def test_compare_unsafe_sets_by_hand():
+    truth = np.array([[-1.0, -1.0], [1.0, 1.0]])
+    learned = np.array([[-1.0, 1.0], [-1.0, 1.0]])
+    # unsafe: truth {00, 01}, learned {00, 10}: IoU 1/3, one of two unsafe called safe, one of two safe called unsafe
+    assert compare_unsafe_sets(learned, truth) == pytest.approx(
+        {"iou": 1 / 3, "unsafe_called_safe": 0.5, "safe_called_unsafe": 0.5}
+    )

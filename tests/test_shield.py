@@ -1,0 +1,138 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from conftest import SMALL_IMAGE, TINY_CNN
+from gymnasium import spaces
+from stable_baselines3 import DQN
+
+from sb3_hjsafe import DubinsPID, SafetyFilter, SafetyShieldWrapper, ShieldedPolicy
+
+
+class LineCritic:
+    """Hand-made critic on Dubins images: Q(s, a) = (x of the car's body) - 0.1 * a, safe action always 0."""
+
+    observation_space = spaces.Box(0, 255, (64, 64, 3), np.uint8)
+
+    def __init__(self):
+        self.calls = 0
+
+    @staticmethod
+    def body_column(images):
+        blue = (images[..., 2] > 150) & (images[..., 0] < 100)
+        cols = np.arange(images.shape[2])[None, None, :]
+        return (blue * cols).sum(axis=(1, 2)) / np.maximum(blue.sum(axis=(1, 2)), 1)
+
+    def q_value(self, obs, actions):
+        self.calls += 1
+        x = self.body_column(obs) / 64 * 6 - 3
+        return x - 0.1 * np.asarray(actions, dtype=float).reshape(-1)
+
+    def value(self, obs):
+        return self.body_column(obs) / 64 * 6 - 3
+
+    def safe_action(self, obs):
+        return np.zeros(len(obs), dtype=np.int64)
+
+
+def image_at(x, y=0.0, theta=0.0):
+    return gym.make("sb3_hjsafe/DubinsCar-v0").unwrapped.render_state(x, y, theta)
+
+
+def test_value_below_tau_switches_to_safe_action_above_keeps_nominal():
+    filt = SafetyFilter(LineCritic(), tau=0.0)
+    action, info = filt.decide(image_at(-1.0), 2)  # Q = -1 - 0.2 < 0
+    assert action == 0 and info["intervened"] and info["value"] == pytest.approx(-1.2, abs=0.1)
+    assert info["nominal_action"] == 2
+    action, info = filt.decide(image_at(1.0), 2)  # Q = 1 - 0.2 > 0
+    assert action == 2 and not info["intervened"]
+
+
+def test_tau_moves_the_switching_point():
+    obs = image_at(0.5)  # Q(s, 1) ~ 0.4
+    assert not SafetyFilter(LineCritic(), tau=0.0).decide(obs, 1)[1]["intervened"]
+    assert SafetyFilter(LineCritic(), tau=1.0).decide(obs, 1)[1]["intervened"]
+
+
+def test_batched_decisions():
+    obs = np.stack([image_at(-1.0), image_at(1.0), image_at(-2.0)])
+    actions, info = SafetyFilter(LineCritic()).decide(obs, np.array([2, 2, 1]))
+    np.testing.assert_array_equal(actions, [0, 2, 0])
+    np.testing.assert_array_equal(info["intervened"], [True, False, True])
+
+
+def test_wrapper_executes_filtered_action_and_counts_interventions():
+    env = gym.make("sb3_hjsafe/DubinsCar-v0", terminate_on_failure=False)
+    shielded = SafetyShieldWrapper(env, LineCritic(), tau=0.0)
+    shielded.reset(options={"state": (-1.0, -2.5, 0.0)})
+    _, _, _, _, info = shielded.step(2)  # left turn requested, x < 0: the filter sends 0 (right turn)
+    assert info["shield"]["intervened"] and info["shield"]["nominal_action"] == 2
+    assert env.unwrapped.state[2] < 0  # it turned right
+    for _ in range(3):
+        _, _, _, _, info = shielded.step(2)
+    assert info["shield"]["episode_interventions"] == 4
+    shielded.reset(options={"state": (1.0, -2.5, 0.0)})
+    _, _, _, _, info = shielded.step(2)
+    assert not info["shield"]["intervened"] and info["shield"]["episode_interventions"] == 0
+
+
+def test_wrapper_needs_reset_first():
+    shielded = SafetyShieldWrapper(gym.make("sb3_hjsafe/DubinsCar-v0"), LineCritic())
+    with pytest.raises(RuntimeError, match="reset"):
+        shielded.step(1)
+
+
+def test_shielded_policy_around_pid_counts_per_episode():
+    env = gym.make("sb3_hjsafe/DubinsCar-v0", terminate_on_failure=False)
+    agent = ShieldedPolicy(DubinsPID(env), LineCritic(), tau=0.0)
+    obs, _ = env.reset(options={"state": (-1.0, 0.0, 0.0)})
+    action, _ = agent.predict(obs, episode_start=np.array([True]))
+    assert action == 0 and agent.last_info["intervened"] and agent.episode_interventions.tolist() == [1]
+    agent.predict(obs)
+    assert agent.episode_interventions.tolist() == [2]
+    agent.predict(obs, episode_start=np.array([True]))
+    assert agent.episode_interventions.tolist() == [1]
+
+
+def test_shielded_policy_around_an_sb3_model_loaded_from_a_file(tmp_path):
+    env = gym.make("sb3_hjsafe/DubinsCar-v0", image_size=SMALL_IMAGE)
+    DQN("CnnPolicy", env, buffer_size=200, learning_starts=50, policy_kwargs=TINY_CNN, seed=0).learn(80).save(
+        tmp_path / "nominal"
+    )
+    nominal = DQN.load(tmp_path / "nominal", device="cpu")
+
+    class Small(LineCritic):
+        observation_space = spaces.Box(0, 255, (SMALL_IMAGE, SMALL_IMAGE, 3), np.uint8)
+
+    agent = ShieldedPolicy(nominal, Small(), tau=-100.0)  # never intervenes: actions are the nominal's
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(agent.predict(obs, deterministic=True)[0], nominal.predict(obs, deterministic=True)[0])
+    agent = ShieldedPolicy(nominal, Small(), tau=100.0)  # always intervenes
+    assert agent.predict(obs, deterministic=True)[0] == 0 and agent.last_info["intervened"]
+
+
+@pytest.mark.parametrize("tau", [float("nan"), float("inf"), "0.1", None, True])
+def test_tau_must_be_a_finite_number(tau):
+    with pytest.raises((TypeError, ValueError), match="tau must be a finite number"):
+        SafetyFilter(LineCritic(), tau=tau)
+
+
+def test_unknown_mode_lists_valid_modes():
+    with pytest.raises(ValueError, match=r"unknown shield mode 'lookahed'; valid modes: \['critic'\]"):
+        SafetyFilter(LineCritic(), mode="lookahed")
+
+
+def test_object_without_critic_methods_is_refused():
+    with pytest.raises(TypeError, match="cannot act as a safety critic"):
+        SafetyFilter(DubinsPID())  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="predict"):
+        ShieldedPolicy(object(), LineCritic())  # type: ignore[arg-type]
+
+
+def test_wrong_observation_shape_or_dtype_is_a_clear_error():
+    filt = SafetyFilter(LineCritic())
+    with pytest.raises(ValueError, match=r"shape \(32, 32, 3\).*expected \(64, 64, 3\)"):
+        filt.decide(np.zeros((32, 32, 3), np.uint8), 1)
+    with pytest.raises(TypeError, match=r"dtype float32.*uint8"):
+        filt.decide(np.zeros((64, 64, 3), np.float32), 1)
+    with pytest.raises(ValueError, match="nominal action"):
+        filt.decide(np.zeros((2, 64, 64, 3), np.uint8), np.array([1, 1, 1]))

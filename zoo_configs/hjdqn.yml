@@ -1,0 +1,31 @@
+# HJDQN hyperparameters, rl-baselines3-zoo format (keyed by env id). Mappings, never strings to evaluate.
+sb3_hjsafe/DubinsCar-v0:
+  n_timesteps: 80000
+  policy: CnnPolicy
+  n_envs: 4
+  # Training episodes start anywhere (also inside hazards) and go on through failures, so the critic sees the
+  # failure set; short episodes keep the starts spread over the whole state space.
+  env_kwargs:
+    init_box: 3.0
+    init_in_failure: true
+    terminate_on_failure: false
+    max_episode_steps: 100
+  gamma: 0.95
+  learning_rate: 0.0003
+  buffer_size: 100000
+  learning_starts: 2000
+  batch_size: 64
+  train_freq: 1
+  gradient_steps: 1
+  target_update_interval: 2000
+  exploration_fraction: 0.2
+  exploration_final_eps: 0.1
+
+default:
+  n_timesteps: 100000
+  policy: CnnPolicy
+  gamma: 0.95
+  learning_rate: 0.0003
+  buffer_size: 100000
+  learning_starts: 2000
+  batch_size: 64
