@@ -1,0 +1,221 @@
+"""Stable-Baselines3 features extractor around a registry backbone, with an optional proprioception encoder.
+
+SB3 divides uint8 image observations by 255 before the extractor when the policy has ``normalize_images=True``
+(its default). The backbones want raw pixels (they apply their own value range and mean/std), so
+:class:`BackboneExtractor` takes the policy's ``normalize_images`` and, when it is ``True``, undoes the division
+exactly (``round(x * 255)``: the observations were integers). Passing a mismatched flag is caught: a backbone
+refuses float images whose maximum is at most 1.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.utils import polyak_update
+from torch import nn
+
+from sb3_hjsafe.backbones.base import Backbone
+from sb3_hjsafe.backbones.registry import make_backbone
+
+POOLS = ("flatten", "mean")
+FUSIONS = ("concat", "tokens")
+
+
+def _split_space(space: spaces.Space, image_key: str, proprio_key: str) -> tuple[spaces.Box, spaces.Box | None]:
+    if isinstance(space, spaces.Dict):
+        keys = set(space.spaces)
+        if image_key not in keys or not keys <= {image_key, proprio_key}:
+            raise ValueError(
+                f"Dict observations must have the key {image_key!r} and optionally {proprio_key!r}, got {sorted(keys)}; "
+                "set image_key / proprio_key to your names"
+            )
+        proprio = space.spaces.get(proprio_key)
+        if proprio is not None and not (isinstance(proprio, spaces.Box) and len(proprio.shape) == 1):
+            raise TypeError(f"proprioception {proprio_key!r} must be a 1-D Box, got {proprio}")
+        image = space.spaces[image_key]
+    elif isinstance(space, spaces.Box):
+        image, proprio = space, None
+    else:
+        raise TypeError(f"BackboneExtractor needs a Box image space or a Dict of image + proprio, got {space}")
+    if not isinstance(image, spaces.Box) or image.dtype != "uint8":
+        raise TypeError(f"BackboneExtractor needs uint8 images, Box(0, 255, (3, H, W), uint8), got {image}")
+    if len(image.shape) != 3 or image.shape[0] != 3:
+        hint = " (channels last: SB3's VecTransposeImage gives (3, H, W))" if image.shape[-1:] == (3,) else ""
+        raise ValueError(f"BackboneExtractor needs RGB images of shape (3, H, W), got {image.shape}{hint}")
+    return image, proprio
+
+
+class BackboneExtractor(BaseFeaturesExtractor):
+    """Encode image observations with a registry backbone (frozen or fine-tuned), plus proprioception.
+
+    Features: the backbone's tokens ``(B, T, D)``, flattened (``pool="flatten"``: ``T * D`` features, the paper's
+    concatenation of DINOv2 patch tokens; a CLS backbone gives ``D``) or averaged over tokens (``pool="mean"``:
+    ``D``). With Dict observations the ``"proprio"`` vector goes through its own MLP encoder (as in DINO-WM) to
+    ``proprio_dim`` features, fused with the visual ones: appended once (``proprio_fusion="concat"``) or to every
+    token before pooling (``"tokens"``, DINO-WM's layout).
+
+    To share one backbone between networks (SB3 builds an extractor per network copy: Q and target Q, actor and
+    critic), pass the same module instance as ``backbone``: it is held once. SB3's ``polyak_update`` must then skip
+    it, since a shared parameter is its own target (``tau=1`` zeroes it, ``tau<1`` shrinks it): use
+    :func:`polyak_update_unshared` for target updates.
+
+    >>> from gymnasium import spaces
+    >>> space = spaces.Box(0, 255, (3, 32, 32), dtype="uint8")
+    >>> extractor = BackboneExtractor(space, "scratch_cnn", size="tiny", normalize_images=False)
+    >>> extractor.features_dim
+    16
+
+    :param observation_space: ``Box(0, 255, (3, H, W), uint8)``, or a ``Dict`` of it and a 1-D proprio ``Box``.
+    :param backbone: a registry name, or a backbone module (from :func:`make_backbone`) to share.
+    :param pretrained: with a name: load the default weights.
+    :param weights: with a name: weight source name, checkpoint path or state dict.
+    :param size: with a name: the backbone size.
+    :param image_size: with a name: the side the backbone runs on (inputs are resized to it).
+    :param backbone_kwargs: with a name: further arguments of the backbone's builder.
+    :param finetune: train the backbone; ``False`` freezes it (``requires_grad_(False)``, kept in eval mode, run
+        without autograd), for every network sharing the module.
+    :param normalize_images: the policy's ``normalize_images`` (SB3's default is ``True``): whether SB3 divided
+        the images by 255, which is then undone.
+    :param pool: ``"flatten"`` or ``"mean"`` over tokens.
+    :param image_key: key of the image in Dict observations.
+    :param proprio_key: key of the proprioception in Dict observations.
+    :param proprio_dim: size of the proprioception embedding.
+    :param proprio_hidden: hidden width of the proprioception MLP.
+    :param proprio_fusion: ``"concat"`` or ``"tokens"``.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        backbone: str | Backbone = "dinov2_cls",
+        *,
+        pretrained: bool = False,
+        weights: object = None,
+        size: str | None = None,
+        image_size: int | None = None,
+        backbone_kwargs: dict | None = None,
+        finetune: bool = False,
+        normalize_images: bool = True,
+        pool: str = "flatten",
+        image_key: str = "image",
+        proprio_key: str = "proprio",
+        proprio_dim: int = 16,
+        proprio_hidden: int = 64,
+        proprio_fusion: str = "concat",
+    ) -> None:
+        _, proprio_space = _split_space(observation_space, image_key, proprio_key)
+        if pool not in POOLS:
+            raise ValueError(f"pool must be one of {POOLS}, got {pool!r}")
+        if proprio_fusion not in FUSIONS:
+            raise ValueError(f"proprio_fusion must be one of {FUSIONS}, got {proprio_fusion!r}")
+        if isinstance(backbone, str):
+            backbone = make_backbone(
+                backbone, pretrained=pretrained, weights=weights, size=size, image_size=image_size, **(backbone_kwargs or {})
+            )
+        elif not isinstance(backbone, Backbone):
+            raise TypeError(f"backbone must be a registry name or a Backbone module, got {type(backbone).__name__}")
+        elif pretrained or weights is not None or size is not None or image_size is not None or backbone_kwargs:
+            raise ValueError(
+                "pretrained/weights/size/image_size/backbone_kwargs apply to a backbone name; "
+                "pass them to make_backbone when you build the shared module"
+            )
+        if finetune and not any(p.requires_grad for p in backbone.parameters()):
+            raise ValueError("finetune=True, but this backbone module is frozen (a frozen extractor shares it)")
+        width = backbone.embed_dim + (proprio_dim if proprio_space is not None and proprio_fusion == "tokens" else 0)
+        features = width * (backbone.n_tokens() if pool == "flatten" else 1)
+        if proprio_space is not None and proprio_fusion == "concat":
+            features += proprio_dim
+        super().__init__(observation_space, features)
+        self.finetune, self.normalize_images, self.pool = finetune, normalize_images, pool
+        self.image_key, self.proprio_key, self.proprio_fusion = image_key, proprio_key, proprio_fusion
+        self.backbone = backbone
+        if not finetune:
+            backbone.requires_grad_(False)
+            backbone.eval()
+        self.proprio_encoder: nn.Module | None = None
+        if proprio_space is not None:
+            self.proprio_encoder = nn.Sequential(
+                nn.Linear(proprio_space.shape[0], proprio_hidden), nn.ReLU(), nn.Linear(proprio_hidden, proprio_dim)
+            )
+
+    def train(self, mode: bool = True) -> BackboneExtractor:
+        """Set training mode, keeping a frozen backbone in eval mode (no dropout, no BatchNorm statistics updates).
+
+        :param mode: training (``True``) or evaluation mode.
+        """
+        super().train(mode)
+        if not self.finetune:
+            self.backbone.eval()
+        return self
+
+    def forward(self, observations: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
+        images = observations[self.image_key] if isinstance(observations, dict) else observations
+        if self.normalize_images and images.is_floating_point():
+            images = torch.round(images * 255.0)  # SB3 divided the uint8 pixels by 255: recover them exactly
+        with torch.set_grad_enabled(self.finetune and torch.is_grad_enabled()):
+            tokens = self.backbone(images)
+        if self.proprio_encoder is not None:
+            proprio = self.proprio_encoder(observations[self.proprio_key].float())
+            if self.proprio_fusion == "tokens":
+                tokens = torch.cat([tokens, proprio.unsqueeze(1).expand(-1, tokens.shape[1], -1)], dim=-1)
+        features = tokens.flatten(1) if self.pool == "flatten" else tokens.mean(dim=1)
+        if self.proprio_encoder is not None and self.proprio_fusion == "concat":
+            features = torch.cat([features, proprio], dim=1)
+        return features
+
+
+def _backbone_params(module: nn.Module) -> set[int]:
+    return {id(p) for sub in module.modules() if isinstance(sub, Backbone) for p in sub.parameters()}
+
+
+def backbone_param_groups(module: nn.Module, lr: float, backbone_lr: float) -> list[dict]:
+    """Optimizer parameter groups with a separate learning rate for the backbone parameters.
+
+    Shared parameters appear once; frozen ones are left out. Each group carries ``lr_scale`` (its learning rate
+    over ``lr``): SB3's ``_update_learning_rate`` sets one rate on every group, so re-apply the ratio after it
+    with :func:`set_group_learning_rates`.
+
+    :param module: the policy (or any module) containing backbones.
+    :param lr: learning rate of everything else.
+    :param backbone_lr: learning rate of the backbones.
+    :return: ``[{"params": other, "lr": lr, ...}, {"params": backbone, "lr": backbone_lr, ...}]`` (empty groups
+        omitted).
+    """
+    in_backbone, seen = _backbone_params(module), set()
+    heads, backbone = [], []
+    for param in module.parameters():
+        if param.requires_grad and id(param) not in seen:
+            seen.add(id(param))
+            (backbone if id(param) in in_backbone else heads).append(param)
+    groups = [
+        {"params": heads, "lr": lr, "lr_scale": 1.0, "name": "heads"},
+        {"params": backbone, "lr": backbone_lr, "lr_scale": backbone_lr / lr, "name": "backbone"},
+    ]
+    return [group for group in groups if group["params"]]
+
+
+def set_group_learning_rates(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    """Set each group's learning rate to ``lr * group["lr_scale"]`` (1 where a group has no scale).
+
+    :param optimizer: the optimizer built from :func:`backbone_param_groups`.
+    :param lr: the current base learning rate (SB3's schedule value).
+    """
+    for group in optimizer.param_groups:
+        group["lr"] = lr * group.get("lr_scale", 1.0)
+
+
+def polyak_update_unshared(params: Iterable[torch.Tensor], target_params: Iterable[torch.Tensor], tau: float) -> None:
+    """SB3's ``polyak_update``, skipping the tensors that the online and target networks share.
+
+    A backbone shared by both networks is its own target: the in-place update would scale it by
+    ``(1 - tau) * (1 + tau)`` each call (zero for ``tau=1``).
+
+    :param params: parameters (or BatchNorm statistics) of the online network.
+    :param target_params: the matching tensors of the target network, in the same order.
+    :param tau: the soft update coefficient (1 copies).
+    """
+    pairs = [(p, t) for p, t in zip(params, target_params, strict=True) if p is not t]
+    polyak_update([p for p, _ in pairs], [t for _, t in pairs], tau)
