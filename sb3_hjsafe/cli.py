@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     quick.add_argument("--output", default="runs/quickstart", help="output folder (default: runs/quickstart)")
     quick.add_argument("--n-timesteps", type=int, default=None, help="override the config's n_timesteps")
     quick.add_argument("--episodes", type=int, default=50, help="evaluation episodes (default: 50)")
-    quick.add_argument("--tau", type=float, default=0.0, help="switching margin (default: 0)")
+    quick.add_argument("--tau", type=float, default=None, help="switching margin (default: chosen on validation episodes)")
 
     tr = commands.add_parser("train", help="train an HJ safety critic from an rl-zoo-format YAML config")
     tr.add_argument("--algo", required=True, help="hjdqn or hjddpg")

@@ -96,6 +96,10 @@ class SafetyFilter:
         if len(nominal_batch) != n:
             raise ValueError(f"got {len(nominal_batch)} nominal action(s) for {n} observation(s)")
 
+        encode = getattr(self.safety_model, "encode_observation", None)
+        if callable(encode):
+            # A model with a frozen backbone encodes the batch once; q_value and safe_action then take the latents.
+            batch = encode(batch)
         value = self.safety_model.q_value(batch, nominal_batch)
         intervened = value < self.tau
         action = nominal_batch.copy()

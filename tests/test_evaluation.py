@@ -7,7 +7,13 @@ from test_shield import LineCritic
 
 from sb3_hjsafe import DubinsCarEnv, DubinsPID
 from sb3_hjsafe.eval.brs import compare_unsafe_sets, solve_dubins_brs
-from sb3_hjsafe.eval.closed_loop import EvaluationSummary, compare_with_and_without_shield, markdown_table, run_episodes
+from sb3_hjsafe.eval.closed_loop import (
+    EvaluationSummary,
+    compare_with_and_without_shield,
+    markdown_table,
+    run_episodes,
+    select_tau,
+)
 
 
 def eval_env():
@@ -71,8 +77,14 @@ def test_ground_truth_brs_contains_failure_set_and_is_bounded_by_margin(coarse_b
 
 
 def value_at(brs, x, y, theta):
-    i, j = np.abs(brs.xs - x).argmin(), np.abs(brs.ys - y).argmin()
-    return brs.slice_at(theta)[i, j]
+    return float(brs.value_at(np.array([x, y, theta])))
+
+
+def test_value_at_interpolates_the_grid(coarse_brs):
+    i, j, k = 20, 33, 7
+    state = np.array([coarse_brs.xs[i], coarse_brs.ys[j], coarse_brs.thetas[k]])
+    assert value_at(coarse_brs, *state) == pytest.approx(coarse_brs.values[i, j, k])
+    np.testing.assert_allclose(coarse_brs.slice_at(coarse_brs.thetas[k]), coarse_brs.values[:, :, k])
 
 
 def test_ground_truth_brs_matches_dubins_geometry(coarse_brs):
@@ -98,3 +110,15 @@ def test_compare_unsafe_sets_by_hand():
     assert compare_unsafe_sets(learned, truth) == pytest.approx(
         {"iou": 1 / 3, "unsafe_called_safe": 0.5, "safe_called_unsafe": 0.5}
     )
+
+
+def test_select_tau_prefers_fewest_violations_then_smallest_tau():
+    # LineCritic intervenes (turns right) whenever x < tau: larger tau means more interventions.
+    tau, rows = select_tau(eval_env, DubinsPID, LineCritic(), candidates=(0.0, 0.5, -10.0), n_episodes=4, progress_bar=False)
+    assert [row["tau"] for row in rows] == [-10.0, 0.0, 0.5]
+    assert rows[0]["interventions_per_episode"] == 0  # tau = -10 never intervenes
+    admissible = [r for r in rows if r["success_rate"] >= 0.9 * rows[0]["success_rate"]]
+    best = min(admissible, key=lambda r: (r["violations_per_episode"], r["tau"]))
+    assert tau == best["tau"]
+    with pytest.raises(ValueError, match="candidates"):
+        select_tau(eval_env, DubinsPID, LineCritic(), candidates=())

@@ -1,3 +1,5 @@
+import copy
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -20,21 +22,22 @@ TINY_MULTI = {"features_extractor_kwargs": {"cnn_output_dim": 16}, "net_arch": [
 
 def make(cls, env_id, n_envs=2, seed=0, env_kwargs=None, policy="CnnPolicy", **kwargs):
     env = make_vec_env(env_id, n_envs=n_envs, seed=seed, env_kwargs={**TRAIN_ENV, **(env_kwargs or {})})
-    tiny = TINY_CNN if policy == "CnnPolicy" else TINY_MULTI
+    # a copy: SB3's DDPG writes n_critics into the policy_kwargs it is given
+    tiny = copy.deepcopy(TINY_CNN if policy == "CnnPolicy" else TINY_MULTI)
     defaults = dict(buffer_size=2_000, learning_starts=50, batch_size=16, policy_kwargs=tiny, seed=seed, device="cpu")
     return cls(policy, env, **{**defaults, **kwargs})
 
 
 @pytest.mark.parametrize("cls, env_id", CASES)
 def test_learn_logs_gamma_loss_and_unsafe_fraction(cls, env_id):
-    model = make(cls, env_id, gamma_schedule={"start": 0.8, "decay": 0.5, "period": 20})
+    model = make(cls, env_id, gamma_schedule={"start": 0.8, "decay": 0.5, "period": 5})
     model.set_logger(configure(None, ["csv"]))
     model.learn(200)
     logged = model.logger.name_to_value
     assert {"train/gamma", "train/critic_loss", "train/unsafe_fraction"} <= set(logged)
     assert 0.0 <= logged["train/unsafe_fraction"] <= 1.0
     # the discount of the last train() call, made when one gradient step was still to come
-    assert model.gamma == GammaSchedule(start=0.8, decay=0.5, period=20)(model._n_updates - 1)
+    assert model.gamma == GammaSchedule(start=0.8, decay=0.5, period=5)(model._n_updates - 1)
     assert model.gamma > 0.8
 
 
@@ -68,7 +71,8 @@ def test_reward_and_callable_margins_match_info_margins():
         other.learn(120)
         n = other.replay_buffer.pos
         np.testing.assert_allclose(other.replay_buffer.next_margins[:n], info_model.replay_buffer.next_margins[:n])
-    assert seen and seen[0] == (SMALL_IMAGE, SMALL_IMAGE, 3)
+    # the callable sees observations as the VecEnv hands them to SB3 (images transposed to channel-first)
+    assert seen and seen[0] == (3, SMALL_IMAGE, SMALL_IMAGE)
 
 
 @pytest.mark.parametrize("cls, env_id", CASES)

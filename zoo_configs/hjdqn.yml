@@ -2,6 +2,12 @@
 sb3_hjsafe/DubinsCar-v0:
   n_timesteps: 80000
   policy: CnnPolicy
+  # A small CNN with a spatial-softmax (keypoint) head, trained from scratch with the critic: it learns the
+  # car's position and heading from pixels several times faster than SB3's NatureCNN.
+  policy_kwargs:
+    features_extractor_class: KeypointCNN
+    features_extractor_kwargs: {channels: 16, keypoints: 16, features_dim: 128}
+    net_arch: [256, 256]
   n_envs: 4
   # Training episodes start anywhere (also inside hazards) and go on through failures, so the critic sees the
   # failure set; short episodes keep the starts spread over the whole state space.
@@ -10,22 +16,22 @@ sb3_hjsafe/DubinsCar-v0:
     init_in_failure: true
     terminate_on_failure: false
     max_episode_steps: 100
-  gamma: 0.95
-  learning_rate: 0.0003
+  gamma: 0.98
+  learning_rate: 0.0005
   buffer_size: 100000
   learning_starts: 2000
   batch_size: 64
   train_freq: 1
   gradient_steps: 1
-  target_update_interval: 2000
+  target_update_interval: 1000
   exploration_fraction: 0.2
   exploration_final_eps: 0.1
 
 default:
   n_timesteps: 100000
   policy: CnnPolicy
-  gamma: 0.95
-  learning_rate: 0.0003
+  gamma: 0.98
+  learning_rate: 0.0005
   buffer_size: 100000
   learning_starts: 2000
   batch_size: 64

@@ -12,6 +12,7 @@ from sb3_hjsafe.backbones import dinov2, efficientnet, onnx_dinov2, r3m, resnet,
 from sb3_hjsafe.backbones.base import Backbone
 from sb3_hjsafe.backbones.extractor import (
     BackboneExtractor,
+    LatentExtractor,
     backbone_param_groups,
     polyak_update_unshared,
     set_group_learning_rates,
@@ -31,6 +32,7 @@ __all__ = [
     "Backbone",
     "BackboneCfg",
     "BackboneExtractor",
+    "LatentExtractor",
     "WeightSource",
     "WeightsUnavailableError",
     "backbone_param_groups",

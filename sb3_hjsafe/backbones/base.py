@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Mapping
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -50,6 +51,9 @@ class Backbone(nn.Module, abc.ABC):
     accepted_layouts: tuple[str, ...] = ()
     #: the module checkpoints are loaded into, strictly
     net: nn.Module
+    #: buffers registered in ``__init__``: ``cfg.mean`` / ``cfg.std`` as ``(1, 3, 1, 1)``
+    pixel_mean: torch.Tensor
+    pixel_std: torch.Tensor
 
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__()
@@ -71,7 +75,7 @@ class Backbone(nn.Module, abc.ABC):
         if self.cfg.token_layout == "cls":
             return 1
         side = check_image_size(self.cfg, self.image_size if image_size is None else image_size)
-        return (side // self.cfg.patch_size) ** 2
+        return (side // cast(int, self.cfg.patch_size)) ** 2  # patch layouts are ViTs: patch_size is set
 
     def check_images(self, images: torch.Tensor) -> None:
         """Raise a clear error when ``images`` is not a batch of RGB images ``(B, 3, H, W)``.

@@ -12,13 +12,15 @@ import dataclasses
 import functools
 import re
 from collections.abc import Mapping
+from typing import cast
 
 import timm
 import torch
+from timm.models.vision_transformer import VisionTransformer
 
 from sb3_hjsafe.backbones.base import Backbone
 from sb3_hjsafe.backbones.registry import BackboneCfg, WeightSource, get_backbone_cfg, register_backbone
-from sb3_hjsafe.backbones.vit_utils import check_vit_size, fit_pos_embed
+from sb3_hjsafe.backbones.vit_utils import PosEmbedResample, check_vit_size, fit_pos_embed
 from sb3_hjsafe.backbones.weights import build_backbone
 
 _LICENCE = "Apache-2.0"
@@ -72,10 +74,14 @@ class DinoV2Backbone(Backbone):
     """
 
     accepted_layouts = ("dinov2-hub", "hf-dinov2", "timm-dinov2")
+    net: VisionTransformer
 
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__(cfg, image_size=image_size, resize=resize)
-        self.net = timm.create_model(cfg.arch, pretrained=False, img_size=self.image_size, num_classes=0, **cfg.arch_kwargs)
+        self.net = cast(
+            VisionTransformer,
+            timm.create_model(cfg.arch, pretrained=False, img_size=self.image_size, num_classes=0, **cfg.arch_kwargs),
+        )
 
     def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
         tokens = self.net.forward_features(x)  # (B, 1 + N, D), final norm applied
@@ -84,6 +90,7 @@ class DinoV2Backbone(Backbone):
         return tokens[:, self.net.num_prefix_tokens :]
 
     def convert_checkpoint(self, state: Mapping[str, torch.Tensor], layout: str) -> dict[str, torch.Tensor]:
+        mode: PosEmbedResample
         if layout == "hf-dinov2":
             state, mode = hf_to_timm(state), "size"
         elif layout == "dinov2-hub":
@@ -92,7 +99,7 @@ class DinoV2Backbone(Backbone):
             state, mode = dict(state), "antialias"
         check_vit_size(state, self.cfg, len(self.net.blocks))
         if "pos_embed" in state:
-            state["pos_embed"] = fit_pos_embed(state["pos_embed"], self.image_size // self.cfg.patch_size, mode)
+            state["pos_embed"] = fit_pos_embed(state["pos_embed"], self.image_size // cast(int, self.cfg.patch_size), mode)
         return state
 
 
@@ -128,7 +135,7 @@ _HF_RENAMES = (
 #: separate HF tensors that timm keeps fused, in timm's order: (pattern, timm layer, part names in order).
 #: Hub files and transformers < 5 name the attention query/key/value, transformers 5 q_proj/k_proj/v_proj; its
 #: SwiGLU (ViT-g) splits the packed input layer into gate_proj and up_proj.
-_HF_FUSED = (
+_HF_FUSED: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     (
         r"^encoder\.layer\.(\d+)\.attention\.attention\.(query|key|value)\.(weight|bias)$",
         "attn.qkv",
@@ -148,7 +155,9 @@ def hf_to_timm(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     :param state: the transformers state dict (a ``dinov2.`` or ``backbone.`` prefix is removed).
     """
     prefix = next((p for p in ("dinov2.", "backbone.") if all(k.startswith(p) for k in state)), "")
-    out, fused = {}, {}
+    out: dict[str, torch.Tensor] = {}
+    # (block, timm layer, weight/bias, part names in order) -> part name -> tensor
+    fused: dict[tuple[str, str, str, tuple[str, ...]], dict[str, torch.Tensor]] = {}
     for key, value in state.items():
         key = key[len(prefix) :]
         if key == "embeddings.mask_token":

@@ -12,9 +12,12 @@ from __future__ import annotations
 import functools
 import re
 from collections.abc import Mapping
+from typing import cast
 
 import timm
 import torch
+from timm.models.efficientnet import EfficientNet
+from torch import nn
 
 from sb3_hjsafe.backbones.base import Backbone
 from sb3_hjsafe.backbones.registry import BackboneCfg, WeightSource, get_backbone_cfg, register_backbone
@@ -51,17 +54,18 @@ class EfficientNetBackbone(Backbone):
     """
 
     accepted_layouts = ("efficientnet-pytorch", "timm-efficientnet")
+    net: EfficientNet
 
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__(cfg, image_size=image_size, resize=resize)
-        self.net = timm.create_model(cfg.arch, pretrained=False, num_classes=0, **cfg.arch_kwargs)
+        self.net = cast(EfficientNet, timm.create_model(cfg.arch, pretrained=False, num_classes=0, **cfg.arch_kwargs))
 
     def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x).unsqueeze(1)
 
     def convert_checkpoint(self, state: Mapping[str, torch.Tensor], layout: str) -> dict[str, torch.Tensor]:
         if layout == "efficientnet-pytorch":
-            stages = [(s, b) for s, stage in enumerate(self.net.blocks) for b in range(len(stage))]
+            stages = [(s, b) for s, stage in enumerate(self.net.blocks) for b in range(len(cast(nn.Sequential, stage)))]
             state = efficientnet_pytorch_to_timm(state, stages)
         return {key: value for key, value in state.items() if not key.startswith("classifier.")}
 

@@ -9,16 +9,14 @@ refuses float images whose maximum is at most 1.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-from stable_baselines3.common.utils import polyak_update
 from torch import nn
 
 from sb3_hjsafe.backbones.base import Backbone
 from sb3_hjsafe.backbones.registry import make_backbone
+from sb3_hjsafe.common.utils import polyak_update_unshared  # noqa: F401  (part of this module's API)
 
 POOLS = ("flatten", "mean")
 FUSIONS = ("concat", "tokens")
@@ -107,14 +105,14 @@ class BackboneExtractor(BaseFeaturesExtractor):
         proprio_fusion: str = "concat",
     ) -> None:
         _, proprio_space = _split_space(observation_space, image_key, proprio_key)
-        if pool not in POOLS:
-            raise ValueError(f"pool must be one of {POOLS}, got {pool!r}")
-        if proprio_fusion not in FUSIONS:
-            raise ValueError(f"proprio_fusion must be one of {FUSIONS}, got {proprio_fusion!r}")
+        _check_head_options(pool, proprio_fusion)
         if isinstance(backbone, str):
-            backbone = make_backbone(
+            built = make_backbone(
                 backbone, pretrained=pretrained, weights=weights, size=size, image_size=image_size, **(backbone_kwargs or {})
             )
+            if not isinstance(built, Backbone):  # every registry builder returns one; a custom registration may not
+                raise TypeError(f"backbone {backbone!r} built a {type(built).__name__}, not a sb3_hjsafe.backbones.Backbone")
+            module = built
         elif not isinstance(backbone, Backbone):
             raise TypeError(f"backbone must be a registry name or a Backbone module, got {type(backbone).__name__}")
         elif pretrained or weights is not None or size is not None or image_size is not None or backbone_kwargs:
@@ -122,24 +120,21 @@ class BackboneExtractor(BaseFeaturesExtractor):
                 "pretrained/weights/size/image_size/backbone_kwargs apply to a backbone name; "
                 "pass them to make_backbone when you build the shared module"
             )
-        if finetune and not any(p.requires_grad for p in backbone.parameters()):
+        else:
+            module = backbone
+        if finetune and not any(p.requires_grad for p in module.parameters()):
             raise ValueError("finetune=True, but this backbone module is frozen (a frozen extractor shares it)")
-        width = backbone.embed_dim + (proprio_dim if proprio_space is not None and proprio_fusion == "tokens" else 0)
-        features = width * (backbone.n_tokens() if pool == "flatten" else 1)
-        if proprio_space is not None and proprio_fusion == "concat":
-            features += proprio_dim
+        if module.embed_dim is None:
+            raise ValueError(f"backbone {module.cfg.name} does not know its embedding size (embed_dim=None)")
+        features = _features_dim(module.n_tokens(), module.embed_dim, proprio_space, proprio_dim, pool, proprio_fusion)
         super().__init__(observation_space, features)
         self.finetune, self.normalize_images, self.pool = finetune, normalize_images, pool
         self.image_key, self.proprio_key, self.proprio_fusion = image_key, proprio_key, proprio_fusion
-        self.backbone = backbone
+        self.backbone: Backbone = module
         if not finetune:
-            backbone.requires_grad_(False)
-            backbone.eval()
-        self.proprio_encoder: nn.Module | None = None
-        if proprio_space is not None:
-            self.proprio_encoder = nn.Sequential(
-                nn.Linear(proprio_space.shape[0], proprio_hidden), nn.ReLU(), nn.Linear(proprio_hidden, proprio_dim)
-            )
+            module.requires_grad_(False)
+            module.eval()
+        self.proprio_encoder = _proprio_encoder(proprio_space, proprio_hidden, proprio_dim)
 
     def train(self, mode: bool = True) -> BackboneExtractor:
         """Set training mode, keeping a frozen backbone in eval mode (no dropout, no BatchNorm statistics updates).
@@ -157,14 +152,110 @@ class BackboneExtractor(BaseFeaturesExtractor):
             images = torch.round(images * 255.0)  # SB3 divided the uint8 pixels by 255: recover them exactly
         with torch.set_grad_enabled(self.finetune and torch.is_grad_enabled()):
             tokens = self.backbone(images)
+        proprio = None
         if self.proprio_encoder is not None:
+            assert isinstance(observations, dict)  # the space had a proprio key
             proprio = self.proprio_encoder(observations[self.proprio_key].float())
-            if self.proprio_fusion == "tokens":
-                tokens = torch.cat([tokens, proprio.unsqueeze(1).expand(-1, tokens.shape[1], -1)], dim=-1)
-        features = tokens.flatten(1) if self.pool == "flatten" else tokens.mean(dim=1)
-        if self.proprio_encoder is not None and self.proprio_fusion == "concat":
-            features = torch.cat([features, proprio], dim=1)
-        return features
+        return _pool_and_fuse(tokens, proprio, self.pool, self.proprio_fusion)
+
+
+class LatentExtractor(BaseFeaturesExtractor):
+    """The head of :class:`BackboneExtractor` on tokens a frozen backbone already computed.
+
+    With a frozen backbone the HJ algorithms encode each observation once, when the environment returns it
+    (:class:`~sb3_hjsafe.wrappers.latent.LatentVecEnv`), and the policy sees the tokens ``(T, D)`` instead of the
+    image. This extractor pools them and fuses the proprioception exactly as :class:`BackboneExtractor` does, so
+    a gradient step never runs the backbone.
+
+    >>> from gymnasium import spaces
+    >>> LatentExtractor(spaces.Box(-float("inf"), float("inf"), (4, 32), dtype="float16"), pool="mean").features_dim
+    32
+
+    :param observation_space: tokens ``Box(-inf, inf, (T, D))``, or a ``Dict`` of them and a 1-D proprio ``Box``.
+    :param pool: ``"flatten"`` or ``"mean"`` over tokens.
+    :param image_key: key of the tokens in Dict observations.
+    :param proprio_key: key of the proprioception in Dict observations.
+    :param proprio_dim: size of the proprioception embedding.
+    :param proprio_hidden: hidden width of the proprioception MLP.
+    :param proprio_fusion: ``"concat"`` or ``"tokens"``.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        *,
+        pool: str = "flatten",
+        image_key: str = "image",
+        proprio_key: str = "proprio",
+        proprio_dim: int = 16,
+        proprio_hidden: int = 64,
+        proprio_fusion: str = "concat",
+    ) -> None:
+        _check_head_options(pool, proprio_fusion)
+        proprio_space: spaces.Box | None = None
+        tokens_space = observation_space
+        if isinstance(observation_space, spaces.Dict):
+            keys = set(observation_space.spaces)
+            if image_key not in keys or not keys <= {image_key, proprio_key}:
+                raise ValueError(
+                    f"Dict latent observations must have the key {image_key!r} and optionally {proprio_key!r}, "
+                    f"got {sorted(keys)}; set image_key / proprio_key to your names"
+                )
+            tokens_space = observation_space.spaces[image_key]
+            proprio = observation_space.spaces.get(proprio_key)
+            if proprio is not None:
+                if not (isinstance(proprio, spaces.Box) and len(proprio.shape) == 1):
+                    raise TypeError(f"proprioception {proprio_key!r} must be a 1-D Box, got {proprio}")
+                proprio_space = proprio
+        if not (isinstance(tokens_space, spaces.Box) and len(tokens_space.shape) == 2):
+            raise TypeError(f"LatentExtractor needs backbone tokens, a Box of shape (T, D), got {tokens_space}")
+        n_tokens, embed_dim = tokens_space.shape
+        super().__init__(
+            observation_space, _features_dim(n_tokens, embed_dim, proprio_space, proprio_dim, pool, proprio_fusion)
+        )
+        self.pool, self.image_key, self.proprio_key, self.proprio_fusion = pool, image_key, proprio_key, proprio_fusion
+        self.proprio_encoder = _proprio_encoder(proprio_space, proprio_hidden, proprio_dim)
+
+    def forward(self, observations: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
+        tokens = observations[self.image_key] if isinstance(observations, dict) else observations
+        proprio = None
+        if self.proprio_encoder is not None:
+            assert isinstance(observations, dict)  # the space had a proprio key
+            proprio = self.proprio_encoder(observations[self.proprio_key].float())
+        return _pool_and_fuse(tokens.float(), proprio, self.pool, self.proprio_fusion)
+
+
+def _check_head_options(pool: str, proprio_fusion: str) -> None:
+    if pool not in POOLS:
+        raise ValueError(f"pool must be one of {POOLS}, got {pool!r}")
+    if proprio_fusion not in FUSIONS:
+        raise ValueError(f"proprio_fusion must be one of {FUSIONS}, got {proprio_fusion!r}")
+
+
+def _features_dim(
+    n_tokens: int, embed_dim: int, proprio_space: spaces.Box | None, proprio_dim: int, pool: str, fusion: str
+) -> int:
+    width = embed_dim + (proprio_dim if proprio_space is not None and fusion == "tokens" else 0)
+    features = width * (n_tokens if pool == "flatten" else 1)
+    if proprio_space is not None and fusion == "concat":
+        features += proprio_dim
+    return features
+
+
+def _proprio_encoder(proprio_space: spaces.Box | None, hidden: int, dim: int) -> nn.Module | None:
+    if proprio_space is None:
+        return None
+    return nn.Sequential(nn.Linear(proprio_space.shape[0], hidden), nn.ReLU(), nn.Linear(hidden, dim))
+
+
+def _pool_and_fuse(tokens: torch.Tensor, proprio: torch.Tensor | None, pool: str, fusion: str) -> torch.Tensor:
+    """Tokens ``(B, T, D)`` and a proprio embedding ``(B, P)`` to features, as DINO-WM lays them out for ``"tokens"``."""
+    if proprio is not None and fusion == "tokens":
+        tokens = torch.cat([tokens, proprio.unsqueeze(1).expand(-1, tokens.shape[1], -1)], dim=-1)
+    features = tokens.flatten(1) if pool == "flatten" else tokens.mean(dim=1)
+    if proprio is not None and fusion == "concat":
+        features = torch.cat([features, proprio], dim=1)
+    return features
 
 
 def _backbone_params(module: nn.Module) -> set[int]:
@@ -185,7 +276,8 @@ def backbone_param_groups(module: nn.Module, lr: float, backbone_lr: float) -> l
         omitted).
     """
     in_backbone, seen = _backbone_params(module), set()
-    heads, backbone = [], []
+    heads: list[nn.Parameter] = []
+    backbone: list[nn.Parameter] = []
     for param in module.parameters():
         if param.requires_grad and id(param) not in seen:
             seen.add(id(param))
@@ -205,17 +297,3 @@ def set_group_learning_rates(optimizer: torch.optim.Optimizer, lr: float) -> Non
     """
     for group in optimizer.param_groups:
         group["lr"] = lr * group.get("lr_scale", 1.0)
-
-
-def polyak_update_unshared(params: Iterable[torch.Tensor], target_params: Iterable[torch.Tensor], tau: float) -> None:
-    """SB3's ``polyak_update``, skipping the tensors that the online and target networks share.
-
-    A backbone shared by both networks is its own target: the in-place update would scale it by
-    ``(1 - tau) * (1 + tau)`` each call (zero for ``tau=1``).
-
-    :param params: parameters (or BatchNorm statistics) of the online network.
-    :param target_params: the matching tensors of the target network, in the same order.
-    :param tau: the soft update coefficient (1 copies).
-    """
-    pairs = [(p, t) for p, t in zip(params, target_params, strict=True) if p is not t]
-    polyak_update([p for p, _ in pairs], [t for _, t in pairs], tau)

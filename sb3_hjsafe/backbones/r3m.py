@@ -42,6 +42,9 @@ class R3MBackbone(ResNetBackbone):
     """
 
     accepted_layouts = ("r3m", "torchvision-resnet")
+    #: R3M's own ImageNet statistics, buffers registered in ``__init__``
+    r3m_mean: torch.Tensor
+    r3m_std: torch.Tensor
 
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__(cfg, image_size=image_size, resize=resize)

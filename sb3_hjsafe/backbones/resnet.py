@@ -27,7 +27,7 @@ class ResNetBackbone(Backbone):
     :param resize: resize inputs of another size (otherwise they raise).
     """
 
-    accepted_layouts = ("torchvision-resnet",)
+    accepted_layouts: tuple[str, ...] = ("torchvision-resnet",)
 
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__(cfg, image_size=image_size, resize=resize)

@@ -10,13 +10,15 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Mapping, Sequence
+from typing import TypedDict, cast
 
 import timm
 import torch
+from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
 from sb3_hjsafe.backbones.base import Backbone
-from sb3_hjsafe.backbones.registry import BackboneCfg, get_backbone_cfg, register_backbone
+from sb3_hjsafe.backbones.registry import BackboneCfg, TokenLayout, ValueRange, get_backbone_cfg, register_backbone
 from sb3_hjsafe.backbones.vit_utils import fit_pos_embed
 from sb3_hjsafe.backbones.weights import build_backbone
 
@@ -30,10 +32,14 @@ class ScratchViTBackbone(Backbone):
     """
 
     accepted_layouts = ("timm-vit",)
+    net: VisionTransformer
 
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__(cfg, image_size=image_size, resize=resize)
-        self.net = timm.create_model(cfg.arch, pretrained=False, img_size=self.image_size, num_classes=0, **cfg.arch_kwargs)
+        self.net = cast(
+            VisionTransformer,
+            timm.create_model(cfg.arch, pretrained=False, img_size=self.image_size, num_classes=0, **cfg.arch_kwargs),
+        )
 
     def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
         return self.net.forward_features(x)[:, :1]
@@ -41,7 +47,9 @@ class ScratchViTBackbone(Backbone):
     def convert_checkpoint(self, state: Mapping[str, torch.Tensor], layout: str) -> dict[str, torch.Tensor]:
         state = dict(state)
         if "pos_embed" in state:  # a model saved at another image size
-            state["pos_embed"] = fit_pos_embed(state["pos_embed"], self.image_size // self.cfg.patch_size, "antialias")
+            state["pos_embed"] = fit_pos_embed(
+                state["pos_embed"], self.image_size // cast(int, self.cfg.patch_size), "antialias"
+            )
         return state
 
 
@@ -77,7 +85,7 @@ class ScratchCNNBackbone(Backbone):
 
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__(cfg, image_size=image_size, resize=resize)
-        self.net = SmallCNN(self.image_size, cfg.arch_kwargs["channels"], cfg.embed_dim)
+        self.net = SmallCNN(self.image_size, cfg.arch_kwargs["channels"], cast(int, cfg.embed_dim))  # set for both sizes
 
     def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x).unsqueeze(1)
@@ -125,7 +133,18 @@ def scratch_cnn(
     return build_backbone(factory, cfg, pretrained=pretrained, weights=weights)
 
 
-_COMMON = dict(token_layout="cls", input_size=64, value_range="-1-1", mean=None, std=None, licence="MIT")
+class _Common(TypedDict):
+    """The fields shared by every size of ``scratch_vit`` and ``scratch_cnn``."""
+
+    token_layout: TokenLayout
+    input_size: int
+    value_range: ValueRange
+    mean: tuple[float, float, float] | None
+    std: tuple[float, float, float] | None
+    licence: str
+
+
+_COMMON = _Common(token_layout="cls", input_size=64, value_range="-1-1", mean=None, std=None, licence="MIT")
 register_backbone(
     BackboneCfg(
         name="scratch_vit",

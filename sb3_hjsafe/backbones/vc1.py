@@ -9,13 +9,16 @@ pre-training checkpoints: the state dict sits under ``["model"]`` with MAE's ViT
 from __future__ import annotations
 
 import functools
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from typing import Literal, TypedDict, cast
 
 import timm
 import torch
+from timm.models.vision_transformer import VisionTransformer
+from torch import nn
 
 from sb3_hjsafe.backbones.base import Backbone
-from sb3_hjsafe.backbones.registry import BackboneCfg, WeightSource, get_backbone_cfg, register_backbone
+from sb3_hjsafe.backbones.registry import BackboneCfg, TokenLayout, WeightSource, get_backbone_cfg, register_backbone
 from sb3_hjsafe.backbones.vit_utils import check_vit_size, fit_pos_embed
 from sb3_hjsafe.backbones.weights import build_backbone
 
@@ -31,10 +34,14 @@ class VC1Backbone(Backbone):
     """
 
     accepted_layouts = ("timm-vit",)
+    net: VisionTransformer
 
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__(cfg, image_size=image_size, resize=resize)
-        self.net = timm.create_model(cfg.arch, pretrained=False, img_size=self.image_size, num_classes=0, **cfg.arch_kwargs)
+        self.net = cast(
+            VisionTransformer,
+            timm.create_model(cfg.arch, pretrained=False, img_size=self.image_size, num_classes=0, **cfg.arch_kwargs),
+        )
 
     def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
         return self.net.forward_features(x)[:, :1]
@@ -45,7 +52,7 @@ class VC1Backbone(Backbone):
         state = {key: value for key, value in state.items() if not key.startswith(drop)}
         check_vit_size(state, self.cfg, len(self.net.blocks))
         if "pos_embed" in state:
-            state["pos_embed"] = fit_pos_embed(state["pos_embed"], self.image_size // self.cfg.patch_size, "size")
+            state["pos_embed"] = fit_pos_embed(state["pos_embed"], self.image_size // cast(int, self.cfg.patch_size), "size")
         return state
 
 
@@ -81,7 +88,21 @@ def _source(tag: str) -> tuple[WeightSource, ...]:
     )
 
 
-_COMMON = dict(
+class _Common(TypedDict):
+    """The fields shared by every size of ``vc1``."""
+
+    name: str
+    family: str
+    builder: Callable[..., nn.Module]
+    token_layout: TokenLayout
+    input_size: int
+    patch_size: int
+    interpolation: Literal["bilinear", "bicubic"]
+    licence: str
+    min_image_size: int
+
+
+_COMMON = _Common(
     name="vc1",
     family="vc1",
     builder=vc1,

@@ -23,7 +23,7 @@ import urllib.request
 import zipfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypeVar, cast
 
 import torch
 
@@ -31,6 +31,8 @@ from sb3_hjsafe.backbones.registry import BackboneCfg, WeightSource
 
 if TYPE_CHECKING:
     from sb3_hjsafe.backbones.base import Backbone
+
+BackboneT = TypeVar("BackboneT", bound="Backbone")
 
 logger = logging.getLogger(__name__)
 
@@ -61,6 +63,21 @@ def sha256_file(path: str | os.PathLike) -> str:
     with open(path, "rb") as file:
         for chunk in iter(lambda: file.read(1 << 20), b""):
             digest.update(chunk)
+    return digest.hexdigest()
+
+
+def state_sha256(state: Mapping[str, torch.Tensor]) -> str:
+    """Hex SHA-256 of a state dict: its keys, dtypes, shapes and bytes (independent of device and key order).
+
+    Identifies the weights a model was built with, so that a saved model can refuse another backbone's.
+
+    :param state: a state dict (``module.state_dict()``).
+    """
+    digest = hashlib.sha256()
+    for key in sorted(state):
+        tensor = state[key].detach().cpu().contiguous()
+        digest.update(f"{key}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
     return digest.hexdigest()
 
 
@@ -111,9 +128,18 @@ def _from_hub(source: WeightSource, tried: list[str]) -> Path | None:
 
     # Probe the hub first: when it is unreachable, huggingface_hub retries for about 20 seconds before failing.
     why = "HF_HUB_OFFLINE is set" if offline() else _unreachable(constants.ENDPOINT)
-    kwargs = {"cache_dir": cache_dir() / "hf", "local_files_only": why is not None, "etag_timeout": DOWNLOAD_TIMEOUT_S}
+    # fetch only calls this when both hf_hub_id and hf_filename are set
+    repo_id, filename = cast(str, source.hf_hub_id), cast(str, source.hf_filename)
     try:
-        return Path(hf_hub_download(source.hf_hub_id, source.hf_filename, **kwargs))
+        return Path(
+            hf_hub_download(
+                repo_id,
+                filename,
+                cache_dir=cache_dir() / "hf",
+                local_files_only=why is not None,
+                etag_timeout=DOWNLOAD_TIMEOUT_S,
+            )
+        )
     except Exception as error:  # the hub raises many types (not cached, missing repo, HTTP errors)
         tried.append(f"Hugging Face hub {source.hf_hub_id}/{source.hf_filename} ({why or error}; not in its cache)")
         return None
@@ -332,7 +358,7 @@ def load_weights(module: Backbone, weights: Path | Mapping) -> None:
     load_state_strict(module.net, converted, f"{cfg.name} size {cfg.size!r} ({cfg.arch})")
 
 
-def build_backbone(factory: Callable[[], Backbone], cfg: BackboneCfg, *, pretrained: bool, weights: object) -> Backbone:
+def build_backbone(factory: Callable[[], BackboneT], cfg: BackboneCfg, *, pretrained: bool, weights: object) -> BackboneT:
     """Resolve the weights (failing fast), build the module, load the weights.
 
     :param factory: builds the randomly initialised module.

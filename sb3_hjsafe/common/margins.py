@@ -72,7 +72,11 @@ class RewardMargin(MarginSource):
 
 
 class CallableMargin(MarginSource):
-    """``fn(observation, info) -> float`` for the observation of one environment and the info returned with it."""
+    """``fn(observation, info) -> float`` for the observation of one environment and the info returned with it.
+
+    The observation is the one SB3 stores: image observations arrive channel-first (SB3's ``VecTransposeImage``),
+    and with a frozen backbone they arrive encoded, as latents.
+    """
 
     def __init__(self, fn: MarginFn) -> None:
         self.fn = fn

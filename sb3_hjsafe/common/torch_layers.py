@@ -5,7 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import torch as th
 from stable_baselines3.common.preprocessing import is_image_space
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
 from torch import nn
 
 
@@ -13,6 +13,8 @@ class SpatialSoftmax(nn.Module):
     """Expected image coordinates of each channel's activation (Levine et al., 2016, "End-to-End Training of
     Deep Visuomotor Policies"): ``(B, C, H, W) -> (B, 2C)`` keypoints in ``[-1, 1]``, with a learned temperature.
     """
+
+    grid: th.Tensor
 
     def __init__(self, height: int, width: int) -> None:
         super().__init__()
@@ -59,3 +61,17 @@ class KeypointCNN(BaseFeaturesExtractor):
     def forward(self, observations: th.Tensor) -> th.Tensor:
         maps = self.conv(observations)
         return self.head(th.cat([self.keypoints(maps), maps.mean(dim=(2, 3))], dim=1))
+
+
+#: Extractors that YAML configs may name in ``policy_kwargs: {features_extractor_class: <name>}``.
+EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {"KeypointCNN": KeypointCNN, "NatureCNN": NatureCNN}
+
+
+def resolve_extractor_names(policy_kwargs: dict | None) -> dict | None:
+    """``policy_kwargs`` with a ``features_extractor_class`` given by name replaced by the class (for YAML configs)."""
+    if not policy_kwargs or not isinstance(policy_kwargs.get("features_extractor_class"), str):
+        return policy_kwargs
+    name = policy_kwargs["features_extractor_class"]
+    if name not in EXTRACTORS:
+        raise ValueError(f"unknown features_extractor_class {name!r}; valid names: {sorted(EXTRACTORS)}")
+    return {**policy_kwargs, "features_extractor_class": EXTRACTORS[name]}

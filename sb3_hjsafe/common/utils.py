@@ -1,4 +1,4 @@
-"""Small shared helpers: atomic file writes, input checks, package versions."""
+"""Small shared helpers: atomic file writes, input checks, package versions, target-network updates."""
 
 from __future__ import annotations
 
@@ -6,14 +6,16 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.utils import polyak_update
 
 
 @contextmanager
@@ -92,3 +94,17 @@ def package_versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             versions[name] = "not installed"
     return versions
+
+
+def polyak_update_unshared(params: Iterable[th.Tensor], target_params: Iterable[th.Tensor], tau: float) -> None:
+    """SB3's ``polyak_update``, skipping the tensors that the online and target networks share.
+
+    A backbone shared by both networks is its own target: the in-place update would scale it by
+    ``(1 - tau) * (1 + tau)`` each call (zero for ``tau=1``).
+
+    :param params: parameters (or BatchNorm statistics) of the online network.
+    :param target_params: the matching tensors of the target network, in the same order.
+    :param tau: the soft update coefficient (1 copies).
+    """
+    pairs = [(p, t) for p, t in zip(params, target_params, strict=True) if p is not t]
+    polyak_update([p for p, _ in pairs], [t for _, t in pairs], tau)

@@ -46,8 +46,10 @@ class DubinsConfig:
     """Observe ``{"image": ..., "proprio": (x, y, theta)}`` instead of the image alone."""
     terminate_on_failure: bool = True
     """End the episode when a hazard is entered (training); ``False`` keeps going and counts violations."""
-    init_box: float = 2.2
+    init_box: float = 2.0
     """Initial positions are drawn uniformly from ``[-init_box, init_box]^2``, outside the goal."""
+    init_clearance: float = 0.0
+    """Minimum margin of initial positions (e.g. 0.8, the turning radius, for starts that every filter can save)."""
     init_in_failure: bool = False
     """Also start inside hazards (for HJ training: the critic then sees the failure set); else safe starts only."""
     reward: str = "margin"
@@ -63,6 +65,8 @@ class DubinsConfig:
             raise ValueError(f"image_size must be at least 16 pixels, got {self.image_size!r}")
         if self.reward not in ("margin", "goal"):
             raise ValueError(f"reward must be one of ('margin', 'goal'), got {self.reward!r}")
+        if self.init_clearance < 0:
+            raise ValueError(f"init_clearance must be >= 0, got {self.init_clearance!r}")
         if not 0 < self.init_box <= self.arena:
             raise ValueError(f"init_box must be in (0, arena={self.arena}], got {self.init_box!r}")
         if self.extra:
@@ -241,7 +245,8 @@ class DubinsCarEnv(gym.Env):
         cfg = self.config
         for _ in range(10_000):
             x, y = self.np_random.uniform(-cfg.init_box, cfg.init_box, size=2)
-            if (cfg.init_in_failure or self.margin(x, y) > 0) and self.goal_distance(x, y) > cfg.goal_radius:
+            clear = cfg.init_in_failure or self.margin(x, y) > cfg.init_clearance
+            if clear and self.goal_distance(x, y) > cfg.goal_radius:
                 return np.array([x, y, self.np_random.uniform(-np.pi, np.pi)])
         raise RuntimeError(f"no safe initial state found in init_box={cfg.init_box}; check the hazard layout")
 

@@ -32,6 +32,19 @@ class DubinsBRS:
     values: np.ndarray
     iterations: int
 
+    def value_at(self, states: np.ndarray) -> np.ndarray:
+        """``V`` at arbitrary ``(..., 3)`` states, interpolated on the grid (periodic in theta)."""
+        states = np.asarray(states, dtype=np.float64)
+        coords = np.stack(
+            [
+                (states[..., 0] - self.xs[0]) / (self.xs[1] - self.xs[0]),
+                (states[..., 1] - self.ys[0]) / (self.ys[1] - self.ys[0]),
+                ((states[..., 2] - self.thetas[0]) / (self.thetas[1] - self.thetas[0])) % len(self.thetas),
+            ]
+        ).reshape(3, -1)
+        padded = np.concatenate([self.values, self.values[:, :, :1]], axis=2)
+        return map_coordinates(padded, coords, order=1, mode="nearest").reshape(states.shape[:-1])
+
     def slice_at(self, theta: float) -> np.ndarray:
         """``V(x, y, theta)`` on the ``(x, y)`` grid, interpolated in theta, shape ``(len(xs), len(ys))``."""
         step = self.thetas[1] - self.thetas[0]
@@ -198,13 +211,15 @@ def brs_comparison(
     figure_path: str | Path | None = None,
     theta: float = 0.0,
     n_xy: int = 61,
+    truth: DubinsBRS | None = None,
     progress_bar: bool = True,
 ) -> dict[str, Any]:
     """IoU of the learned unsafe set ``{max_a Q < 0}`` with the true BRS at ``theta``, on an ``n_xy^2`` grid.
 
-    The ground truth is solved on a fine grid (121 x 121 x 72) and read at the learned map's grid points.
+    The ground truth (``truth``, else solved here on a 121 x 121 x 72 grid) is read at the learned map's grid points.
     """
-    truth = solve_dubins_brs(env, progress_bar=progress_bar)
+    if truth is None:
+        truth = solve_dubins_brs(env, progress_bar=progress_bar)
     step = (len(truth.xs) - 1) // (n_xy - 1)
     if (len(truth.xs) - 1) % (n_xy - 1):
         raise ValueError(f"n_xy - 1 must divide {len(truth.xs) - 1}, got n_xy={n_xy}")

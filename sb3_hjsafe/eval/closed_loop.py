@@ -9,7 +9,7 @@ the mean decision latency (nominal + filter).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -132,3 +132,44 @@ def markdown_table(report: dict[str, Any]) -> str:
             f"{row['interventions_per_episode']:.2f} | {row['mean_decision_ms']:.2f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def select_tau(
+    make_env: Callable[[], gym.Env],
+    make_nominal: Callable[[gym.Env], NominalPolicy],
+    safety: Any,
+    candidates: Sequence[float] = (0.0, 0.05, 0.1, 0.2, 0.3),
+    n_episodes: int = 20,
+    seed: int = 20_000,
+    max_steps: int = 500,
+    success_tolerance: float = 0.9,
+    mode: str = "critic",
+    progress_bar: bool = True,
+) -> tuple[float, list[dict[str, Any]]]:
+    """Pick the switching margin on validation episodes (seeds disjoint from the test seeds).
+
+    The chosen ``tau`` has the fewest violations among the candidates whose success rate is at least
+    ``success_tolerance`` times the nominal policy's; ties go to the smaller (less intrusive) ``tau``. When no
+    candidate keeps that success rate, the smallest ``tau`` is chosen.
+
+    :return: the chosen ``tau`` and one row per candidate (its summary on the validation episodes).
+    """
+    if not candidates:
+        raise ValueError("candidates must hold at least one tau")
+    env = make_env()
+    nominal_success = EvaluationSummary.of(
+        run_episodes(
+            env, make_nominal(env), n_episodes, seed, max_steps, desc="validation: nominal", progress_bar=progress_bar
+        )
+    ).success_rate
+    rows = []
+    for tau in sorted(candidates):
+        policy = ShieldedPolicy(make_nominal(env), safety, tau=tau, mode=mode)
+        episodes = run_episodes(
+            env, policy, n_episodes, seed, max_steps, desc=f"validation: tau={tau}", progress_bar=progress_bar
+        )
+        rows.append({"tau": tau, **asdict(EvaluationSummary.of(episodes))})
+    env.close()
+    admissible = [row for row in rows if row["success_rate"] >= success_tolerance * nominal_success]
+    chosen = min(admissible, key=lambda row: (row["violations_per_episode"], row["tau"])) if admissible else rows[0]
+    return float(chosen["tau"]), rows

@@ -2,29 +2,40 @@
 
 from __future__ import annotations
 
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch as th
 from stable_baselines3 import DDPG
 from stable_baselines3.common.type_aliases import GymEnv
-from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.td3.policies import TD3Policy
 from torch.nn import functional as F
 
+from sb3_hjsafe.common.backbone_setup import BackboneMixin
 from sb3_hjsafe.common.buffers import MarginReplayBufferSamples
 from sb3_hjsafe.common.hj_mixin import HJMixin
 from sb3_hjsafe.common.margins import MarginFn, MarginSource
 from sb3_hjsafe.common.reach_avoid import GammaSchedule
+from sb3_hjsafe.common.utils import polyak_update_unshared
+
+if TYPE_CHECKING:
+    from sb3_hjsafe.backbones import Backbone
 
 
-class HJDDPG(HJMixin, DDPG):
+class HJDDPG(HJMixin, BackboneMixin, DDPG):
     """Safety actor-critic for continuous actions (Fisac et al., 2019; Tabbara et al., 2025).
 
     SB3's :class:`~stable_baselines3.DDPG` (TD3's update with one critic, no target noise, no policy delay) whose
     critic regresses the reach-avoid target ``(1 - gamma) h(s) + gamma min(h(s), Q_target(s', mu_target(s')))``.
     The actor maximises ``Q`` and so becomes the safest policy; ``predict`` returns its action. With
     ``n_critics > 1`` the next value is the minimum over critics, as in TD3.
+
+    ``backbone="dinov2_cls"`` (any name of :func:`~sb3_hjsafe.backbones.list_backbones`) puts a pre-trained vision
+    backbone in front of the actor, the critic and their targets, held once for all four: frozen, each observation
+    is encoded once per environment step and the replay buffer stores latents; fine-tuned, it trains through the
+    critic loss at ``backbone_lr`` (the actor uses its features without updating it; see
+    :mod:`sb3_hjsafe.common.backbone_setup`). ``predict``, ``q_value``, ``value`` and ``safe_action`` take raw
+    observations either way.
 
     Papers: Tabbara et al., "Designing Latent Safety Filters using Pre-Trained Vision Models"; Fisac et al.,
     "Bridging Hamilton-Jacobi Safety Analysis and Reinforcement Learning" (ICRA 2019).
@@ -38,6 +49,16 @@ class HJDDPG(HJMixin, DDPG):
         ``None`` keeps ``gamma`` fixed.
     :param ignore_done: bootstrap through terminal states (the paper's reference code) instead of using ``h(s')``.
     :param margin_scale: multiply margins by this factor (Q-values are in scaled units).
+    :param backbone: a registry backbone name or a module from :func:`~sb3_hjsafe.backbones.make_backbone`;
+        ``None`` keeps SB3's feature extractors. Head options (``pool``, ``proprio_dim``, ...) go in
+        ``policy_kwargs["features_extractor_kwargs"]``; a Dict observation holds ``"image"`` and ``"proprio"``.
+    :param finetune: train the backbone (the replay buffer then keeps images); ``False`` freezes it and caches latents.
+    :param backbone_kwargs: arguments of :func:`~sb3_hjsafe.backbones.make_backbone` (``size``, ``image_size``,
+        ``pretrained``, ``weights``, ...).
+    :param backbone_lr: learning rate of a fine-tuned backbone (the heads use ``learning_rate``); it follows the
+        learning-rate schedule in proportion.
+    :param latent_dtype: dtype of cached latents with a frozen backbone: ``"auto"`` (float16 where its rounding is
+        negligible, see :mod:`sb3_hjsafe.wrappers.latent`), ``"float16"`` or ``"float32"``.
     :param kwargs: the keyword arguments of :class:`~stable_baselines3.DDPG`.
     """
 
@@ -51,14 +72,32 @@ class HJDDPG(HJMixin, DDPG):
         gamma_schedule: GammaSchedule | dict | None = None,
         ignore_done: bool = False,
         margin_scale: float = 1.0,
+        backbone: str | Backbone | None = None,
+        finetune: bool = False,
+        backbone_kwargs: dict[str, Any] | None = None,
+        backbone_lr: float = 1e-6,
+        latent_dtype: str = "auto",
         **kwargs: Any,
     ) -> None:
         self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale)
+        self._init_backbone(backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype)
+        if kwargs.get("policy_kwargs") is not None:
+            # DDPG writes n_critics into policy_kwargs: a copy keeps the caller's dict (often reused) unchanged.
+            kwargs["policy_kwargs"] = dict(kwargs["policy_kwargs"])
         super().__init__(policy, env, **kwargs)
 
     def _setup_model(self) -> None:
         self._setup_margin_buffer()
-        super()._setup_model()
+        if self.finetune and self.policy_kwargs.get("share_features_extractor", False):
+            raise ValueError(
+                "finetune=True needs share_features_extractor=False: with a shared extractor SB3 trains it through the "
+                "actor loss only, and the backbone is fine-tuned through the critic loss (it is held once either way)"
+            )
+        with self._backbone_setup():
+            super()._setup_model()
+        if self.finetune:
+            self.critic.optimizer = self._finetune_optimizer(self.critic)
+            self.actor.optimizer = self._finetune_optimizer(self.actor, train_backbone=False)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         self.policy.set_training_mode(True)
@@ -98,10 +137,11 @@ class HJDDPG(HJMixin, DDPG):
                 self.actor.optimizer.zero_grad()
                 actor_loss.backward()
                 self.actor.optimizer.step()
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-                polyak_update(self.actor.parameters(), self.actor_target.parameters(), self.tau)
-                polyak_update(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
-                polyak_update(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
+                # A backbone shared by the networks is its own target: these updates leave it alone.
+                polyak_update_unshared(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update_unshared(self.actor.parameters(), self.actor_target.parameters(), self.tau)
+                polyak_update_unshared(self.critic_batch_norm_stats, self.critic_batch_norm_stats_target, 1.0)
+                polyak_update_unshared(self.actor_batch_norm_stats, self.actor_batch_norm_stats_target, 1.0)
 
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         if actor_losses:
@@ -110,8 +150,8 @@ class HJDDPG(HJMixin, DDPG):
 
     # ------------------------------------------------------------------ the safety-critic interface
     def q_value(self, observation: Any, actions: np.ndarray) -> np.ndarray:
-        """``Q(s, a)`` (first critic) for a batch of raw observations and env actions, shape ``(B,)``."""
-        obs_tensor, _ = self.policy.obs_to_tensor(observation)
+        """``Q(s, a)`` (first critic) for a batch of raw observations (or latents) and env actions, shape ``(B,)``."""
+        obs_tensor, _ = self.policy.obs_to_tensor(self.encode_observation(observation))
         shape = self.action_space.shape or ()
         scaled = self.policy.scale_action(np.asarray(actions, dtype=np.float32).reshape(-1, *shape))
         with th.no_grad():
@@ -120,14 +160,14 @@ class HJDDPG(HJMixin, DDPG):
 
     def value(self, observation: Any) -> np.ndarray:
         """``V(s) = Q(s, mu(s))``: the value of the actor's (safest) action, shape ``(B,)``."""
-        obs_tensor, _ = self.policy.obs_to_tensor(observation)
+        obs_tensor, _ = self.policy.obs_to_tensor(self.encode_observation(observation))
         with th.no_grad():
             q = self.critic.q1_forward(obs_tensor, self.actor(obs_tensor))  # type: ignore[arg-type]
         return q.squeeze(1).cpu().numpy()
 
     def safe_action(self, observation: Any) -> np.ndarray:
         """The actor's (safest) action in the env's action space, shape ``(B, *action_shape)``."""
-        obs_tensor, _ = self.policy.obs_to_tensor(observation)
+        obs_tensor, _ = self.policy.obs_to_tensor(self.encode_observation(observation))
         with th.no_grad():
             scaled = self.actor(obs_tensor).cpu().numpy()
         return self.policy.unscale_action(scaled)

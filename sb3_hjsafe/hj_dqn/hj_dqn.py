@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch as th
@@ -11,13 +11,18 @@ from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.dqn.policies import DQNPolicy
 from torch.nn import functional as F
 
+from sb3_hjsafe.common.backbone_setup import BackboneMixin
 from sb3_hjsafe.common.buffers import MarginReplayBufferSamples
 from sb3_hjsafe.common.hj_mixin import HJMixin
 from sb3_hjsafe.common.margins import MarginFn, MarginSource
 from sb3_hjsafe.common.reach_avoid import GammaSchedule
+from sb3_hjsafe.common.utils import polyak_update_unshared
+
+if TYPE_CHECKING:
+    from sb3_hjsafe.backbones import Backbone
 
 
-class HJDQN(HJMixin, DQN):
+class HJDQN(HJMixin, BackboneMixin, DQN):
     """Safety Q-learning for discrete actions (Fisac et al., 2019; Tabbara et al., 2025).
 
     SB3's :class:`~stable_baselines3.DQN` with two changes: the target is the reach-avoid target
@@ -25,6 +30,18 @@ class HJDQN(HJMixin, DQN):
     next action is chosen by the online network (double DQN). ``Q(s, a)`` then estimates the discounted HJ safety
     value: ``V(s) = max_a Q(s, a) < 0`` marks the backward reachable set, and ``predict`` returns the safest
     action ``argmax_a Q``. Everything else (``learn``, callbacks, ``save``/``load``, VecEnvs) is DQN's.
+
+    ``backbone="dinov2_cls"`` (any name of :func:`~sb3_hjsafe.backbones.list_backbones`) puts a pre-trained vision
+    backbone in front of the Q-networks, held once for the Q and target networks: frozen, each observation is
+    encoded once per environment step and the replay buffer stores latents; fine-tuned, it trains through the
+    loss at ``backbone_lr`` (see :mod:`sb3_hjsafe.common.backbone_setup`). ``predict``, ``q_value``, ``value`` and
+    ``safe_action`` take raw observations either way.
+
+    >>> import sb3_hjsafe
+    >>> model = HJDQN("CnnPolicy", "sb3_hjsafe/DubinsCar-v0", backbone="scratch_cnn",
+    ...               backbone_kwargs={"size": "tiny", "image_size": 32}, buffer_size=100)
+    >>> model.replay_buffer.observations.shape, model.replay_buffer.observations.dtype
+    ((100, 1, 1, 16), dtype('float16'))
 
     Papers: Tabbara et al., "Designing Latent Safety Filters using Pre-Trained Vision Models"; Fisac et al.,
     "Bridging Hamilton-Jacobi Safety Analysis and Reinforcement Learning" (ICRA 2019).
@@ -38,6 +55,16 @@ class HJDQN(HJMixin, DQN):
         ``None`` keeps ``gamma`` fixed.
     :param ignore_done: bootstrap through terminal states (the paper's reference code) instead of using ``h(s')``.
     :param margin_scale: multiply margins by this factor (Q-values are in scaled units).
+    :param backbone: a registry backbone name or a module from :func:`~sb3_hjsafe.backbones.make_backbone`;
+        ``None`` keeps SB3's feature extractors. Head options (``pool``, ``proprio_dim``, ...) go in
+        ``policy_kwargs["features_extractor_kwargs"]``; a Dict observation holds ``"image"`` and ``"proprio"``.
+    :param finetune: train the backbone (the replay buffer then keeps images); ``False`` freezes it and caches latents.
+    :param backbone_kwargs: arguments of :func:`~sb3_hjsafe.backbones.make_backbone` (``size``, ``image_size``,
+        ``pretrained``, ``weights``, ...).
+    :param backbone_lr: learning rate of a fine-tuned backbone (the heads use ``learning_rate``); it follows the
+        learning-rate schedule in proportion.
+    :param latent_dtype: dtype of cached latents with a frozen backbone: ``"auto"`` (float16 where its rounding is
+        negligible, see :mod:`sb3_hjsafe.wrappers.latent`), ``"float16"`` or ``"float32"``.
     :param kwargs: the keyword arguments of :class:`~stable_baselines3.DQN`.
     """
 
@@ -51,14 +78,32 @@ class HJDQN(HJMixin, DQN):
         gamma_schedule: GammaSchedule | dict | None = None,
         ignore_done: bool = False,
         margin_scale: float = 1.0,
+        backbone: str | Backbone | None = None,
+        finetune: bool = False,
+        backbone_kwargs: dict[str, Any] | None = None,
+        backbone_lr: float = 1e-6,
+        latent_dtype: str = "auto",
         **kwargs: Any,
     ) -> None:
         self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale)
+        self._init_backbone(backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype)
         super().__init__(policy, env, **kwargs)
 
     def _setup_model(self) -> None:
         self._setup_margin_buffer()
-        super()._setup_model()
+        with self._backbone_setup():
+            super()._setup_model()
+        if self.finetune:
+            self.policy.optimizer = self._finetune_optimizer(self.q_net)
+
+    def _on_step(self) -> None:
+        """DQN's ``_on_step``, whose target update leaves a backbone shared by both networks alone."""
+        self._n_calls += 1
+        if self._n_calls % max(self.target_update_interval // self.n_envs, 1) == 0:
+            polyak_update_unshared(self.q_net.parameters(), self.q_net_target.parameters(), self.tau)
+            polyak_update_unshared(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+        self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
+        self.logger.record("rollout/exploration_rate", self.exploration_rate)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         self.policy.set_training_mode(True)
@@ -92,8 +137,8 @@ class HJDQN(HJMixin, DQN):
 
     # ------------------------------------------------------------------ the safety-critic interface
     def q_values(self, observation: Any) -> th.Tensor:
-        """``Q(s, .)`` for a batch of raw observations, shape ``(B, n_actions)``."""
-        obs_tensor, _ = self.policy.obs_to_tensor(observation)
+        """``Q(s, .)`` for a batch of raw observations (or their latents), shape ``(B, n_actions)``."""
+        obs_tensor, _ = self.policy.obs_to_tensor(self.encode_observation(observation))
         with th.no_grad():
             return self.q_net(obs_tensor)
 

@@ -1,0 +1,159 @@
+"""LatentVecEnv and the encode-once helpers: latents of the right states, once per step, float16 where lossless."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecEnvWrapper, VecTransposeImage
+
+from sb3_hjsafe.backbones import make_backbone
+from sb3_hjsafe.wrappers.latent import (
+    FP16_TOLERANCE,
+    LatentVecEnv,
+    encode_images,
+    encode_observation,
+    float16_error,
+    is_latent_observation,
+    latent_space_of,
+    resolve_latent_dtype,
+)
+
+IMAGE = 32
+ENV_ID = "sb3_hjsafe/DubinsCar-v0"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    # Tiny models gain nothing from a second thread, and OpenMP threads waiting for a busy core cost seconds a call.
+    before = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(before)
+
+
+def frozen(name="scratch_cnn", size="tiny", image_size=IMAGE):
+    return make_backbone(name, size=size, image_size=image_size).requires_grad_(False).eval()
+
+
+class Recorder(VecEnvWrapper):
+    """Keeps a copy of the raw observations and terminal observations the wrapped VecEnv returns."""
+
+    def __init__(self, venv):
+        super().__init__(venv)
+        self.steps = []
+
+    def reset(self):
+        self.first = self.venv.reset()
+        return self.first
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        terminal = {i: info["terminal_observation"].copy() for i, info in enumerate(infos) if "terminal_observation" in info}
+        self.steps.append((obs.copy(), terminal))
+        return obs, rewards, dones, infos
+
+
+def raw_venv(n_envs=2, proprio=False, max_steps=None):
+    wrapper = (
+        {"wrapper_class": gym.wrappers.TimeLimit, "wrapper_kwargs": {"max_episode_steps": max_steps}} if max_steps else {}
+    )
+    env_kwargs = {"image_size": IMAGE, "proprio": proprio, "terminate_on_failure": False}
+    env = make_vec_env(ENV_ID, n_envs=n_envs, seed=0, env_kwargs=env_kwargs, **wrapper)
+    return VecTransposeImage(env)
+
+
+def test_latent_spaces():
+    backbone = frozen("dinov2_patch", image_size=28)
+    image = spaces.Box(0, 255, (3, IMAGE, IMAGE), np.uint8)
+    assert latent_space_of(image, backbone, "float16") == spaces.Box(-np.inf, np.inf, (4, 32), np.float16)
+    proprio = spaces.Box(-1, 1, (3,), np.float32)
+    latent = latent_space_of(spaces.Dict({"image": image, "proprio": proprio}), backbone, "float32")
+    assert latent["image"] == spaces.Box(-np.inf, np.inf, (4, 32), np.float32) and latent["proprio"] == proprio
+
+
+def test_every_step_and_terminal_observation_is_encoded_once():
+    backbone, reference = frozen(), frozen()
+    reference.load_state_dict(backbone.state_dict())  # encodes the checks, so that the hook counts the wrapper's calls
+    calls = []
+    backbone.register_forward_hook(lambda module, inputs, output: calls.append(len(inputs[0])))
+    recorder = Recorder(raw_venv(max_steps=3))
+    env = LatentVecEnv(recorder, backbone)
+    first = env.reset()
+    np.testing.assert_array_equal(first, encode_images(reference, recorder.first, np.float16))
+    n_terminal = 0
+    for _ in range(7):
+        obs, _, dones, infos = env.step(np.array([1, 2]))
+        raw, terminal = recorder.steps[-1]
+        np.testing.assert_allclose(obs, encode_images(reference, raw, np.float16), atol=2e-3)
+        assert obs.dtype == np.float16 and obs.shape == (2, 1, 16)
+        for i, raw_terminal in terminal.items():
+            assert dones[i]
+            latent = infos[i]["terminal_observation"]
+            assert latent.dtype == np.float16 and latent.shape == (1, 16)
+            np.testing.assert_allclose(latent, encode_images(reference, raw_terminal[None], np.float16)[0], atol=2e-3)
+            n_terminal += 1
+    assert n_terminal >= 4  # both envs end at least after steps 3 and 6 (time limit)
+    # One backbone call per reset and per step, the terminal observations in the same batch as the step's.
+    assert calls == [2] + [2 + len(terminal) for _, terminal in recorder.steps]
+
+
+def test_dict_observations_keep_their_proprioception():
+    backbone = frozen()
+    recorder = Recorder(raw_venv(proprio=True))
+    env = LatentVecEnv(recorder, backbone, dtype="float32")
+    obs = env.reset()
+    assert obs["image"].dtype == np.float32 and obs["image"].shape == (2, 1, 16)
+    np.testing.assert_array_equal(obs["proprio"], recorder.first["proprio"])
+    np.testing.assert_array_equal(obs["image"], encode_images(backbone, recorder.first["image"], np.float32))
+
+
+def test_wrapper_refuses_bad_arguments():
+    venv = raw_venv()
+    with pytest.raises(ValueError, match="needs a frozen backbone"):
+        LatentVecEnv(venv, make_backbone("scratch_cnn", size="tiny", image_size=IMAGE))
+    with pytest.raises(TypeError, match="wraps a VecEnv"):
+        LatentVecEnv(gym.make(ENV_ID), frozen())
+    with pytest.raises(ValueError, match="'float16' or 'float32'"):
+        LatentVecEnv(venv, frozen(), dtype="bfloat16")
+    with pytest.raises(TypeError, match="uint8 image observations"):
+        latent_space_of(spaces.Box(0, 1, (3, IMAGE, IMAGE), np.float32), frozen(), "float16")
+    with pytest.raises(ValueError, match=r"image under 'image', got keys \['rgb'\]"):
+        latent_space_of(spaces.Dict({"rgb": spaces.Box(0, 255, (3, 8, 8), np.uint8)}), frozen(), "float16")
+
+
+def test_raw_and_latent_observations_are_told_apart():
+    backbone = frozen()
+    raw_space = spaces.Box(0, 255, (3, IMAGE, IMAGE), np.uint8)
+    latent_space = latent_space_of(raw_space, backbone, "float16")
+    image = gym.make(ENV_ID, image_size=IMAGE).reset(seed=0)[0]  # channel last, as the env returns it
+    single = encode_observation(backbone, image, raw_space, latent_space)
+    assert single.shape == (1, 16) and single.dtype == np.float16 and is_latent_observation(single, latent_space)
+    batch = encode_observation(backbone, np.stack([image, image]), raw_space, latent_space)
+    assert batch.shape == (2, 1, 16)
+    np.testing.assert_allclose(batch[0], single, atol=2e-3)
+    assert encode_observation(backbone, batch, raw_space, latent_space) is batch  # latents pass through
+    assert not is_latent_observation(image, latent_space)
+    with pytest.raises(TypeError, match="dtype float32; expected uint8"):
+        encode_observation(backbone, image.astype(np.float32), raw_space, latent_space)
+    with pytest.raises(ValueError, match=r"shape \(40, 40, 3\)"):
+        encode_observation(backbone, np.zeros((40, 40, 3), np.uint8), raw_space, latent_space)
+
+
+def test_float16_is_chosen_only_where_lossless_enough():
+    image_shape = (3, IMAGE, IMAGE)
+    backbone = frozen()
+    error = float16_error(backbone, image_shape)
+    # The backbone ends in a LayerNorm: latents of unit spread, float16 rounds them by at most 2^-11 relative.
+    assert 0 < error["max_abs_error"] <= error["max_abs"] * 2**-11
+    assert error["relative_error"] < FP16_TOLERANCE
+    assert resolve_latent_dtype("auto", backbone, image_shape)[0] == "float16"
+    assert resolve_latent_dtype("float32", backbone, image_shape)[0] == "float32"
+    with th.no_grad():
+        backbone.net.proj[-1].weight.mul_(1e5)  # outputs beyond float16's range (65504)
+    assert resolve_latent_dtype("auto", backbone, image_shape)[0] == "float32"
+    with pytest.raises(ValueError, match="overflow float16: use latent_dtype='float32'"):
+        encode_images(backbone, np.zeros((1, *image_shape), np.uint8) + 128, np.float16)
+    with pytest.raises(ValueError, match="latent_dtype must be one of"):
+        resolve_latent_dtype("half", backbone, image_shape)
