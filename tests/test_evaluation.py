@@ -36,14 +36,15 @@ def test_fixed_seeds_give_identical_episodes():
 
 
 def test_episodes_stop_at_max_steps():
-    env = DubinsCarEnv(terminate_on_failure=False)
+    # starts lie in [-2, 2]^2: 10 steps (0.5 in length) cannot leave the arena; the goal is out of reach
+    env = DubinsCarEnv(terminate_on_failure=False, goal=(10.0, 10.0))
 
     class Circle:
         def predict(self, obs, state=None, episode_start=None, deterministic=True):
             return 2, state
 
-    episodes = run_episodes(env, Circle(), n_episodes=2, max_steps=30, progress_bar=False)
-    assert [e.steps for e in episodes] == [30, 30]
+    episodes = run_episodes(env, Circle(), n_episodes=2, max_steps=10, progress_bar=False)
+    assert [e.steps for e in episodes] == [10, 10]
 
 
 def test_comparison_report_and_table():
