@@ -26,7 +26,7 @@ extras = {
 setup(
     name="sb3_hjsafe",
     packages=[package for package in find_packages() if package.startswith("sb3_hjsafe")],
-    package_data={"sb3_hjsafe": ["py.typed", "version.txt", "zoo_configs/*.yml"]},
+    package_data={"sb3_hjsafe": ["py.typed", "version.txt"]},
     install_requires=[
         "stable_baselines3>=2.4,<3",
         "gymnasium>=1.0,<1.5",

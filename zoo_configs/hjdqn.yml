@@ -1,6 +1,6 @@
 # HJDQN hyperparameters, rl-baselines3-zoo format (keyed by env id). Mappings, never strings to evaluate.
 sb3_hjsafe/DubinsCar-v0:
-  n_timesteps: 80000
+  n_timesteps: 60000
   policy: CnnPolicy
   # A small CNN with a spatial-softmax (keypoint) head, trained from scratch with the critic: it learns the
   # car's position and heading from pixels several times faster than SB3's NatureCNN.
@@ -16,7 +16,7 @@ sb3_hjsafe/DubinsCar-v0:
     init_in_failure: true
     terminate_on_failure: false
     max_episode_steps: 100
-  gamma: 0.98
+  gamma: 0.95
   learning_rate: 0.0005
   buffer_size: 100000
   learning_starts: 2000
