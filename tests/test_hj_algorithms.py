@@ -121,8 +121,8 @@ def test_hjddpg_value_is_q_of_actor_action():
 
 
 @pytest.mark.parametrize("cls, parent, env_id", [(HJDQN, DQN, CASES[0][1]), (HJDDPG, DDPG, CASES[1][1])])
-def test_hj_target_is_the_only_change(cls, parent, env_id):
-    """With the same seed, the HJ model and its parent build identical networks and collect identical data."""
+def test_data_collection_matches_the_sb3_parent(cls, parent, env_id):
+    """With the same seed, the HJ model and its parent collect identical data: only train() differs."""
     hj, base = make(cls, env_id, learning_starts=10_000), make(parent, env_id, learning_starts=10_000)
     hj.learn(60)
     base.learn(60)
