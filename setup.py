@@ -19,7 +19,7 @@ extras = {
     ],
     "envs": ["highway-env>=1.10", "pybullet>=3.2", "mani-skill>=3.0"],
     "zoo": ["rl-zoo3>=2.4,<3"],
-    "data": ["minari[create,hdf5]>=0.5", "h5py>=3.10"],
+    "data": ["minari[create,hdf5]>=0.5.4", "h5py>=3.10"],
     "dist": ["ray>=2.30"],
 }
 
