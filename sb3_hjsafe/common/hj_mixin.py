@@ -72,6 +72,7 @@ class HJMixin:
             )
         if self.gamma_schedule is not None:
             self.gamma = self.gamma_schedule(0)
+        self.margin_source.bind(self)  # a failure classifier checks it was trained on this model's backbone
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_current_margins"]  # type: ignore[misc]

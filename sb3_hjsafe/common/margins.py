@@ -11,6 +11,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+from torch import nn
 
 MarginFn = Callable[[Any, dict[str, Any]], float]
 
@@ -28,6 +29,13 @@ class MarginSource(ABC):
     @abstractmethod
     def step_margins(self, observations: Any, rewards: np.ndarray, infos: Sequence[dict[str, Any]]) -> np.ndarray:
         """Margins of the states a step returned (terminal states for finished episodes), shape ``(n_envs,)``."""
+
+    def bind(self, model: Any) -> None:
+        """Check that this source suits ``model`` (called when the HJ model is set up; a no-op by default).
+
+        :param model: the HJ model that reads margins from this source.
+        """
+        return None
 
 
 class InfoMargin(MarginSource):
@@ -98,18 +106,30 @@ class CallableMargin(MarginSource):
 
 
 def make_margin_source(spec: str | MarginFn | MarginSource, key: str = "margin") -> MarginSource:
-    """Build a margin source from ``"info"`` (``info[key]``), ``"reward"``, a callable or a :class:`MarginSource`."""
+    """Build a margin source from ``"info"`` (``info[key]``), ``"reward"``, a callable, a :class:`MarginSource`
+    or a trained :class:`~sb3_hjsafe.classifier.FailureClassifier` (its ``h(z)``, see
+    :class:`~sb3_hjsafe.classifier.ClassifierMargin`)."""
     if isinstance(spec, MarginSource):
         return spec
+    if isinstance(spec, nn.Module):
+        from sb3_hjsafe.classifier import ClassifierMargin, FailureClassifier  # loads the backbones: only when used
+
+        if not isinstance(spec, FailureClassifier):
+            raise TypeError(f"a module as margin must be a sb3_hjsafe.classifier.FailureClassifier, not {type(spec).__name__}")
+        return ClassifierMargin(spec)
     if isinstance(spec, str):
         if spec == "info":
             return InfoMargin(key)
         if spec == "reward":
             return RewardMargin()
-        raise ValueError(f"unknown margin source {spec!r}; valid: 'info', 'reward', a callable or a MarginSource")
+        raise ValueError(
+            f"unknown margin source {spec!r}; valid: 'info', 'reward', a callable, a MarginSource or a FailureClassifier"
+        )
     if callable(spec):
         return CallableMargin(spec)
-    raise TypeError(f"margin must be 'info', 'reward', a callable or a MarginSource, got {type(spec).__name__}")
+    raise TypeError(
+        f"margin must be 'info', 'reward', a callable, a MarginSource or a FailureClassifier, got {type(spec).__name__}"
+    )
 
 
 def check_finite_margins(margins: np.ndarray, source: MarginSource, allow_nan: bool = False) -> None:

@@ -1,0 +1,137 @@
+"""How well a failure classifier's ``h`` separates safe from unsafe observations: the paper's probing metrics.
+
+* the Pearson correlation of ``h`` with the ground-truth margin where the simulator has one (the signed distance
+  to the nearest hazard on the Dubins car), else with the binary labels (``+1`` non-failure, ``0`` failure);
+* the accuracy on failure states (``h <= 0``, the paper's ``F = {h(z) <= 0}``) and on non-failure states
+  (``h > 0``);
+* :func:`probe_table`: the paper's correlation table (one row per backbone, FT / No FT columns per environment).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+import numpy as np
+
+
+def _vector(name: str, values: Any) -> np.ndarray:
+    array = np.asarray(values, dtype=np.float64).reshape(-1)
+    if array.size == 0:
+        raise ValueError(f"{name} is empty")
+    return array
+
+
+def pearson_correlation(h: Any, target: Any) -> float:
+    """Pearson correlation of ``h`` with ``target`` (the true margin, or the safe labels).
+
+    >>> pearson_correlation([0.0, 1.0, 2.0], [1.0, 3.0, 5.0])
+    1.0
+
+    :param h: the classifier's outputs ``(N,)``.
+    :param target: the values to correlate with ``(N,)``.
+    :return: the correlation in [-1, 1].
+    """
+    x, y = _vector("h", h), _vector("target", target)
+    if x.shape != y.shape:
+        raise ValueError(f"h has {x.size} values but target has {y.size}")
+    for name, values in (("h", x), ("target", y)):
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"{name} contains NaN or infinite values")
+        if np.ptp(values) == 0:
+            raise ValueError(f"{name} is constant ({values[0]!r}): the correlation is undefined")
+    x, y = x - x.mean(), y - y.mean()
+    return float(np.clip((x @ y) / np.sqrt((x @ x) * (y @ y)), -1.0, 1.0))
+
+
+def class_accuracies(h: Any, failure: Any) -> tuple[float, float]:
+    """Accuracy on failure states (``h <= 0``) and on non-failure states (``h > 0``); NaN for an absent class.
+
+    >>> class_accuracies([-1.0, 0.5, 2.0, -0.1], [True, True, False, False])
+    (0.5, 0.5)
+
+    :param h: the classifier's outputs ``(N,)``.
+    :param failure: the failure labels ``(N,)`` (bool).
+    :return: ``(failure_accuracy, non_failure_accuracy)``.
+    """
+    values = _vector("h", h)
+    labels = np.asarray(failure).reshape(-1)
+    if labels.dtype != np.bool_:
+        raise TypeError(f"failure labels must be bool, got {labels.dtype}")
+    if labels.shape != values.shape:
+        raise ValueError(f"h has {values.size} values but failure has {labels.size}")
+    failure_acc = float(np.mean(values[labels] <= 0)) if labels.any() else float("nan")
+    safe_acc = float(np.mean(values[~labels] > 0)) if (~labels).any() else float("nan")
+    return failure_acc, safe_acc
+
+
+def probe_metrics(h: Any, failure: Any, margin: Any | None = None) -> dict[str, Any]:
+    """All probing metrics of one classifier on one set of states.
+
+    :param h: the classifier's outputs ``(N,)``.
+    :param failure: the failure labels ``(N,)`` (bool).
+    :param margin: the ground-truth margin ``(N,)``, or ``None`` (or all NaN) where the simulator has none.
+    :return: ``correlation``, ``correlation_target`` (``"margin"`` or ``"labels"``), ``failure_accuracy``,
+        ``non_failure_accuracy``, ``n_failure``, ``n_non_failure``.
+    """
+    labels = np.asarray(failure).reshape(-1)
+    failure_acc, safe_acc = class_accuracies(h, labels)
+    truth = None if margin is None else np.asarray(margin, dtype=np.float64).reshape(-1)
+    if truth is not None and np.isnan(truth).all():
+        truth = None
+    target, name = (truth, "margin") if truth is not None else ((~labels).astype(np.float64), "labels")
+    return {
+        "correlation": pearson_correlation(h, target),
+        "correlation_target": name,
+        "failure_accuracy": failure_acc,
+        "non_failure_accuracy": safe_acc,
+        "n_failure": int(labels.sum()),
+        "n_non_failure": int((~labels).sum()),
+    }
+
+
+def _cell(value: float | None, best: bool) -> str:
+    if value is None:
+        return "-"
+    return f"**{value:.3f}**" if best else f"{value:.3f}"
+
+
+def probe_table(results: Iterable[Mapping[str, Any]]) -> str:
+    """The paper's correlation table as markdown: one row per backbone, FT / No FT columns per environment.
+
+    The best correlation of each column is in bold; ``-`` marks a combination without a result (the paper's
+    Scratch has no No FT entry).
+
+    >>> print(probe_table([{"backbone": "dinov2_cls", "finetune": False, "correlation": 0.976, "env": "Dubins"}]))
+    | backbone | Dubins FT | Dubins No FT |
+    |---|---:|---:|
+    | dinov2_cls | - | **0.976** |
+
+    :param results: one mapping per trained classifier with ``backbone``, ``finetune`` (bool) and ``correlation``,
+        and optionally ``env`` (the ``metrics.json`` that :func:`~sb3_hjsafe.classifier.train_classifier` writes
+        has all of them).
+    :return: the markdown table.
+    """
+    cells: dict[tuple[str, str, bool], float] = {}
+    backbones: list[str] = []
+    envs: list[str] = []
+    for index, result in enumerate(results):
+        missing = [key for key in ("backbone", "finetune", "correlation") if key not in result]
+        if missing:
+            raise ValueError(f"result {index} lacks {missing}; each result needs 'backbone', 'finetune' and 'correlation'")
+        backbone, env, finetune = str(result["backbone"]), str(result.get("env", "")), bool(result["finetune"])
+        if (backbone, env, finetune) in cells:
+            raise ValueError(f"two results for backbone {backbone!r}, env {env!r}, finetune={finetune}")
+        cells[(backbone, env, finetune)] = float(result["correlation"])
+        backbones += [backbone] if backbone not in backbones else []
+        envs += [env] if env not in envs else []
+    if not cells:
+        raise ValueError("probe_table needs at least one result")
+    columns = [(env, finetune) for env in envs for finetune in (True, False)]
+    best = {column: max((v for (b, e, f), v in cells.items() if (e, f) == column), default=None) for column in columns}
+    header = " | ".join(f"{env} {'FT' if finetune else 'No FT'}".strip() for env, finetune in columns)
+    lines = [f"| backbone | {header} |", "|---|" + "---:|" * len(columns)]
+    for backbone in backbones:
+        row = [_cell(cells.get((backbone, e, f)), cells.get((backbone, e, f)) == best[(e, f)]) for e, f in columns]
+        lines.append(f"| {backbone} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
