@@ -1,4 +1,5 @@
-"""The ``sb3-hjsafe`` command (also ``python -m sb3_hjsafe``): quickstart, train, evaluate, brs."""
+"""The ``sb3-hjsafe`` command (also ``python -m sb3_hjsafe``): quickstart, train, evaluate, brs, collect, train-classifier,
+train-wm."""
 
 from __future__ import annotations
 
@@ -21,6 +22,15 @@ def _key_value(text: str) -> tuple[str, Any]:
         raise argparse.ArgumentTypeError(f"expected key=value, got {text!r}")
     key, value = text.split("=", 1)
     return key, yaml.safe_load(value)
+
+
+def _tau(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"tau must be a number or 'auto', got {text!r}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,7 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--env", required=True)
     ev.add_argument("--nominal", default="pid", help="'pid' (Dubins reference controller) or a saved SB3 agent (.zip)")
     ev.add_argument("--nominal-algo", default=None, help=f"algorithm of the saved nominal agent: {list(NOMINAL_ALGOS)}")
-    ev.add_argument("--tau", type=float, default=0.0)
+    ev.add_argument(
+        "--tau", type=_tau, default=0.0, help="switching margin, or 'auto': chosen on validation episodes (--validation-seed)"
+    )
+    ev.add_argument("--validation-seed", type=int, default=20_000, help="first seed of the 20 episodes that choose tau")
+    ev.add_argument("--mode", default="critic", help="switching rule: 'critic' or 'lookahead' (needs --world-model)")
+    ev.add_argument("--world-model", default=None, help="trained world model folder (mode 'lookahead')")
     ev.add_argument("--episodes", type=int, default=50)
     ev.add_argument("--seed", type=int, default=10_000)
     ev.add_argument("--max-steps", type=int, default=500)
@@ -66,19 +81,73 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="environment options, e.g. image_size=128 (the model's training size)",
     )
-    ev.add_argument("--output", default=None, help="folder for evaluation.json and evaluation.md (default: beside the model)")
+    ev.add_argument("--output", default=None, help="folder for evaluation[_lookahead].json/.md (default: beside the model)")
+
+    rep = commands.add_parser("report", help="the closed-loop table of several evaluated training runs")
+    rep.add_argument("runs", nargs="+", help="training output folders holding evaluation.json files")
+    rep.add_argument("--output", default=None, help="markdown file to write (default: print only)")
 
     brs = commands.add_parser("brs", help="learned vs ground-truth BRS of a Dubins safety critic")
     brs.add_argument("--model", required=True)
     brs.add_argument("--theta", type=float, default=0.0)
     brs.add_argument("--output", default=None, help="figure path (default: brs.png beside the model)")
+
+    co = commands.add_parser("collect", help="record a dataset of noisy reference-controller episodes (resumable)")
+    co.add_argument("--output", required=True, help="dataset folder; rerun with the same arguments to resume")
+    co.add_argument("--env", default="sb3_hjsafe/DubinsCar-v0", help="gymnasium env id (default: sb3_hjsafe/DubinsCar-v0)")
+    co.add_argument("--episodes", type=int, default=200)
+    co.add_argument("--noise", type=float, default=0.3, help="random-action probability (Discrete) or Gaussian std (Box)")
+    co.add_argument("--max-episode-steps", type=int, default=100)
+    co.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i")
+    co.add_argument(
+        "--env-kwargs",
+        type=_key_value,
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="environment options, e.g. image_size=128 (they override the collection defaults)",
+    )
+
+    tc = commands.add_parser("train-classifier", help="train a latent failure classifier h(z) on a collected dataset")
+    tc.add_argument("--dataset", required=True, help="dataset folder (from `sb3-hjsafe collect`)")
+    tc.add_argument("--config", default=None, help="YAML file keyed by env id (default: zoo_configs/classifier.yml)")
+    tc.add_argument("--output", required=True, help="output folder; rerun with the same config to resume")
+    tc.add_argument("--backbone", default=None, help="registry backbone, replacing the config's (e.g. r3m, scratch_vit)")
+    tc.add_argument("--finetune", action="store_true", default=None, help="train the backbone with the classifier")
+    tc.add_argument("--device", default="cpu")
+    tc.add_argument(
+        "--hyperparams",
+        type=_key_value,
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override classifier options, values in YAML syntax, e.g. n_epochs=20",
+    )
+
+    wm = commands.add_parser("train-wm", help="train a DINO-WM-style latent world model on a collected dataset")
+    wm.add_argument("--dataset", required=True, help="dataset folder (from `sb3-hjsafe collect`)")
+    wm.add_argument("--config", default=None, help="YAML file (default: zoo_configs/world_model.yml)")
+    wm.add_argument("--output", required=True, help="output folder: model/, metrics.json, rollouts.png, checkpoint")
+    wm.add_argument("--backbone", default=None, help="registry backbone, replacing the config's (e.g. dinov2_cls, wmr)")
+    wm.add_argument("--resume", action="store_true", help="continue from the checkpoint in --output")
+    wm.add_argument("--device", default="cpu")
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    handlers = {
+        "quickstart": _quickstart,
+        "train": _train,
+        "evaluate": _evaluate,
+        "brs": _brs,
+        "report": _report,
+        "collect": _collect,
+        "train-classifier": _train_classifier,
+        "train-wm": _train_wm,
+    }
     try:
-        return {"quickstart": _quickstart, "train": _train, "evaluate": _evaluate, "brs": _brs}[args.command](args)
+        return handlers[args.command](args)
     except (ValueError, TypeError, FileNotFoundError) as error:
         print(f"sb3-hjsafe {args.command}: error: {error}", file=sys.stderr)
         return 2
@@ -132,24 +201,58 @@ def _evaluate(args: argparse.Namespace) -> int:
     from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
     from sb3_hjsafe.envs import check_env_id
-    from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, markdown_table
+    from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, markdown_table, select_tau
 
     check_env_id(args.env)
     model = load_safety_model(args.model, device="cpu")
+    world_model = None
+    if args.world_model is not None:
+        from sb3_hjsafe.world_model import LatentWorldModel
+
+        world_model = LatentWorldModel.load(args.world_model).eval()
     make_nominal = _make_nominal(args)
+
+    def make_env() -> gym.Env:
+        return gym.make(args.env, **{"terminate_on_failure": False, **dict(args.env_kwargs)})
+
+    tau, validation = args.tau, []
+    if tau == "auto":
+        if args.validation_seed < args.seed + args.episodes and args.seed < args.validation_seed + 20:
+            raise ValueError(
+                f"the validation seeds {args.validation_seed}..{args.validation_seed + 19} overlap the test seeds "
+                f"{args.seed}..{args.seed + args.episodes - 1}: tau must not be chosen on test episodes"
+            )
+        tau, validation = select_tau(
+            make_env, make_nominal, model, seed=args.validation_seed, mode=args.mode, world_model=world_model
+        )
     report = compare_with_and_without_shield(
-        lambda: gym.make(args.env, **{"terminate_on_failure": False, **dict(args.env_kwargs)}),
+        make_env,
         make_nominal,
         model,
-        tau=args.tau,
+        tau=tau,
+        mode=args.mode,
         n_episodes=args.episodes,
         seed=args.seed,
         max_steps=args.max_steps,
+        world_model=world_model,
     )
+    report["tau_validation"] = validation
     output = Path(args.output) if args.output else Path(args.model).parent
-    write_json_atomic(output / "evaluation.json", report)
+    name = "evaluation" if args.mode == "critic" else f"evaluation_{args.mode}"
+    write_json_atomic(output / f"{name}.json", report)
     table = markdown_table(report)
-    write_text_atomic(output / "evaluation.md", table)
+    write_text_atomic(output / f"{name}.md", table)
+    print(table)
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from sb3_hjsafe.common.utils import write_text_atomic
+    from sb3_hjsafe.eval.report import closed_loop_table
+
+    table = closed_loop_table(args.runs)
+    if args.output:
+        write_text_atomic(args.output, table)
     print(table)
     return 0
 
@@ -163,6 +266,54 @@ def _brs(args: argparse.Namespace) -> int:
     figure = Path(args.output) if args.output else Path(args.model).parent / "brs.png"
     metrics = brs_comparison(model, DubinsCarEnv(**dubins_options_of(model)), figure_path=figure, theta=args.theta)
     print(json.dumps(metrics, indent=2))
+    return 0
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from sb3_hjsafe.data import TrajectoryDataset, collect_dataset
+
+    path = collect_dataset(
+        args.output,
+        args.env,
+        args.episodes,
+        action_noise=args.noise,
+        env_kwargs=dict(args.env_kwargs),
+        max_episode_steps=args.max_episode_steps,
+        seed=args.seed,
+    )
+    dataset = TrajectoryDataset.open(path)
+    failures = sum(int(episode.failure.sum()) for episode in dataset)
+    print(f"dataset in {path}")
+    print(f"{dataset.n_episodes} episodes, {dataset.n_frames} frames, {failures / dataset.n_frames:.1%} failure frames")
+    return 0
+
+
+def _train_classifier(args: argparse.Namespace) -> int:
+    from sb3_hjsafe.classifier import train_classifier
+
+    run = train_classifier(
+        args.dataset,
+        args.config,
+        args.output,
+        backbone=args.backbone,
+        finetune=args.finetune,
+        overrides=dict(args.hyperparams),
+        device=args.device,
+    )
+    print(f"saved {run.path}")
+    print(json.dumps({k: run.metrics[k] for k in ("correlation", "failure_accuracy", "non_failure_accuracy")}, indent=2))
+    return 0
+
+
+def _train_wm(args: argparse.Namespace) -> int:
+    from sb3_hjsafe.world_model import train_world_model
+
+    result = train_world_model(
+        args.dataset, args.config, args.output, backbone=args.backbone, resume=args.resume, device=args.device
+    )
+    print(f"saved {result.model_path} (steps {result.start_step} -> {result.step})")
+    if result.metrics is not None:
+        print(json.dumps(result.metrics["k"], indent=2))
     return 0
 
 

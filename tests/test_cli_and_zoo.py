@@ -78,6 +78,19 @@ def test_cli_train_evaluate_brs(tmp_path, capsys):
     )
     report = json.loads((run / "evaluation.json").read_text())
     assert report["shielded"]["n_episodes"] == 2 and "| shielded |" in (run / "evaluation.md").read_text()
+    # tau chosen on validation episodes, never on test seeds
+    small = ["--env", "sb3_hjsafe/DubinsCar-v0", "--env-kwargs", f"image_size={SMALL_IMAGE}", "max_episode_steps=5"]
+    assert main(["evaluate", "--model", model, *small, "--episodes", "1", "--tau", "auto"]) == 0
+    report = json.loads((run / "evaluation.json").read_text())
+    assert [row["tau"] for row in report["tau_validation"]] == [0.0, 0.05, 0.1, 0.2, 0.3]
+    assert report["tau"] in (0.0, 0.05, 0.1, 0.2, 0.3)
+    assert main(["evaluate", "--model", model, *small, "--tau", "auto", "--seed", "20010"]) == 2
+    assert "overlap the test seeds" in capsys.readouterr().err
+    assert main(["report", str(run), "--output", str(tmp_path / "table.md")]) == 0
+    table = (tmp_path / "table.md").read_text()
+    assert "| critic-only |" in table and f"| {report['tau']:g} |" in table
+    assert main(["report", str(tmp_path / "missing")]) == 2
+    assert "no config.yml" in capsys.readouterr().err
     # the model was trained on 40 px images: a 64 px env is refused with the expected shape
     assert main(["evaluate", "--model", model, "--env", "sb3_hjsafe/DubinsCar-v0", "--episodes", "1"]) == 2
     assert "expected (3, 40, 40)" in capsys.readouterr().err

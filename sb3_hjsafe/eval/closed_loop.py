@@ -105,13 +105,19 @@ def compare_with_and_without_shield(
     seed: int = 0,
     max_steps: int = 500,
     progress_bar: bool = True,
+    world_model: Any = None,
 ) -> dict[str, Any]:
-    """Evaluate the nominal policy alone and shielded, on the same seeds; returns summaries and per-episode rows."""
+    """Evaluate the nominal policy alone and shielded, on the same seeds; returns summaries and per-episode rows.
+
+    ``world_model`` is the latent world model of ``mode="lookahead"``.
+    """
     report: dict[str, Any] = {"tau": tau, "mode": mode, "seed": seed, "max_steps": max_steps}
     for name in ("unshielded", "shielded"):
         env = make_env()
         nominal = make_nominal(env)
-        policy: NominalPolicy = ShieldedPolicy(nominal, safety, tau=tau, mode=mode) if name == "shielded" else nominal
+        policy: NominalPolicy = (
+            ShieldedPolicy(nominal, safety, tau=tau, mode=mode, world_model=world_model) if name == "shielded" else nominal
+        )
         episodes = run_episodes(env, policy, n_episodes, seed, max_steps, desc=name, progress_bar=progress_bar)
         env.close()
         report[name] = asdict(EvaluationSummary.of(episodes))
@@ -145,6 +151,7 @@ def select_tau(
     success_tolerance: float = 0.9,
     mode: str = "critic",
     progress_bar: bool = True,
+    world_model: Any = None,
 ) -> tuple[float, list[dict[str, Any]]]:
     """Pick the switching margin on validation episodes (seeds disjoint from the test seeds).
 
@@ -164,7 +171,7 @@ def select_tau(
     ).success_rate
     rows = []
     for tau in sorted(candidates):
-        policy = ShieldedPolicy(make_nominal(env), safety, tau=tau, mode=mode)
+        policy = ShieldedPolicy(make_nominal(env), safety, tau=tau, mode=mode, world_model=world_model)
         episodes = run_episodes(
             env, policy, n_episodes, seed, max_steps, desc=f"validation: tau={tau}", progress_bar=progress_bar
         )

@@ -22,8 +22,10 @@ class NominalPolicy(Protocol):
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]: ...
 
 
-def as_filter(safety: SafetyCritic | SafetyFilter, tau: float, mode: str) -> SafetyFilter:
-    return safety if isinstance(safety, SafetyFilter) else SafetyFilter(safety, tau=tau, mode=mode)
+def as_filter(safety: SafetyCritic | SafetyFilter, tau: float, mode: str, world_model: Any = None) -> SafetyFilter:
+    if isinstance(safety, SafetyFilter):
+        return safety
+    return SafetyFilter(safety, tau=tau, mode=mode, world_model=world_model)
 
 
 class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
@@ -47,12 +49,20 @@ class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     :param safety: a trained safety critic (HJDQN / HJDDPG) or a ready :class:`SafetyFilter`.
     :param tau: switching margin (ignored when ``safety`` is already a filter).
     :param mode: switching rule (ignored when ``safety`` is already a filter).
+    :param world_model: the world model of ``mode="lookahead"`` (ignored when ``safety`` is already a filter).
     """
 
-    def __init__(self, env: gym.Env, safety: SafetyCritic | SafetyFilter, tau: float = 0.0, mode: str = "critic") -> None:
+    def __init__(
+        self,
+        env: gym.Env,
+        safety: SafetyCritic | SafetyFilter,
+        tau: float = 0.0,
+        mode: str = "critic",
+        world_model: Any = None,
+    ) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, tau=tau, mode=mode)
         gym.ActionWrapper.__init__(self, env)
-        self.filter = as_filter(safety, tau, mode)
+        self.filter = as_filter(safety, tau, mode, world_model)
         self.episode_interventions = 0
         self._last_obs: Any = None
         self._decision: dict[str, Any] = {}
@@ -61,6 +71,7 @@ class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         obs, info = self.env.reset(**kwargs)
         self._last_obs = obs
         self.episode_interventions = 0
+        self.filter.reset()
         return obs, info
 
     def action(self, action: Any) -> Any:
@@ -92,15 +103,21 @@ class ShieldedPolicy:
     :param safety: a trained safety critic (HJDQN / HJDDPG) or a ready :class:`SafetyFilter`.
     :param tau: switching margin (ignored when ``safety`` is already a filter).
     :param mode: switching rule (ignored when ``safety`` is already a filter).
+    :param world_model: the world model of ``mode="lookahead"`` (ignored when ``safety`` is already a filter).
     """
 
     def __init__(
-        self, nominal: NominalPolicy, safety: SafetyCritic | SafetyFilter, tau: float = 0.0, mode: str = "critic"
+        self,
+        nominal: NominalPolicy,
+        safety: SafetyCritic | SafetyFilter,
+        tau: float = 0.0,
+        mode: str = "critic",
+        world_model: Any = None,
     ) -> None:
         if not callable(getattr(nominal, "predict", None)):
             raise TypeError(f"the nominal policy must have SB3's predict(observation, ...); got {type(nominal).__name__}")
         self.nominal = nominal
-        self.filter = as_filter(safety, tau, mode)
+        self.filter = as_filter(safety, tau, mode, world_model)
         self.last_info: dict[str, Any] = {}
         self.episode_interventions = np.zeros(0, dtype=np.int64)
 
@@ -112,7 +129,7 @@ class ShieldedPolicy:
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         nominal_action, state = self.nominal.predict(observation, state, episode_start, deterministic)
-        action, self.last_info = self.filter.decide(observation, nominal_action)
+        action, self.last_info = self.filter.decide(observation, nominal_action, episode_start)
         intervened = np.atleast_1d(self.last_info["intervened"])
         if self.episode_interventions.shape != intervened.shape:
             self.episode_interventions = np.zeros(intervened.shape, dtype=np.int64)

@@ -1,0 +1,26 @@
+# HJDQN on a frozen EfficientNet-Lite0 (ImageNet weights shipped in a PyPI package), Dubins images at 64 px.
+# The backbone runs once per environment step (encode once) and the replay buffer holds its 1280-d latents, so a
+# gradient step costs ~2 ms: two per environment step are affordable here, unlike for a CNN trained from pixels.
+sb3_hjsafe/DubinsCar-v0:
+  n_timesteps: 60000
+  policy: CnnPolicy
+  backbone: efficientnet_lite0
+  backbone_kwargs: {pretrained: true, image_size: 64}
+  policy_kwargs:
+    net_arch: [256, 256]
+  n_envs: 4
+  env_kwargs:
+    init_box: 3.0
+    init_in_failure: true
+    terminate_on_failure: false
+    max_episode_steps: 100
+  gamma: 0.95
+  learning_rate: 0.0005
+  buffer_size: 100000
+  learning_starts: 2000
+  batch_size: 128
+  train_freq: 1
+  gradient_steps: 2
+  target_update_interval: 1000
+  exploration_fraction: 0.2
+  exploration_final_eps: 0.1

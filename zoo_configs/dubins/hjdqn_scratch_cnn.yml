@@ -1,0 +1,26 @@
+# HJDQN on the registry's scratch_cnn, trained end to end with the critic (the paper's "Scratch" row, CNN form).
+# A trained backbone keeps uint8 images in the replay buffer and runs on every sampled batch.
+sb3_hjsafe/DubinsCar-v0:
+  n_timesteps: 60000
+  policy: CnnPolicy
+  backbone: scratch_cnn
+  finetune: true
+  backbone_lr: 0.0005
+  policy_kwargs:
+    net_arch: [256, 256]
+  n_envs: 4
+  env_kwargs:
+    init_box: 3.0
+    init_in_failure: true
+    terminate_on_failure: false
+    max_episode_steps: 100
+  gamma: 0.95
+  learning_rate: 0.0005
+  buffer_size: 100000
+  learning_starts: 2000
+  batch_size: 64
+  train_freq: 1
+  gradient_steps: 1
+  target_update_interval: 1000
+  exploration_fraction: 0.2
+  exploration_final_eps: 0.1
