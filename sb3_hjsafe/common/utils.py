@@ -18,6 +18,10 @@ from gymnasium import spaces
 from stable_baselines3.common.utils import polyak_update
 
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)  # reading the umask means setting it: set it straight back
+
+
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` and rename it to ``path`` only if the block succeeds."""
@@ -27,6 +31,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     os.close(fd)
     try:
         yield Path(tmp)
+        if os.path.isfile(tmp):  # mkstemp makes files private (0600): give the result the usual umask mode
+            os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
