@@ -215,8 +215,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     def make_env() -> gym.Env:
         return gym.make(args.env, **{"terminate_on_failure": False, **dict(args.env_kwargs)})
 
-    tau, validation = args.tau, []
-    if tau == "auto":
+    validation: list[dict[str, Any]] = []
+    if args.tau != "auto":
+        tau = float(args.tau)
+    else:
         if args.validation_seed < args.seed + args.episodes and args.seed < args.validation_seed + 20:
             raise ValueError(
                 f"the validation seeds {args.validation_seed}..{args.validation_seed + 19} overlap the test seeds "

@@ -39,6 +39,7 @@ TEST_BUILDS = {
     "efficientnet_lite0": (None, 32),
     "scratch_vit": ("tiny", 16),
     "scratch_cnn": ("tiny", 32),
+    "wmr": ("tiny", 32),
 }
 TINY_VIT = {"embed_dim": 32, "depth": 1, "num_heads": 2}
 
@@ -82,7 +83,7 @@ def hub_layout(model: nn.Module) -> dict:
 
 
 def test_every_entry_has_a_test_build():
-    assert set(list_backbones()) - {"wmr"} == set(TEST_BUILDS)
+    assert set(list_backbones()) == set(TEST_BUILDS)
 
 
 @pytest.mark.parametrize("name", sorted(TEST_BUILDS))
@@ -123,11 +124,6 @@ def test_unknown_name_gets_a_suggestion():
         make_backbone("dinov2_cls", size="XL")
     with pytest.raises(TypeError, match="must be a str"):
         get_backbone_cfg(3)
-
-
-def test_wmr_is_provided_by_a_world_model():
-    with pytest.raises(ValueError, match="provided by a trained world model"):
-        make_backbone("wmr")
 
 
 def test_bad_weights_arguments(tmp_path):

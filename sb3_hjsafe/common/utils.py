@@ -17,7 +17,6 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.utils import polyak_update
 
-
 _UMASK = os.umask(0)
 os.umask(_UMASK)  # reading the umask means setting it: set it straight back
 
