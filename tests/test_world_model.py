@@ -280,6 +280,16 @@ def test_a_tiny_world_model_overfits_a_tiny_dataset(tmp_path):
     assert final["pred_loss"] < 0.2 * final["no_change"]
 
 
+def test_images_only_model_on_a_dataset_with_proprioception(tmp_path):
+    """proprio_embed_dim 0 (the paper's Dubins setting) ignores the dataset's proprioception, as the shield must."""
+    config = {**TINY, "epochs": 1, "proprio_embed_dim": 0, "val_fraction": 0.0, "eval_windows": 2}
+    model = train_world_model(square_dataset(2), config, tmp_path, progress_bar=False).model
+    assert model.proprio_encoder is None and model.proprio_size == 0
+    assert model.latent_dim == model.embed_dim
+    z = model.encode(torch.zeros(1, IMAGE, IMAGE, 3, dtype=torch.uint8))
+    assert z.shape == (1, model.n_tokens, model.embed_dim)
+
+
 def test_resume_continues_from_the_same_step(tmp_path):
     dataset = square_dataset()
     config = {**TINY, "dropout": 0.1, "start_padding": 0.5, "eval_windows": 0, "epochs": 3}

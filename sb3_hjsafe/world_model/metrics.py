@@ -81,7 +81,7 @@ def rollout_metrics(
         batch = source.batch("eval", indices[start : start + batch_size])
         if batch.pixels.shape[1] != history + k_max:
             raise ValueError(f"windows must hold H + k = {history + k_max} frames, got {batch.pixels.shape[1]}")
-        z = model.encode(batch.pixels, batch.proprio)
+        z = model.encode(batch.pixels, model.proprio_of(batch.proprio))
         predicted = model.rollout(z[:, :history], batch.actions[:, : history + k_max - 1])
         true, last = model.visual_tokens(z[:, history:]), model.visual_tokens(z[:, history - 1 : history])
         sums["latent"] += (model.visual_tokens(predicted) - true).pow(2).mean((2, 3)).sum(0).cpu()

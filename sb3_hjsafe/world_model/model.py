@@ -232,6 +232,10 @@ class LatentWorldModel(nn.Module):
         embedding = self.proprio_encoder(proprio)[..., None, :].expand(*visual.shape[:-1], self.proprio_embed_dim)
         return torch.cat([visual.float(), embedding], dim=-1)
 
+    def proprio_of(self, proprio: torch.Tensor | None) -> torch.Tensor | None:
+        """The proprioception this model reads from a dataset's: ``None`` for a model trained on images alone."""
+        return proprio if self.proprio_encoder is not None else None
+
     def encode(self, pixels: torch.Tensor | np.ndarray, proprio: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
         """Latents of observations.
 

@@ -106,7 +106,8 @@ def _layout(windows: Dataset, config: WorldModelConfig) -> tuple[tuple[int, int]
     frames = config.history + 1
     if batch.pixels.shape[1] != frames:
         raise ValueError(f"windows hold {batch.pixels.shape[1]} frames; history H={config.history} needs {frames}")
-    proprio = 0 if batch.proprio is None else batch.proprio.shape[-1]
+    # proprio_embed_dim 0 trains on images alone (the paper's Dubins setting), whatever the dataset holds
+    proprio = 0 if batch.proprio is None or config.proprio_embed_dim == 0 else batch.proprio.shape[-1]
     return (batch.pixels.shape[2], batch.pixels.shape[3]), proprio, batch.actions.shape[-1]
 
 
@@ -144,7 +145,7 @@ def compute_losses(
     """
     device = model.device
     visual = batch.visual.to(device) if batch.visual is not None else model.encode_visual(batch.pixels)
-    z = model.latent(visual, batch.proprio)
+    z = model.latent(visual, model.proprio_of(batch.proprio))
     actions = batch.actions.to(device)
     if generator is not None and config.start_padding > 0 and model.history > 1:
         z, actions = _pad_starts(z, actions, config.start_padding, generator)
