@@ -15,6 +15,16 @@ SMALL_IMAGE = 40
 TINY_CNN = {"features_extractor_kwargs": {"features_dim": 16}, "net_arch": [16]}
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a test module: tiny models gain nothing from a second thread, and OpenMP threads
+    waiting for a busy core cost seconds a call."""
+    before = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(before)
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)

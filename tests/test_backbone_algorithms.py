@@ -32,13 +32,7 @@ TINY = {
 }
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Tiny models gain nothing from a second thread, and OpenMP threads waiting for a busy core cost seconds a call.
-    before = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make(cls, env_id, backbone="scratch_cnn", *, proprio=False, n_envs=2, seed=0, env_kwargs=None, **kwargs):

@@ -44,13 +44,7 @@ TEST_BUILDS = {
 TINY_VIT = {"embed_dim": 32, "depth": 1, "num_heads": 2}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Tiny models gain nothing from a second thread, and OpenMP threads waiting for a busy core cost seconds a call.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def images(n: int = 2, side: int = 32, seed: int = 0) -> torch.Tensor:

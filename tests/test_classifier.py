@@ -39,13 +39,7 @@ FAST = {"backbone": "scratch_cnn", "backbone_kwargs": TINY_CNN, "hidden": [32, 1
 ENV = {"image_size": SIDE, "init_box": 3.0, "init_in_failure": True, "terminate_on_failure": False}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Tiny models gain nothing from a second thread, and OpenMP threads waiting for a busy core cost seconds a call.
-    before = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 class ToyDataset:

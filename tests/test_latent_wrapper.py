@@ -24,13 +24,7 @@ IMAGE = 32
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Tiny models gain nothing from a second thread, and OpenMP threads waiting for a busy core cost seconds a call.
-    before = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def frozen(name="scratch_cnn", size="tiny", image_size=IMAGE):

@@ -32,6 +32,8 @@ def run_rows(run_dir: str | Path) -> list[dict[str, Any]]:
         extractor = (config.get("policy_kwargs") or {}).get("features_extractor_class", "SB3 default")
         backbone = f"{extractor} (from scratch)"
     finetuned = bool(config.get("finetune", False)) or config.get("backbone") is None
+    margin = config.get("margin", "info")
+    margin = "classifier h(z)" if isinstance(margin, dict) else f"{margin}"
     rows = []
     for file_name, mode in EVALUATIONS.items():
         path = run_dir / file_name
@@ -43,6 +45,7 @@ def run_rows(run_dir: str | Path) -> list[dict[str, Any]]:
                 "run": run_dir.name,
                 "backbone": backbone,
                 "fine-tuned": finetuned,
+                "margin": margin,
                 "mode": mode,
                 "tau": report["tau"],
                 "unshielded": report["unshielded"],
@@ -59,16 +62,17 @@ def closed_loop_table(run_dirs: Sequence[str | Path]) -> str:
     if not run_dirs:
         raise ValueError("closed_loop_table needs at least one run folder")
     lines = [
-        "| backbone | fine-tuned | switching rule | tau | violations / episode (nominal) | shielded / nominal | "
+        "| backbone | fine-tuned | margin | switching rule | tau | violations / episode (nominal) | shielded / nominal | "
         "success (nominal) | interventions / episode | decision (ms) |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for run_dir in run_dirs:
         for row in run_rows(run_dir):
             shielded, nominal = row["shielded"], row["unshielded"]
             share = shielded["violations_per_episode"] / max(nominal["violations_per_episode"], 1e-9)
             lines.append(
-                f"| {row['backbone']} | {'yes' if row['fine-tuned'] else 'no'} | {row['mode']} | {row['tau']:g} | "
+                f"| {row['backbone']} | {'yes' if row['fine-tuned'] else 'no'} | {row['margin']} | {row['mode']} | "
+                f"{row['tau']:g} | "
                 f"{shielded['violations_per_episode']:.2f} ({nominal['violations_per_episode']:.2f}) | {100 * share:.0f}% | "
                 f"{shielded['success_rate']:.2f} ({nominal['success_rate']:.2f}) | "
                 f"{shielded['interventions_per_episode']:.1f} | {shielded['mean_decision_ms']:.1f} |"
