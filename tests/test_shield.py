@@ -117,7 +117,7 @@ def test_tau_must_be_a_finite_number(tau):
 
 
 def test_unknown_mode_lists_valid_modes():
-    with pytest.raises(ValueError, match=r"unknown shield mode 'lookahed'; valid modes: \['critic'\]"):
+    with pytest.raises(ValueError, match=r"unknown shield mode 'lookahed'; valid modes: \['critic', 'lookahead'\]"):
         SafetyFilter(LineCritic(), mode="lookahed")
 
 
