@@ -6,6 +6,7 @@ Both faces of the shield call :meth:`SafetyFilter.decide`: :class:`~sb3_hjsafe.w
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -44,6 +45,8 @@ class SafetyCritic(Protocol):
 #: ``"lookahead"`` compares ``max_a Q(z_hat, a)`` with ``tau``, ``z_hat`` the world model's prediction of the next
 #: latent under ``a_nom`` (the paper's dynamics-lookahead mode).
 MODES = ("critic", "lookahead")
+#: What ``encoder_dtype`` accepts: the frozen backbone runs in float32, or under ``torch.autocast`` in bfloat16.
+ENCODER_DTYPES = ("float32", "bfloat16")
 
 
 class SafetyFilter:
@@ -74,10 +77,21 @@ class SafetyFilter:
     :param mode: the switching rule, one of :data:`MODES`.
     :param world_model: a trained :class:`~sb3_hjsafe.world_model.LatentWorldModel` on the critic's own frozen
         backbone (``lookahead`` mode only).
+    :param encoder_dtype: one of :data:`ENCODER_DTYPES`. ``"bfloat16"`` encodes observations under
+        ``torch.autocast`` in bfloat16 (the Q head, the world model and the switch stay float32): on CPUs with
+        avx512_bf16 a decision of a ViT-S/14, ViT-B/16 or ResNet-50 filter takes 0.5-0.75 of the float32 time
+        (``benchmarks/bench_latency.py``; small CNNs and EfficientNet-Lite0 gain little or nothing), and ``Q``
+        moves by a few percent of its spread across states, which can flip decisions that close to ``tau``.
+        Models without a frozen backbone are unaffected.
     """
 
     def __init__(
-        self, safety_model: SafetyCritic, tau: float = 0.0, mode: str = "critic", world_model: Any | None = None
+        self,
+        safety_model: SafetyCritic,
+        tau: float = 0.0,
+        mode: str = "critic",
+        world_model: Any | None = None,
+        encoder_dtype: str = "float32",
     ) -> None:
         missing = [
             name for name in ("q_value", "value", "safe_action", "observation_space") if not hasattr(safety_model, name)
@@ -89,6 +103,9 @@ class SafetyFilter:
             )
         if mode not in MODES:
             raise ValueError(f"unknown shield mode {mode!r}; valid modes: {list(MODES)}")
+        if encoder_dtype not in ENCODER_DTYPES:
+            raise ValueError(f"unknown encoder_dtype {encoder_dtype!r}; valid dtypes: {list(ENCODER_DTYPES)}")
+        self.encoder_dtype = encoder_dtype
         self.safety_model = safety_model
         self.tau = check_finite_number("tau", tau)
         self.mode = mode
@@ -128,7 +145,8 @@ class SafetyFilter:
         encode = getattr(self.safety_model, "encode_observation", None)
         if callable(encode):
             # A model with a frozen backbone encodes the batch once; q_value and safe_action then take the latents.
-            batch = encode(batch)
+            with self._encoder_autocast():
+                batch = encode(batch)
         if self.lookahead is None:
             value = self.safety_model.q_value(batch, nominal_batch)
         else:
@@ -143,6 +161,12 @@ class SafetyFilter:
         if vectorized:
             return action, {"intervened": intervened, "value": value, "nominal_action": nominal_batch}
         return action[0], {"intervened": bool(intervened[0]), "value": float(value[0]), "nominal_action": nominal_batch[0]}
+
+    def _encoder_autocast(self) -> contextlib.AbstractContextManager:
+        if self.encoder_dtype == "float32":
+            return contextlib.nullcontext()
+        device = torch.device(getattr(self.safety_model, "device", "cpu"))
+        return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def _add_batch_dim(observation: Any) -> Any:
@@ -200,7 +224,8 @@ class Lookahead:
         tokens = batch[self.image_key] if isinstance(batch, dict) else batch
         proprio = batch.get("proprio") if isinstance(batch, dict) and self.world_model.proprio_size else None
         with torch.no_grad():
-            return self.world_model.latent(torch.as_tensor(np.asarray(tokens, dtype=np.float32)), proprio)
+            visual = torch.as_tensor(np.asarray(tokens, dtype=np.float32), device=self.world_model.device)
+            return self.world_model.latent(visual, proprio)
 
     def predicted_value(self, batch: Any, nominal: np.ndarray, episode_start: np.ndarray | None) -> np.ndarray:
         """``max_a Q(z_hat, a)``, with ``z_hat`` predicted under the nominal action; shape ``(B,)``."""
@@ -215,10 +240,10 @@ class Lookahead:
                 if starts.any():
                     fresh_z, fresh_actions = self.world_model.initial_history(z[starts])
                     self.z_history[starts], self.action_history[starts] = fresh_z, fresh_actions
-        self.action_history[:, -1] = torch.as_tensor(action_to_vector(nominal, self.action_space))
+        self.action_history[:, -1] = self._vectors(nominal)
         with torch.no_grad():
             predicted = self.world_model.next_visual_tokens(self.z_history, self.action_history)
-        latent = predicted.numpy().astype(self.tokens_space.dtype)
+        latent = predicted.cpu().numpy().astype(self.tokens_space.dtype)
         # Proprioception is not predicted in the critic's space: the current one stands in for the next.
         observation = {**batch, self.image_key: latent} if isinstance(batch, dict) else latent
         return self.model.value(observation)
@@ -226,4 +251,9 @@ class Lookahead:
     def record(self, executed: np.ndarray) -> None:
         """The action actually executed becomes the newest action of the history."""
         assert self.action_history is not None  # set by predicted_value in the same decision
-        self.action_history[:, -1] = torch.as_tensor(action_to_vector(executed, self.action_space))
+        self.action_history[:, -1] = self._vectors(executed)
+
+    def _vectors(self, actions: np.ndarray) -> torch.Tensor:
+        assert self.action_history is not None
+        vectors = torch.as_tensor(action_to_vector(actions, self.action_space))
+        return vectors.reshape(len(self.action_history), -1).to(self.action_history.device)

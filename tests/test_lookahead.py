@@ -23,6 +23,7 @@ class ToyWorldModel:
     """
 
     history, proprio_size, action_size = 3, 0, 3
+    device = torch.device("cpu")
     config = SimpleNamespace(frameskip=1)
 
     def __init__(self):
