@@ -100,9 +100,10 @@ WAIT_POLICIES = ("passive", "active")
 #: decisions per process of the wait-policy check, and the seconds that cut a slow process short
 CHECK_STEPS, CHECK_SECONDS, CHECK_ROUNDS = 30, 15.0, 2
 SHARED_MACHINE = (
-    "Absolute times come from a shared 2-core machine on which other jobs were running (host load averages recorded); "
-    "that load inflates them, by 2x or more at a load average of 4. Ratios between the variants of one backbone are "
-    "measured side by side, alternating step by step, and are the robust numbers."
+    "Absolute times come from a shared 2-core machine on which other jobs were running (host load averages recorded), "
+    "and that load inflates them: where a decision's CPU time (all threads) is about its wall-clock time, its two "
+    "threads rarely ran at once. Ratios between the variants of one backbone are measured side by side, alternating "
+    "step by step, and are the robust numbers."
 )
 
 
@@ -553,38 +554,41 @@ def main(
     check_name = TARGET if TARGET in backbones else next(iter(backbones))
     check = wait_policy_check(check_name, backbones[check_name], env_image_size, threads, check_rounds)
     check = {"backbone": check_name, **check}
-    lines = [*table(results), "", wait_policy_line(check, threads)]
+    data = {
+        "what": "SafetyFilter.decide per step at batch 1: raw uint8 frame -> encode -> Q of all actions -> switch",
+        "note": SHARED_MACHINE,
+        "host_load_average_1_5_15_min": {"before": load_before, "after": os.getloadavg()},
+        "threads": threads,
+        "omp_wait_policy": wait_policy,
+        "wait_policy_check": check,
+        "env": ENV_ID,
+        "env_image_size": env_image_size,
+        "algorithm": "HJDQN, CnnPolicy head net_arch [64, 64] (untrained); frozen backbone",
+        "weights": "random initialisation where no offline weights exist: the timing does not depend on them",
+        "target_ms": TARGET_MS,
+        "rounds": rounds,
+        "round_seconds": round_seconds,
+        "results": results,
+    }
+    text = markdown(data)
     if write:
-        save(
-            "latency",
-            {
-                "what": "SafetyFilter.decide per step at batch 1: raw uint8 frame -> encode -> Q of all actions -> switch",
-                "note": SHARED_MACHINE,
-                "host_load_average_1_5_15_min": {"before": load_before, "after": os.getloadavg()},
-                "threads": threads,
-                "omp_wait_policy": wait_policy,
-                "wait_policy_check": check,
-                "env": ENV_ID,
-                "env_image_size": env_image_size,
-                "algorithm": "HJDQN, CnnPolicy head net_arch [64, 64] (untrained); frozen backbone",
-                "weights": "random initialisation where no offline weights exist: the timing does not depend on them",
-                "target_ms": TARGET_MS,
-                "rounds": rounds,
-                "round_seconds": round_seconds,
-                "results": results,
-            },
-        )
-        before, after = load_before[0], os.getloadavg()[0]
-        notes = [
-            f"Dubins frames of {env_image_size} px, resized by each backbone to its resolution (inside the timing); "
-            f"{threads} threads, OMP_WAIT_POLICY={wait_policy.upper()}; untrained Q head; random-init weights where the "
-            f"weights column says so (timing does not depend on the weights). {SHARED_MACHINE} "
-            f"Host load average (1 min): {before:.1f} before, {after:.1f} after.",
-            "",
-        ]
-        write_text_atomic(RESULTS / "latency.md", "\n".join(notes + lines) + "\n")
-    print("\n".join(lines))
+        save("latency", data)
+        write_text_atomic(RESULTS / "latency.md", text)
+    print(text)
     return results
+
+
+def markdown(data: dict[str, Any]) -> str:
+    """``results/latency.md``: how it was measured, the tables and the wait-policy check, from the saved data."""
+    load = data["host_load_average_1_5_15_min"]
+    notes = (
+        f"Dubins frames of {data['env_image_size']} px, resized by each backbone to its resolution (inside the "
+        f"timing); {data['threads']} threads, OMP_WAIT_POLICY={data['omp_wait_policy'].upper()}; untrained Q head; "
+        f"random-init weights where the weights column says so (timing does not depend on the weights). "
+        f"{data['note']} Host load average (1 min): {load['before'][0]:.1f} before, {load['after'][0]:.1f} after."
+    )
+    lines = [notes, "", *table(data["results"]), "", wait_policy_line(data["wait_policy_check"], data["threads"])]
+    return "\n".join(lines) + "\n"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
