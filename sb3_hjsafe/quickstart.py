@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -20,8 +21,15 @@ import numpy as np
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
 from sb3_hjsafe.envs import DubinsCarEnv, DubinsPID
-from sb3_hjsafe.eval.brs import DubinsBRS, brs_comparison, dubins_options_of, solve_dubins_brs
-from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, markdown_table, select_tau
+from sb3_hjsafe.eval.brs import DubinsBRS, GroundTruthCritic, brs_comparison, dubins_options_of, solve_dubins_brs
+from sb3_hjsafe.eval.closed_loop import (
+    EvaluationSummary,
+    compare_with_and_without_shield,
+    markdown_table,
+    run_episodes,
+    select_tau,
+)
+from sb3_hjsafe.wrappers import ShieldedPolicy
 from sb3_hjsafe.zoo.run import train
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
@@ -75,6 +83,7 @@ def run_quickstart(
         "shielded": report["shielded"],
         "unshielded": report["unshielded"],
         "recoverable_starts": _recoverable_starts(report, truth, make_eval_env),
+        "oracle": _oracle(truth, make_eval_env, n_episodes, progress_bar),
         "tau": tau,
         "tau_validation": validation,
         "n_episodes": n_episodes,
@@ -101,6 +110,15 @@ def _recoverable_starts(report: dict[str, Any], truth: DubinsBRS, make_env: Any)
     return summary
 
 
+def _oracle(truth: DubinsBRS, make_env: Any, n_episodes: int, progress_bar: bool) -> dict[str, Any]:
+    """The same test episodes shielded by the true BRS value (privileged state): the ceiling of any filter."""
+    env = make_env()
+    policy = ShieldedPolicy(DubinsPID(env), GroundTruthCritic(env, truth), tau=0.0)
+    episodes = run_episodes(env, policy, n_episodes, TEST_SEED, desc="oracle shield", progress_bar=progress_bar)
+    env.close()
+    return asdict(EvaluationSummary.of(episodes))
+
+
 def _report(results: dict[str, Any], report: dict[str, Any]) -> str:
     shielded, unshielded = results["shielded"], results["unshielded"]
     ratio = shielded["violations_per_episode"] / max(unshielded["violations_per_episode"], 1e-9)
@@ -115,6 +133,9 @@ def _report(results: dict[str, Any], report: dict[str, Any]) -> str:
         f"{recoverable['starts_in_true_brs']} of the test starts lie inside the true BRS (no filter can avoid their "
         f"violations); over the other {recoverable['n_episodes']}: {recoverable['shielded_violations_per_episode']:.2f} "
         f"shielded vs {recoverable['unshielded_violations_per_episode']:.2f} unshielded violations per episode.\n\n",
+        f"The true BRS value as the critic (privileged state, tau = 0) gives "
+        f"{results['oracle']['violations_per_episode']:.2f} violations per episode at success "
+        f"{results['oracle']['success_rate']:.2f}: the ceiling of any filter on these test episodes.\n\n",
         f"BRS at theta = 0: IoU with the ground truth {results['brs_iou']:.3f}; "
         f"unsafe states called safe {100 * results['brs_unsafe_called_safe']:.1f}%. Figure: `brs.png`.\n\n",
     ]

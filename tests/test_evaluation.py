@@ -6,7 +6,7 @@ import pytest
 from test_shield import LineCritic
 
 from sb3_hjsafe import DubinsCarEnv, DubinsPID
-from sb3_hjsafe.eval.brs import compare_unsafe_sets, solve_dubins_brs
+from sb3_hjsafe.eval.brs import GroundTruthCritic, compare_unsafe_sets, solve_dubins_brs
 from sb3_hjsafe.eval.closed_loop import (
     EvaluationSummary,
     compare_with_and_without_shield,
@@ -123,3 +123,20 @@ def test_select_tau_prefers_fewest_violations_then_smallest_tau():
     assert tau == best["tau"]
     with pytest.raises(ValueError, match="candidates"):
         select_tau(eval_env, DubinsPID, LineCritic(), candidates=())
+
+
+def test_ground_truth_critic_reads_the_bound_env_and_turns_away(coarse_brs):
+    env = gym.make("sb3_hjsafe/DubinsCar-v0", terminate_on_failure=False)
+    critic = GroundTruthCritic(env, coarse_brs)
+    obs, _ = env.reset(options={"state": [0.4 - 1.6, -1.2 + 0.3, 0.0]})  # 0.8 before the rim, heading at it
+    batch = obs[None]
+    q = np.array([critic.q_value(batch, [a])[0] for a in range(3)])
+    # the hazard centre is below the car's line: turning right (action 0) heads into it, left (2) away from it
+    assert q[0] < q[1] < q[2] and critic.safe_action(batch)[0] == 2
+    assert critic.value(batch)[0] == pytest.approx(q.max())
+    env.unwrapped.state = np.array([-2.5, -2.5, 0.0])
+    assert critic.value(batch)[0] > 0.5
+    with pytest.raises(ValueError, match="one environment"):
+        critic.value(np.stack([obs, obs]))
+    with pytest.raises(TypeError, match="discrete sb3_hjsafe Dubins env"):
+        GroundTruthCritic(gym.make("sb3_hjsafe/DubinsCarContinuous-v0"), coarse_brs)

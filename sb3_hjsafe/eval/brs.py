@@ -233,3 +233,41 @@ def brs_comparison(
     metrics["true_unsafe_fraction"] = float(np.mean(true_map < 0))
     metrics["learned_unsafe_fraction"] = float(np.mean(learned < 0))
     return metrics
+
+
+class GroundTruthCritic:
+    """The true BRS value as a safety critic: the ceiling any learned Dubins filter can reach on a test set.
+
+    Privileged: it ignores the observation and reads the car's state from the environment it is bound to, so
+    ``Q(s, a) = V(f(s, a))`` with ``V`` from :func:`solve_dubins_brs` and ``f`` the env's own step (discrete
+    turns only). Wrap it like any trained critic: ``ShieldedPolicy(DubinsPID(env), GroundTruthCritic(env, truth))``.
+
+    :param env: the (single, not vectorized) Dubins environment it shields.
+    :param truth: the solved values (default: solved now for ``env``'s geometry, ~10 s).
+    """
+
+    def __init__(self, env: Any, truth: DubinsBRS | None = None) -> None:
+        car = getattr(env, "unwrapped", None)
+        if not isinstance(car, DubinsCarEnv) or car.continuous:
+            raise TypeError(f"GroundTruthCritic needs a discrete sb3_hjsafe Dubins env, got {type(car).__name__}")
+        self.car, self.observation_space = car, env.observation_space
+        self.truth = truth if truth is not None else solve_dubins_brs(car)
+
+    def _q_values(self, observation: Any) -> np.ndarray:
+        first = observation[next(iter(observation))] if isinstance(observation, dict) else observation
+        if len(first) != 1:
+            raise ValueError(f"GroundTruthCritic shields one environment: got a batch of {len(first)} observations")
+        successors = self.car.dynamics(self.car.state, DISCRETE_TURNS)  # (n_turns, 3)
+        return self.truth.value_at(successors)[None]
+
+    def q_value(self, observation: Any, actions: np.ndarray) -> np.ndarray:
+        """``V(f(s, a))`` of the bound env's current state ``s``, shape ``(1,)``."""
+        return self._q_values(observation)[0, np.asarray(actions, dtype=np.int64).reshape(-1)]
+
+    def value(self, observation: Any) -> np.ndarray:
+        """``max_a V(f(s, a))``, shape ``(1,)``."""
+        return self._q_values(observation).max(axis=1)
+
+    def safe_action(self, observation: Any) -> np.ndarray:
+        """``argmax_a V(f(s, a))``, shape ``(1,)``."""
+        return self._q_values(observation).argmax(axis=1)
