@@ -17,12 +17,7 @@ NATURE_CNN_IMAGE = 40
 ENV = {"image_size": IMAGE, "terminate_on_failure": False}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def model(backbone="scratch_cnn", image_size=IMAGE, **kwargs):
