@@ -1,0 +1,108 @@
+"""Can a critic tell the three turns apart? Supervised regression of the true discounted Q, images vs car state.
+
+A shield needs more than where the unsafe set is: next to a hazard it must know which turn leads out of it.
+One 0.05 s step turns the Dubins car by 0.06 rad, so the three Q-values there differ by little (the "action
+gap"). This probe trains a Q network by plain regression onto the ground-truth discounted Q of all three turns
+(``Q(s, a) = (1 - g) h(s) + g min(h(s), V(f(s, a)))``, ``V`` from the grid solver), on fresh random states every
+batch, and reports how well the predicted gap matches the true one near the hazards (0 < h < 0.8): from the
+64 px image (KeypointCNN, the quickstart's encoder; for two sizes of the heading marker) and from the car's state
+``(x, y, cos theta, sin theta)``. Results: ``benchmarks/results/action_gap.json``.
+
+    python -m benchmarks.probe_action_gap            # ~6 minutes on one core
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from torch import nn
+
+from benchmarks.common import save
+from sb3_hjsafe.common.torch_layers import KeypointCNN
+from sb3_hjsafe.envs import DubinsCarEnv
+from sb3_hjsafe.envs.dubins import DISCRETE_TURNS
+from sb3_hjsafe.eval.brs import DubinsBRS, solve_dubins_brs
+
+GAMMA = 0.95
+#: name -> (input, DubinsCarEnv options of the heading marker)
+PROBES: dict[str, tuple[str, dict[str, float]]] = {
+    "image, marker 0.45 / 0.15 (current)": ("image", {}),
+    "image, marker 0.25 / 0.12 (previous)": ("image", {"nose_offset": 0.25, "nose_radius": 0.12}),
+    "car state": ("state", {}),
+}
+
+
+def true_q(env: DubinsCarEnv, truth: DubinsBRS, states: np.ndarray) -> np.ndarray:
+    """The discounted reach-avoid Q of every turn, ``(B, 3)``."""
+    margin = env.margin(states[:, 0], states[:, 1])
+    successors = [truth.value_at(env.dynamics(states, turn)) for turn in DISCRETE_TURNS]
+    return np.stack([(1 - GAMMA) * margin + GAMMA * np.minimum(margin, v) for v in successors], axis=1)
+
+
+def batch(env: DubinsCarEnv, truth: DubinsBRS, kind: str, n: int, rng: np.random.Generator) -> tuple[Any, ...]:
+    arena = env.config.arena
+    states = np.stack([rng.uniform(-arena, arena, n), rng.uniform(-arena, arena, n), rng.uniform(-np.pi, np.pi, n)], 1)
+    if kind == "image":
+        inputs = np.stack([env.render_state(*s) for s in states]).transpose(0, 3, 1, 2).astype(np.float32) / 255
+    else:
+        inputs = np.stack([states[:, 0], states[:, 1], np.cos(states[:, 2]), np.sin(states[:, 2])], 1).astype(np.float32)
+    q = true_q(env, truth, states)
+    return th.as_tensor(inputs), th.as_tensor(q, dtype=th.float32), env.margin(states[:, 0], states[:, 1])
+
+
+def network(kind: str, image_size: int) -> nn.Module:
+    if kind == "image":
+        encoder: nn.Module = KeypointCNN(spaces.Box(0, 255, (3, image_size, image_size), np.uint8), 128, 16, 16)
+    else:
+        encoder = nn.Sequential(nn.Linear(4, 128), nn.ReLU())
+    return nn.Sequential(encoder, nn.Linear(128, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 3))
+
+
+def probe(kind: str, options: dict[str, float], truth: DubinsBRS, steps: int, seed: int = 0) -> dict[str, float]:
+    th.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    env = DubinsCarEnv(**options)
+    net = network(kind, env.config.image_size)
+    optimizer = th.optim.Adam(net.parameters(), lr=5e-4)
+    test_inputs, test_q, test_margin = batch(env, truth, kind, 2000, rng)
+    started = time.perf_counter()
+    for _ in range(steps):
+        inputs, q, _ = batch(env, truth, kind, 64, rng)
+        loss = nn.functional.mse_loss(net(inputs), q)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with th.no_grad():
+        predicted = net(test_inputs)
+    near = (test_margin > 0) & (test_margin < 0.8)
+    true_gap = (test_q[:, 2] - test_q[:, 0]).numpy()[near]
+    predicted_gap = (predicted[:, 2] - predicted[:, 0]).numpy()[near]
+    clear = np.abs(true_gap) > 0.01
+    return {
+        "q_rmse": float(((predicted - test_q) ** 2).mean().sqrt()),
+        "mean_abs_true_gap_near_hazards": float(np.abs(true_gap).mean()),
+        "mean_abs_predicted_gap_near_hazards": float(np.abs(predicted_gap).mean()),
+        "gap_correlation": float(np.corrcoef(true_gap, predicted_gap)[0, 1]),
+        "gap_sign_agreement": float((np.sign(true_gap) == np.sign(predicted_gap))[clear].mean()),
+        "seconds": time.perf_counter() - started,
+    }
+
+
+def main(steps: int = 3000) -> dict:
+    th.set_num_threads(1)
+    truth = solve_dubins_brs(DubinsCarEnv(), gamma=GAMMA)
+    results = {name: probe(kind, options, truth, steps) for name, (kind, options) in PROBES.items()}
+    save("action_gap", {"gamma": GAMMA, "steps": steps, "batch_size": 64, "results": results})
+    return results
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=3000, help="regression steps per probe")
+    for name, row in main(parser.parse_args().steps).items():
+        print(f"{name}: " + ", ".join(f"{key} {value:.3f}" for key, value in row.items()))
