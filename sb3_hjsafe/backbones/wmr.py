@@ -30,6 +30,7 @@ from torchvision.models.resnet import BasicBlock
 from sb3_hjsafe.backbones.base import Backbone
 from sb3_hjsafe.backbones.registry import BackboneCfg, get_backbone_cfg, register_backbone
 from sb3_hjsafe.backbones.weights import build_backbone, state_sha256
+from sb3_hjsafe.common.utils import read_safetensors
 
 #: name of the encoder file inside a saved world model
 ENCODER_FILE = "encoder.safetensors"
@@ -128,8 +129,6 @@ def read_encoder_file(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor],
     :param path: the file, or a saved world model's folder.
     :return: ``(state dict, metadata)``.
     """
-    from safetensors import safe_open
-
     path = Path(path).expanduser()
     if path.is_dir():
         if not (path / ENCODER_FILE).is_file():
@@ -137,12 +136,7 @@ def read_encoder_file(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor],
         path = path / ENCODER_FILE
     if not path.is_file():
         raise FileNotFoundError(f"encoder file {path} does not exist (expected a world-model folder or its {ENCODER_FILE})")
-    try:
-        with safe_open(str(path), framework="pt") as file:
-            metadata = dict(file.metadata() or {})
-            state = {key: file.get_tensor(key) for key in file.keys()}
-    except Exception as error:  # safetensors raises its own error type for bad headers and short files
-        raise ValueError(f"{path} is not a readable safetensors file (corrupt or truncated?): {error}") from error
+    state, metadata = read_safetensors(path)
     if metadata.get("format") != ENCODER_FORMAT:
         raise ValueError(f"{path} is not an encoder file written by sb3_hjsafe (metadata format {metadata.get('format')!r})")
     return state, metadata

@@ -30,7 +30,7 @@ from torch import nn
 from sb3_hjsafe.backbones import Backbone, LatentExtractor, make_backbone
 from sb3_hjsafe.backbones.weights import state_sha256
 from sb3_hjsafe.common.backbone_setup import make_backbone_spec
-from sb3_hjsafe.common.utils import atomic_path, check_observation, package_versions
+from sb3_hjsafe.common.utils import atomic_path, check_observation, package_versions, read_safetensors
 from sb3_hjsafe.wrappers.latent import ENCODE_BATCH, channels_first, image_space_of, is_latent_observation
 
 #: what a classifier file says it is, in its safetensors metadata
@@ -349,17 +349,10 @@ class FailureClassifier(nn.Module):
         :param device: where to put the module.
         :return: the classifier, in eval mode, its saved config in ``.config``.
         """
-        from safetensors import safe_open
-
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"no classifier file at {path}")
-        try:
-            with safe_open(str(path), framework="pt", device="cpu") as handle:
-                metadata = handle.metadata() or {}
-                state = {key: handle.get_tensor(key) for key in handle.keys()}
-        except Exception as error:  # safetensors raises its own error types for bad headers and short files
-            raise ValueError(f"{path} is not a readable safetensors file (corrupt or truncated?): {error}") from error
+        state, metadata = read_safetensors(path)
         classifier = cls.from_state(state, metadata, where=str(path))
         return classifier.to(device).eval()
 

@@ -42,7 +42,13 @@ from sb3_hjsafe.backbones import Backbone, backbone_param_groups, make_backbone
 from sb3_hjsafe.classifier.losses import ALPHA, GP_LAMBDA, GP_WEIGHT, classifier_loss, hinge_loss
 from sb3_hjsafe.classifier.metrics import probe_metrics
 from sb3_hjsafe.classifier.model import HIDDEN, FailureClassifier
-from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic, write_text_atomic
+from sb3_hjsafe.common.utils import (
+    atomic_path,
+    package_versions,
+    read_safetensors,
+    write_json_atomic,
+    write_text_atomic,
+)
 from sb3_hjsafe.wrappers.latent import LATENT_DTYPES, encode_images, resolve_latent_dtype
 
 if TYPE_CHECKING:
@@ -674,16 +680,10 @@ def _resume(
     """Load the checkpoint at ``path`` into the classifier and optimizer, if there is one; the state to go on from."""
     if not path.is_file():
         return _State()
-    from safetensors import safe_open
-
     try:
-        with safe_open(str(path), framework="pt", device="cpu") as handle:
-            metadata = handle.metadata() or {}
-            tensors = {key: handle.get_tensor(key) for key in handle.keys()}
-    except Exception as error:  # safetensors raises its own error types for bad headers and short files
-        raise ValueError(
-            f"{path} is not a readable checkpoint (corrupt or truncated?): {error}; delete it to start over"
-        ) from error
+        tensors, metadata = read_safetensors(path, "checkpoint")
+    except ValueError as error:
+        raise ValueError(f"{error}; delete it to start over") from error
     # n_epochs only says when to stop: a finished run can be extended with a larger one.
     saved = {**json.loads(metadata.get("config", "{}")), "n_epochs": cfg.n_epochs}
     if saved != cfg.to_dict():

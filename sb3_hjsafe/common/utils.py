@@ -38,6 +38,24 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             os.remove(tmp)
 
 
+def read_safetensors(path: str | Path, what: str = "safetensors file") -> tuple[dict[str, th.Tensor], dict[str, str]]:
+    """All tensors and the metadata of a safetensors file, on the CPU.
+
+    :param path: the file.
+    :param what: what the file should be, for the error message (``"checkpoint"``, ...).
+    :raises ValueError: the file is corrupt or truncated (safetensors raises its own error types for those).
+    """
+    from safetensors import safe_open  # a light import, but only the readers need it
+
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as handle:
+            metadata = dict(handle.metadata() or {})
+            tensors = {key: handle.get_tensor(key) for key in handle.keys()}
+    except Exception as error:
+        raise ValueError(f"{path} is not a readable {what} (corrupt or truncated?): {error}") from error
+    return tensors, metadata
+
+
 def write_text_atomic(path: str | Path, text: str) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text)

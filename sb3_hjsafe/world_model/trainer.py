@@ -32,7 +32,13 @@ from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
 from sb3_hjsafe.common.backbone_setup import _spec_text
-from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic, write_text_atomic
+from sb3_hjsafe.common.utils import (
+    atomic_path,
+    package_versions,
+    read_safetensors,
+    write_json_atomic,
+    write_text_atomic,
+)
 from sb3_hjsafe.world_model.config import WorldModelConfig, config_changes, load_config
 from sb3_hjsafe.world_model.figures import plot_rollouts
 from sb3_hjsafe.world_model.metrics import evaluation_indices, rollout_metrics
@@ -282,14 +288,7 @@ def save_checkpoint(
 
 
 def _read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    from safetensors import safe_open
-
-    try:
-        with safe_open(str(path), framework="pt") as file:
-            metadata = dict(file.metadata() or {})
-            tensors = {key: file.get_tensor(key) for key in file.keys()}
-    except Exception as error:  # safetensors raises its own error type for bad headers and short files
-        raise ValueError(f"{path} is not a readable checkpoint (corrupt or truncated?): {error}") from error
+    tensors, metadata = read_safetensors(path, "checkpoint")
     if metadata.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a world-model checkpoint (format {metadata.get('format')!r})")
     return tensors, metadata
