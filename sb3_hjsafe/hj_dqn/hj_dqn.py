@@ -49,7 +49,8 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
     :param policy: ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a DQN policy class.
     :param env: the environment (must report margins, see ``margin``).
     :param margin: where ``h(s)`` comes from: ``"info"`` (``info[margin_key]``), ``"reward"``, a callable
-        ``fn(obs, info) -> float`` or a :class:`~sb3_hjsafe.common.margins.MarginSource`.
+        ``fn(obs, info) -> float``, a :class:`~sb3_hjsafe.common.margins.MarginSource`, or a trained
+        :class:`~sb3_hjsafe.classifier.FailureClassifier` on this model's backbone (its ``h(z)``).
     :param margin_key: the ``info`` key read by ``margin="info"``.
     :param gamma_schedule: anneal the discount toward 1 (a :class:`GammaSchedule` or its fields as a dict);
         ``None`` keeps ``gamma`` fixed.
