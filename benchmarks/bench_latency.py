@@ -18,7 +18,14 @@ Inference variants of the backbone (the decision code around it is the package's
   (these CPUs have avx512_bf16); the Q head stays float32;
 * ``compile`` / ``compile_bf16``: ``torch.compile(forward, dynamic=False)``, in float32 / under bf16 autocast;
 * ``onnxruntime``: the network exported with ``torch.onnx`` (TorchScript exporter), run by onnxruntime in float32;
-* ``channels_last_bf16`` (CNNs): the network and its input in channels-last memory format, under bf16 autocast.
+* ``channels_last_bf16`` (CNNs): the network and its input in channels-last memory format, under bf16 autocast;
+* ``int8_dynamic`` (ViTs): ``torch.ao.quantization.quantize_dynamic`` of every ``nn.Linear`` (int8 weights,
+  activations quantized on the fly; the attention matmuls, norms and patch embedding stay float32);
+* ``onnxruntime_int8`` (ViTs): the ONNX export quantized by ``onnxruntime.quantization.quantize_dynamic`` (int8
+  weights of every MatMul, dynamic activation scales), run by onnxruntime.
+
+The int8 variants change the numbers the critic sees: :func:`agreement` reports how far their ``Q`` and their
+decisions are from fp32's on the same frames.
 
 Preprocessing (resize, scaling) stays the backbone's own eager code in every variant. All variants of one
 backbone are timed in one process, alternating step by step (:func:`alternate`), so their ratios are fair even
@@ -78,9 +85,12 @@ QUICK_BACKBONES: dict[str, dict[str, Any]] = {
     "dinov2_cls": {"size": "tiny", "image_size": 28},
     "scratch_cnn": {"size": "tiny"},
 }
-VARIANTS = ("fp32", "bf16", "compile", "compile_bf16", "onnxruntime", "channels_last_bf16")
+VARIANTS = ("fp32", "bf16", "compile", "compile_bf16", "onnxruntime", "channels_last_bf16", "int8_dynamic", "onnxruntime_int8")
 #: variants that only concern convolutions (a ViT's only convolution is its patch embedding)
 CNN_ONLY = ("channels_last_bf16",)
+#: variants that quantize matrix products: a ViT's work, while a CNN's convolutions would stay float32 (torch)
+#: or run as onnxruntime's slow ConvInteger
+VIT_ONLY = ("int8_dynamic", "onnxruntime_int8")
 #: the paper's 50 Hz control rate
 TARGET_MS = 20.0
 #: the filter the target is about (and the wait-policy check's backbone)
@@ -100,10 +110,10 @@ WAIT_POLICIES = ("passive", "active")
 #: decisions per process of the wait-policy check, and the seconds that cut a slow process short
 CHECK_STEPS, CHECK_SECONDS, CHECK_ROUNDS = 30, 15.0, 2
 SHARED_MACHINE = (
-    "Absolute times come from a shared 2-core machine on which other jobs were running (host load averages recorded), "
-    "and that load inflates them: where a decision's CPU time (all threads) is about its wall-clock time, its two "
-    "threads rarely ran at once. Ratios between the variants of one backbone are measured side by side, alternating "
-    "step by step, and are the robust numbers."
+    "Absolute times move with the load of the shared 2-core machine (host load averages recorded below): where a "
+    "decision's CPU time (all threads) is about its wall-clock time, its two threads rarely ran at once. Ratios "
+    "between the variants of one backbone are measured side by side, alternating step by step, and are the robust "
+    "numbers."
 )
 
 
@@ -140,13 +150,14 @@ class VariantBackbone(nn.Module):
         return self.run(self.backbone.preprocess(images))
 
 
-def onnx_session(backbone: Backbone, threads: int) -> tuple[Callable[[th.Tensor], th.Tensor], int]:
-    """Export the backbone's network to ONNX in memory and open it with onnxruntime.
+def onnx_session(backbone: Backbone, threads: int, int8: bool = False) -> tuple[Callable[[th.Tensor], th.Tensor], int]:
+    """Export the backbone's network to ONNX and open it with onnxruntime.
 
     Its threads spin while waiting unless ``OMP_WAIT_POLICY`` is passive, as torch's OpenMP threads do.
 
     :param backbone: a frozen backbone.
     :param threads: intra-op threads of the session (those torch uses).
+    :param int8: quantize the exported model dynamically (int8 weights) with ``onnxruntime.quantization``.
     :return: preprocessed images -> tokens, and the size of the ONNX model in bytes.
     """
     import onnxruntime as ort
@@ -157,6 +168,8 @@ def onnx_session(backbone: Backbone, threads: int) -> tuple[Callable[[th.Tensor]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer warnings
         th.onnx.export(module, (th.zeros(1, 3, side, side),), buffer, dynamo=False, input_names=["x"], output_names=["tokens"])
+    if int8:
+        buffer = io.BytesIO(quantize_onnx_int8(buffer.getvalue()))
     options = ort.SessionOptions()
     options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
     if os.environ.get("OMP_WAIT_POLICY", "").lower() == "passive":
@@ -167,6 +180,31 @@ def onnx_session(backbone: Backbone, threads: int) -> tuple[Callable[[th.Tensor]
         return th.from_numpy(session.run(None, {"x": x.numpy()})[0])
 
     return run, buffer.getbuffer().nbytes
+
+
+def quantize_onnx_int8(model_bytes: bytes) -> bytes:
+    """An ONNX model with int8 weights and dynamically quantized activations (onnxruntime's quantizer works on files)."""
+    import logging
+
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    with tempfile.TemporaryDirectory() as folder:
+        source, target = Path(folder, "fp32.onnx"), Path(folder, "int8.onnx")
+        source.write_bytes(model_bytes)
+        logging.getLogger().setLevel(logging.ERROR)  # its advice to run shape inference first, once per model
+        quantize_dynamic(source, target, weight_type=QuantType.QInt8)
+        return target.read_bytes()
+
+
+def quantize_torch_int8(backbone: Backbone) -> nn.Module:
+    """A copy of the backbone whose ``nn.Linear`` layers run int8 (``torch.ao`` dynamic quantization).
+
+    ``torch.ao.quantization`` is deprecated in favour of torchao but still ships, and works, in torch 2.14.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.filterwarnings("ignore", message=".*deprecated.*")
+        return th.ao.quantization.quantize_dynamic(copy.deepcopy(backbone), {nn.Linear}, dtype=th.qint8)
 
 
 def make_variant(name: str, backbone: Backbone, threads: int) -> tuple[nn.Module, str, dict[str, Any]]:
@@ -183,9 +221,12 @@ def make_variant(name: str, backbone: Backbone, threads: int) -> tuple[nn.Module
         return backbone, dtype, {}
     if name in ("compile", "compile_bf16"):
         return VariantBackbone(backbone, th.compile(backbone.forward_tokens, dynamic=False)), dtype, {}
-    if name == "onnxruntime":
-        run, nbytes = onnx_session(backbone, threads)
+    if name in ("onnxruntime", "onnxruntime_int8"):
+        run, nbytes = onnx_session(backbone, threads, int8=name.endswith("int8"))
         return VariantBackbone(backbone, run), dtype, {"onnx_mb": nbytes / 1e6}
+    if name == "int8_dynamic":
+        twin = quantize_torch_int8(backbone)
+        return VariantBackbone(twin, twin.forward_tokens), dtype, {}
     if name == "channels_last_bf16":
         twin = copy.deepcopy(backbone).to(memory_format=th.channels_last)  # type: ignore[call-overload]
         return VariantBackbone(twin, lambda x: twin.forward_tokens(x.contiguous(memory_format=th.channels_last))), dtype, {}
@@ -402,7 +443,8 @@ def measure(
     assert backbone is not None and model.backbone_spec is not None
     frames = dubins_frames(N_FRAMES, env_image_size)
     actions = np.random.default_rng(1).integers(0, 3, N_FRAMES)
-    variants = tuple(v for v in variants if backbone.cfg.patch_size is None or v not in CNN_ONLY)
+    is_vit = backbone.cfg.patch_size is not None
+    variants = tuple(v for v in variants if not (is_vit and v in CNN_ONLY) and (is_vit or v not in VIT_ONLY))
     shields, facts = build_shields(model, variants, frames, actions, None)
     loops = {variant: decision_loop(shield, frames, actions) for variant, shield in shields.items()}
     bare = copy.copy(model)

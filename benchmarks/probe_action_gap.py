@@ -6,9 +6,12 @@ gap"). This probe trains a Q network by plain regression onto the ground-truth d
 (``Q(s, a) = (1 - g) h(s) + g min(h(s), V(f(s, a)))``, ``V`` from the grid solver), on fresh random states every
 batch, and reports how well the predicted gap matches the true one near the hazards (0 < h < 0.8): from the
 64 px image (KeypointCNN, the quickstart's encoder; for two sizes of the heading marker) and from the car's state
-``(x, y, cos theta, sin theta)``. Results: ``benchmarks/results/action_gap.json``.
+``(x, y, cos theta, sin theta)``; optionally also from the tokens of a frozen registry backbone (``--backbone``,
+e.g. a WM-R encoder trained with a world model), whose head alone is trained. Results:
+``benchmarks/results/action_gap.json``.
 
     python -m benchmarks.probe_action_gap            # ~6 minutes on one core
+    python -m benchmarks.probe_action_gap --steps 15000 --backbone wmr --backbone-weights runs/wm/wmr/model
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from gymnasium import spaces
 from torch import nn
 
 from benchmarks.common import save
+from sb3_hjsafe.backbones import Backbone, make_backbone
 from sb3_hjsafe.common.torch_layers import KeypointCNN
 from sb3_hjsafe.envs import DubinsCarEnv
 from sb3_hjsafe.envs.dubins import DISCRETE_TURNS
@@ -47,7 +51,7 @@ def true_q(env: DubinsCarEnv, truth: DubinsBRS, states: np.ndarray) -> np.ndarra
 def batch(env: DubinsCarEnv, truth: DubinsBRS, kind: str, n: int, rng: np.random.Generator) -> tuple[Any, ...]:
     arena = env.config.arena
     states = np.stack([rng.uniform(-arena, arena, n), rng.uniform(-arena, arena, n), rng.uniform(-np.pi, np.pi, n)], 1)
-    if kind == "image":
+    if kind in ("image", "backbone"):
         inputs = np.stack([env.render_state(*s) for s in states]).transpose(0, 3, 1, 2).astype(np.float32) / 255
     else:
         inputs = np.stack([states[:, 0], states[:, 1], np.cos(states[:, 2]), np.sin(states[:, 2])], 1).astype(np.float32)
@@ -55,19 +59,38 @@ def batch(env: DubinsCarEnv, truth: DubinsBRS, kind: str, n: int, rng: np.random
     return th.as_tensor(inputs), th.as_tensor(q, dtype=th.float32), env.margin(states[:, 0], states[:, 1])
 
 
-def network(kind: str, image_size: int) -> nn.Module:
+class FrozenTokens(nn.Module):
+    """A frozen backbone's tokens, flattened: images in ``[0, 1]`` -> ``(B, T * D)``."""
+
+    def __init__(self, backbone: Backbone) -> None:
+        super().__init__()
+        self.backbone = backbone.eval().requires_grad_(False)
+
+    def forward(self, images: th.Tensor) -> th.Tensor:
+        with th.no_grad():
+            return self.backbone(images * 255).flatten(1)
+
+
+def network(kind: str, image_size: int, backbone: Backbone | None = None) -> nn.Module:
     if kind == "image":
         encoder: nn.Module = KeypointCNN(spaces.Box(0, 255, (3, image_size, image_size), np.uint8), 128, 16, 16)
-    else:
+    elif kind == "backbone" and backbone is not None:
+        width = backbone.n_tokens() * int(backbone.embed_dim or 0)
+        encoder = nn.Sequential(FrozenTokens(backbone), nn.Linear(width, 128), nn.ReLU())
+    elif kind == "state":
         encoder = nn.Sequential(nn.Linear(4, 128), nn.ReLU())
+    else:
+        raise ValueError(f"unknown probe input {kind!r} (a backbone probe needs the backbone)")
     return nn.Sequential(encoder, nn.Linear(128, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 3))
 
 
-def probe(kind: str, options: dict[str, float], truth: DubinsBRS, steps: int, seed: int = 0) -> dict[str, float]:
+def probe(
+    kind: str, options: dict[str, float], truth: DubinsBRS, steps: int, seed: int = 0, backbone: Backbone | None = None
+) -> dict[str, float]:
     th.manual_seed(seed)
     rng = np.random.default_rng(seed)
     env = DubinsCarEnv(**options)
-    net = network(kind, env.config.image_size)
+    net = network(kind, env.config.image_size, backbone)
     optimizer = th.optim.Adam(net.parameters(), lr=5e-4)
     test_inputs, test_q, test_margin = batch(env, truth, kind, 2000, rng)
     started = time.perf_counter()
@@ -93,16 +116,24 @@ def probe(kind: str, options: dict[str, float], truth: DubinsBRS, steps: int, se
     }
 
 
-def main(steps: int = 3000) -> dict:
+def main(steps: int = 3000, backbone: str | None = None, backbone_weights: str | None = None) -> dict:
     th.set_num_threads(1)
     truth = solve_dubins_brs(DubinsCarEnv(), gamma=GAMMA)
     results = {name: probe(kind, options, truth, steps) for name, (kind, options) in PROBES.items()}
-    save("action_gap", {"gamma": GAMMA, "steps": steps, "batch_size": 64, "results": results})
+    if backbone is not None:
+        module = make_backbone(backbone, **({"weights": backbone_weights} if backbone_weights else {}))
+        label = f"frozen {backbone}" + (f" ({backbone_weights})" if backbone_weights else "")
+        results[label] = probe("backbone", {}, truth, steps, backbone=module)
+    name = "action_gap" if steps == 3000 and backbone is None else f"action_gap_{steps}" + (f"_{backbone}" if backbone else "")
+    save(name, {"gamma": GAMMA, "steps": steps, "batch_size": 64, "results": results})
     return results
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000, help="regression steps per probe")
-    for name, row in main(parser.parse_args().steps).items():
+    parser.add_argument("--backbone", help="also probe the frozen tokens of this registry backbone")
+    parser.add_argument("--backbone-weights", help="its weights (a source name or a path, e.g. a WM-R model folder)")
+    args = parser.parse_args()
+    for name, row in main(args.steps, args.backbone, args.backbone_weights).items():
         print(f"{name}: " + ", ".join(f"{key} {value:.3f}" for key, value in row.items()))

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from benchmarks import bench_dubins, bench_encode_once, bench_hj_overhead, bench_latency
+from benchmarks import bench_dubins, bench_encode_once, bench_hj_overhead, bench_latency, bench_world_model
 from benchmarks.common import RESULTS
 from sb3_hjsafe.common.utils import write_text_atomic
 
@@ -12,6 +12,7 @@ def main() -> None:
     overhead = bench_hj_overhead.main()
     encode_once = bench_encode_once.main()
     latency = bench_latency.main()
+    world_model = bench_world_model.main()
     lines = ["| Dubins env (1 core) | steps/s (median of 3 rounds) |", "|---|---:|"]
     lines += [f"| {size} | {row['steps_per_second']:,.0f} |" for size, row in dubins.items()]
     lines += [
@@ -38,7 +39,7 @@ def main() -> None:
             f"| {row['speedup_cached_over_naive']:.0f}x | {size['naive']['total']:,.0f} "
             f"| {size['cached']['total']:,.0f} ({row['latent_dtype']}) |"
         )
-    lines += ["", *bench_latency.table(latency)]
+    lines += ["", *bench_latency.table(latency), "", *bench_world_model.table(world_model)]
     write_text_atomic(RESULTS / "RESULTS.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
