@@ -4,25 +4,18 @@
 >>> run = train_classifier("datasets/dubins", output_dir="runs/classifier/dinov2_cls")  # doctest: +SKIP
 >>> model = HJDQN("CnnPolicy", env, backbone=run.classifier.backbone, margin=run.classifier)  # doctest: +SKIP
 
-See :mod:`sb3_hjsafe.classifier.trainer` for training, :mod:`~sb3_hjsafe.classifier.metrics` and
-:mod:`~sb3_hjsafe.classifier.figures` for the paper's probing table and figure, and
-:mod:`~sb3_hjsafe.classifier.margin` for its use as the margin of an HJ model.
+See :mod:`sb3_hjsafe.classifier.trainer` for training (its options: :mod:`~sb3_hjsafe.classifier.config`),
+:mod:`~sb3_hjsafe.classifier.metrics` and :mod:`~sb3_hjsafe.classifier.figures` for the paper's probing table
+and figure, and :mod:`~sb3_hjsafe.classifier.margin` for its use as the margin of an HJ model.
 """
 
+from sb3_hjsafe.classifier.config import ClassifierConfig, config_from_entry, load_classifier_config
 from sb3_hjsafe.classifier.figures import accuracy_scatter
 from sb3_hjsafe.classifier.losses import classifier_loss, gradient_penalty, hinge_loss
 from sb3_hjsafe.classifier.margin import ClassifierMargin
 from sb3_hjsafe.classifier.metrics import class_accuracies, pearson_correlation, probe_metrics, probe_table
 from sb3_hjsafe.classifier.model import ClassifierHead, FailureClassifier
-from sb3_hjsafe.classifier.trainer import (
-    ClassifierConfig,
-    ClassifierRun,
-    build_classifier,
-    config_from_entry,
-    encode_frames,
-    load_classifier_config,
-    train_classifier,
-)
+from sb3_hjsafe.classifier.trainer import ClassifierRun, build_classifier, encode_frames, train_classifier
 
 __all__ = [
     "ClassifierConfig",
