@@ -18,9 +18,9 @@ image_size: null
 # DINO-WM's layout: history H = 3 (the paper), 10-d action and proprioception embeddings tiled onto every token.
 # frameskip 1: one world-model step is one environment step, what the shield's dynamics lookahead predicts
 # (SafetyShieldWrapper(mode="lookahead") refuses other values). DINO-WM's frameskip 5 learns the Dubins dynamics
-# much faster (the car moves about half a pixel per step at 64 px; over 5 steps the motion is visible): measured
-# on 50 episodes, 0.57 (k = 1) and 0.36 (k = 5) of the no-change error after 6 epochs, against 0.91 and 0.71
-# with frameskip 1 after 12; use it for world-model figures and metrics.
+# much faster (the car moves about half a pixel per step at 64 px; over 5 steps the motion is visible): with it
+# every backbone of `python -m benchmarks.world_model_quality` predicts 0.18-0.66 of the no-change error at 1 and 5
+# steps after 6 epochs on 30 episodes; use it for world-model figures and metrics.
 history: 3
 frameskip: 1
 action_embed_dim: 10
