@@ -1,7 +1,7 @@
 """The main job: train an image-based HJDQN safety filter on the Dubins car and measure what it buys.
 
-1. trains HJDQN (a keypoint CNN encoder trained from scratch with the critic) on ``sb3_hjsafe/DubinsCar-v0``
-   images, with the hyperparameters of ``zoo_configs/hjdqn.yml``;
+1. trains HJDQN (the registry's ``scratch_cnn`` encoder, trained from scratch with the critic) on
+   ``sb3_hjsafe/DubinsCar-v0`` images, with the hyperparameters of ``zoo_configs/hjdqn.yml``;
 2. picks the switching margin ``tau`` on 20 validation episodes (seeds disjoint from the test seeds);
 3. evaluates the PID reference controller alone and shielded, on the same 50 fixed-seed test episodes;
 4. compares the learned BRS at ``theta = 0`` with the grid-solver ground truth and draws both;

@@ -2,11 +2,14 @@
 sb3_hjsafe/DubinsCar-v0:
   n_timesteps: 60000
   policy: CnnPolicy
-  # A small CNN with a spatial-softmax (keypoint) head, trained from scratch with the critic: it learns the
-  # car's position and heading from pixels several times faster than SB3's NatureCNN.
+  # The registry's scratch_cnn (stride-2 convolutions, a linear projection of the whole map, LayerNorm) trained
+  # end to end with the critic: the paper's "Scratch" encoder in CNN form. The flattened map keeps where the car
+  # is and where its nose points; a keypoint CNN (zoo_configs/dubins/hjdqn_keypoint_cnn.yml) learned the BRS less
+  # well (IoU 0.84 vs 0.90) and did not lower the violations.
+  backbone: scratch_cnn
+  finetune: true
+  backbone_lr: 0.0005
   policy_kwargs:
-    features_extractor_class: KeypointCNN
-    features_extractor_kwargs: {channels: 16, keypoints: 16, features_dim: 128}
     net_arch: [256, 256]
   n_envs: 4
   # Training episodes start anywhere (also inside hazards) and go on through failures, so the critic sees the

@@ -1,12 +1,11 @@
-# HJDQN on the registry's scratch_cnn, trained end to end with the critic (the paper's "Scratch" row, CNN form).
-# A trained backbone keeps uint8 images in the replay buffer and runs on every sampled batch.
+# HJDQN with a small keypoint CNN (spatial-softmax head; sb3_hjsafe.common.torch_layers.KeypointCNN) trained from
+# scratch with the critic: the quickstart's encoder before the registry's scratch_cnn replaced it.
 sb3_hjsafe/DubinsCar-v0:
   n_timesteps: 60000
   policy: CnnPolicy
-  backbone: scratch_cnn
-  finetune: true
-  backbone_lr: 0.0005
   policy_kwargs:
+    features_extractor_class: KeypointCNN
+    features_extractor_kwargs: {channels: 16, keypoints: 16, features_dim: 128}
     net_arch: [256, 256]
   n_envs: 4
   env_kwargs:
