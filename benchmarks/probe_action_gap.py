@@ -5,9 +5,9 @@ One 0.05 s step turns the Dubins car by 0.06 rad, so the three Q-values there di
 gap"). This probe trains a Q network by plain regression onto the ground-truth discounted Q of all three turns
 (``Q(s, a) = (1 - g) h(s) + g min(h(s), V(f(s, a)))``, ``V`` from the grid solver), on fresh random states every
 batch, and reports how well the predicted gap matches the true one near the hazards (0 < h < 0.8): from the
-64 px image (KeypointCNN, the quickstart's encoder; for two sizes of the heading marker) and from the car's state
-``(x, y, cos theta, sin theta)``; optionally also from the tokens of a frozen registry backbone (``--backbone``,
-e.g. a WM-R encoder trained with a world model), whose head alone is trained. Results:
+64 px image (KeypointCNN, the quickstart's encoder before scratch_cnn; for two sizes of the heading marker) and
+from the car's state ``(x, y, cos theta, sin theta)``; optionally also from the tokens of a frozen registry
+backbone (``--backbone``, e.g. a WM-R encoder trained with a world model), whose head alone is trained. Results:
 ``benchmarks/results/action_gap.json``.
 
     python -m benchmarks.probe_action_gap            # ~6 minutes on one core
