@@ -508,3 +508,11 @@ def test_only_a_failure_classifier_module_is_a_margin():
         make_margin_source(nn.Linear(2, 1))
     with pytest.raises(TypeError, match="ClassifierMargin needs a FailureClassifier"):
         ClassifierMargin(nn.Linear(2, 1))
+
+
+def test_a_validation_split_with_few_frames_of_a_class_is_flagged(tmp_path):
+    # 12 episodes, failures in two of them; the split (seed 0) holds out episodes 2 and 9, so only a handful of
+    # failure frames decide early stopping and the metrics
+    data = ToyDataset(n_episodes=12, length=8, failure_episodes=[0, 2])
+    with pytest.warns(UserWarning, match=r"validation episodes hold only \d failure and \d+ non-failure frames"):
+        train_classifier(data, {**FAST, "n_epochs": 1}, tmp_path, progress_bar=False)

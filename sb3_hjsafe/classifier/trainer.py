@@ -27,6 +27,7 @@ import dataclasses
 import json
 import math
 import time
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +55,8 @@ from sb3_hjsafe.wrappers.latent import encode_images, resolve_latent_dtype
 if TYPE_CHECKING:
     from sb3_hjsafe.data import TrajectoryDataset
 
+#: held-out frames of a class below which the metrics are flagged as unreliable
+FEW_HELD_OUT = 10
 CLASSIFIER_FILE, CHECKPOINT_FILE, METRICS_FILE = "classifier.safetensors", "checkpoint.safetensors", "metrics.json"
 
 
@@ -134,6 +137,14 @@ def _split(frames: _Frames, config: ClassifierConfig) -> tuple[np.ndarray, np.nd
                 f"the {name} episodes ({len(rows)} frames) hold no {kind} states: the split needs both classes on each "
                 f"side; change seed or val_fraction (now {config.seed}, {config.val_fraction}) or collect more episodes"
             )
+    n_failure = int(frames.failure[val].sum())
+    if min(n_failure, len(val) - n_failure) < FEW_HELD_OUT:
+        warnings.warn(
+            f"the validation episodes hold only {n_failure} failure and {len(val) - n_failure} non-failure frames: "
+            f"early stopping and the probing metrics rest on fewer than {FEW_HELD_OUT} frames of one class; collect "
+            "more episodes or raise val_fraction",
+            stacklevel=3,
+        )
     return train, val, train_ids, val_ids
 
 
