@@ -21,6 +21,12 @@ image_size: null
 # much faster (the car moves about half a pixel per step at 64 px; over 5 steps the motion is visible): with it
 # every backbone of `python -m benchmarks.world_model_quality` predicts 0.18-0.66 of the no-change error at 1 and 5
 # steps after 6 epochs on 30 episodes; use it for world-model figures and metrics.
+# WM-R learns its encoder from the reconstruction too: with weight 1 the prediction and variance terms, 30x larger,
+# shaped it and the decoder never drew the car (a few pixels); with 30 the decoded rollouts draw it where it goes
+# (benchmarks/world_model_quality). A frozen backbone's decoder trains on detached tokens: the weight only scales
+# its loss there.
+recon_weight: 30.0
+
 history: 3
 frameskip: 1
 action_embed_dim: 10
