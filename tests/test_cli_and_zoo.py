@@ -11,12 +11,14 @@ from sb3_hjsafe.common.algorithms import get_algorithm, load_safety_model
 from sb3_hjsafe.zoo.config import load_hyperparameters
 from sb3_hjsafe.zoo.run import latest_checkpoint, train
 
+#: overrides of the Dubins entry of zoo_configs/hjdqn.yml (its scratch_cnn encoder at the tiny size)
 TINY = {
     "buffer_size": 500,
     "learning_starts": 50,
     "batch_size": 16,
     "n_envs": 1,
-    "policy_kwargs": {"features_extractor_kwargs": {"features_dim": 16}, "net_arch": [16]},
+    "backbone_kwargs": {"size": "tiny"},
+    "policy_kwargs": {"net_arch": [16]},
     "env_kwargs": {"image_size": SMALL_IMAGE},
 }
 
@@ -139,7 +141,8 @@ def test_loading_a_truncated_model_is_a_clear_error(tmp_path):
 
 def test_rl_zoo_launcher_trains_hjdqn(tmp_path):
     config = tmp_path / "hjdqn.yml"
-    config.write_text(yaml.safe_dump({"sb3_hjsafe/DubinsCar-v0": {"n_timesteps": 100, "policy": "CnnPolicy", **TINY}}))
+    entry = {"n_timesteps": 100, "policy": "CnnPolicy", "backbone": "scratch_cnn", "finetune": True, **TINY}
+    config.write_text(yaml.safe_dump({"sb3_hjsafe/DubinsCar-v0": entry}))
     command = [
         sys.executable,
         "-m",
