@@ -22,7 +22,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from sb3_hjsafe.common.buffers import MarginDictReplayBuffer, MarginReplayBuffer, MarginReplayBufferSamples, MarginStorage
 from sb3_hjsafe.common.margins import CallableMargin, MarginFn, MarginSource, check_finite_margins, make_margin_source
 from sb3_hjsafe.common.reach_avoid import GammaSchedule, reach_avoid_target
-from sb3_hjsafe.common.torch_layers import resolve_extractor_names
+from sb3_hjsafe.common.torch_layers import resolve_class_names
 
 
 class HJMixin:
@@ -61,7 +61,7 @@ class HJMixin:
         """Pick the margin-keeping replay buffer (call before the parent's ``_setup_model``)."""
         if self.n_steps != 1:
             raise ValueError(f"n_steps={self.n_steps}: the reach-avoid target is one-step; use n_steps=1")
-        self.policy_kwargs = resolve_extractor_names(self.policy_kwargs) or {}
+        self.policy_kwargs = resolve_class_names(self.policy_kwargs) or {}
         if self.replay_buffer_class is None:
             is_dict = isinstance(self.observation_space, spaces.Dict)
             self.replay_buffer_class = MarginDictReplayBuffer if is_dict else MarginReplayBuffer

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import difflib
+
 import gymnasium as gym
 import torch as th
 from stable_baselines3.common.preprocessing import is_image_space
@@ -63,15 +65,29 @@ class KeypointCNN(BaseFeaturesExtractor):
         return self.head(th.cat([self.keypoints(maps), maps.mean(dim=(2, 3))], dim=1))
 
 
-#: Extractors that YAML configs may name in ``policy_kwargs: {features_extractor_class: <name>}``.
+#: Classes that YAML configs may name in ``policy_kwargs`` (nothing in a config is evaluated).
 EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {"KeypointCNN": KeypointCNN, "NatureCNN": NatureCNN}
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    cls.__name__: cls for cls in (nn.ReLU, nn.LeakyReLU, nn.ELU, nn.GELU, nn.SiLU, nn.Tanh)
+}
+_NAMED_CLASSES = {"features_extractor_class": EXTRACTORS, "activation_fn": ACTIVATIONS}
 
 
-def resolve_extractor_names(policy_kwargs: dict | None) -> dict | None:
-    """``policy_kwargs`` with a ``features_extractor_class`` given by name replaced by the class (for YAML configs)."""
-    if not policy_kwargs or not isinstance(policy_kwargs.get("features_extractor_class"), str):
+def resolve_class_names(policy_kwargs: dict | None) -> dict | None:
+    """``policy_kwargs`` with classes given by name (``features_extractor_class: KeypointCNN``,
+    ``activation_fn: LeakyReLU`` or ``nn.LeakyReLU`` as rl-zoo writes it) replaced by the classes, for YAML configs.
+    """
+    if not policy_kwargs:
         return policy_kwargs
-    name = policy_kwargs["features_extractor_class"]
-    if name not in EXTRACTORS:
-        raise ValueError(f"unknown features_extractor_class {name!r}; valid names: {sorted(EXTRACTORS)}")
-    return {**policy_kwargs, "features_extractor_class": EXTRACTORS[name]}
+    resolved = dict(policy_kwargs)
+    for key, table in _NAMED_CLASSES.items():
+        name = resolved.get(key)
+        if not isinstance(name, str):
+            continue
+        short = name.removeprefix("nn.")
+        if short not in table:
+            close = difflib.get_close_matches(short, list(table), n=1)
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            raise ValueError(f"unknown {key} {name!r};{hint} valid names: {sorted(table)}")
+        resolved[key] = table[short]
+    return resolved
