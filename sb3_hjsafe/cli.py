@@ -42,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     quick.add_argument("--n-timesteps", type=int, default=None, help="override the config's n_timesteps")
     quick.add_argument("--episodes", type=int, default=50, help="evaluation episodes (default: 50)")
     quick.add_argument("--tau", type=float, default=None, help="switching margin (default: chosen on validation episodes)")
+    quick.add_argument(
+        "--threads", type=int, default=1, help="torch threads (default: 1; a seed reproduces its results at a fixed count)"
+    )
 
     tr = commands.add_parser("train", help="train an HJ safety critic from an rl-zoo-format YAML config")
     tr.add_argument("--algo", required=True, help="hjdqn or hjddpg")
@@ -156,7 +159,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _quickstart(args: argparse.Namespace) -> int:
     from sb3_hjsafe.quickstart import run_quickstart
 
-    results = run_quickstart(args.output, n_timesteps=args.n_timesteps, n_episodes=args.episodes, tau=args.tau)
+    results = run_quickstart(
+        args.output, n_timesteps=args.n_timesteps, n_episodes=args.episodes, tau=args.tau, threads=args.threads
+    )
     print((Path(args.output) / "report.md").read_text())
     print(json.dumps({k: results[k] for k in ("model", "brs_iou")}, indent=2))
     return 0

@@ -17,6 +17,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
@@ -43,6 +44,7 @@ def run_quickstart(
     tau: float | None = None,
     seed: int = 0,
     progress_bar: bool = True,
+    threads: int = 1,
 ) -> dict[str, Any]:
     """Run the whole quickstart; returns what ``results.json`` holds.
 
@@ -52,8 +54,23 @@ def run_quickstart(
     :param tau: the switching margin; ``None`` selects it on 20 validation episodes (seeds ``20000, ...``).
     :param seed: training seed.
     :param progress_bar: show progress bars.
+    :param threads: torch threads for the run (restored afterwards). One by default, whatever the machine's core
+        count (torch's own default): a seed reproduces its results only at a fixed thread count, since another
+        count sums in another order and training takes another path from there.
     """
-    output_dir = Path(output_dir)
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be an int >= 1, got {threads!r}")
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _run(Path(output_dir), n_timesteps, n_episodes, tau, seed, progress_bar)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _run(
+    output_dir: Path, n_timesteps: int | None, n_episodes: int, tau: float | None, seed: int, progress_bar: bool
+) -> dict[str, Any]:
     started = time.perf_counter()
     trained = train("hjdqn", ENV_ID, output_dir / "train", n_timesteps=n_timesteps, seed=seed, progress_bar=progress_bar)
     train_seconds = time.perf_counter() - started

@@ -163,3 +163,12 @@ def test_rl_zoo_launcher_trains_hjdqn(tmp_path):
     subprocess.run(command, check=True, capture_output=True, timeout=300)
     saved = list((tmp_path / "logs" / "hjdqn").glob("*/*.zip"))
     assert saved and load_safety_model(saved[0]).num_timesteps == 100
+
+
+@pytest.mark.parametrize("threads", [0, 1.5, True])
+def test_quickstart_refuses_a_bad_thread_count_before_writing_anything(tmp_path, threads):
+    from sb3_hjsafe.quickstart import run_quickstart
+
+    with pytest.raises(ValueError, match=f"threads must be an int >= 1, got {threads!r}"):
+        run_quickstart(tmp_path / "run", threads=threads)
+    assert not (tmp_path / "run").exists()

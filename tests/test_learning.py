@@ -65,12 +65,15 @@ def test_hjdqn_on_car_states_learns_the_brs_and_shield_lowers_violations():
 
 @pytest.mark.expensive
 def test_image_quickstart_runs_end_to_end_and_learns_the_failure_set(tmp_path):
-    """The image-based quickstart (about 15 minutes): its BRS must at least recover the failure set.
+    """The image-based quickstart (about 40 minutes on one thread): it must learn the BRS and lower violations.
 
+    On the first 10 test episodes the README's run gives 2.3 shielded vs 8.2 unshielded violations per episode.
     Shortened runs are not a substitute: with 40,000 instead of 60,000 steps (a faster exploration schedule) the
     learned unsafe set stayed empty (IoU 0.0).
     """
     results = run_quickstart(tmp_path, n_episodes=10, progress_bar=False)
-    assert results["brs_iou"] > 0.75
-    assert {"violations_per_episode", "success_rate", "interventions_per_episode"} <= set(results["shielded"])
+    assert results["brs_iou"] > 0.8
+    shielded, unshielded = results["shielded"], results["unshielded"]
+    assert shielded["violations_per_episode"] < 0.5 * unshielded["violations_per_episode"]
+    assert shielded["success_rate"] >= 0.8 * unshielded["success_rate"]
     assert (tmp_path / "brs.png").stat().st_size > 10_000 and (tmp_path / "report.md").is_file()

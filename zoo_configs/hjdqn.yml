@@ -11,6 +11,10 @@ sb3_hjsafe/DubinsCar-v0:
   backbone_lr: 0.0005
   policy_kwargs:
     net_arch: [256, 256]
+    # LeakyReLU, not SB3's ReLU: in one ReLU run every unit of the critic's first layer died within 10,000 steps
+    # (the frames differ only where the car is, so all units see nearly the same input and die together), the
+    # encoder got no gradient after that, and the critic stayed constant (BRS IoU 0).
+    activation_fn: LeakyReLU
   n_envs: 4
   # Training episodes start anywhere (also inside hazards) and go on through failures, so the critic sees the
   # failure set; short episodes keep the starts spread over the whole state space.
