@@ -70,7 +70,10 @@ EXTRACTORS: dict[str, type[BaseFeaturesExtractor]] = {"KeypointCNN": KeypointCNN
 ACTIVATIONS: dict[str, type[nn.Module]] = {
     cls.__name__: cls for cls in (nn.ReLU, nn.LeakyReLU, nn.ELU, nn.GELU, nn.SiLU, nn.Tanh)
 }
-_NAMED_CLASSES = {"features_extractor_class": EXTRACTORS, "activation_fn": ACTIVATIONS}
+_NAMED_CLASSES: dict[str, dict[str, type[nn.Module]]] = {
+    "features_extractor_class": dict(EXTRACTORS),
+    "activation_fn": ACTIVATIONS,
+}
 
 
 def resolve_class_names(policy_kwargs: dict | None) -> dict | None:
