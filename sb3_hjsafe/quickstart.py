@@ -55,8 +55,7 @@ def run_quickstart(
     :param seed: training seed.
     :param progress_bar: show progress bars.
     :param threads: torch threads for the run (restored afterwards). One by default, whatever the machine's core
-        count (torch's own default): a seed reproduces its results only at a fixed thread count, since another
-        count sums in another order and training takes another path from there.
+        count (torch's own default): another count sums in another order, and training takes another path.
     """
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads must be an int >= 1, got {threads!r}")

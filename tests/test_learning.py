@@ -65,9 +65,9 @@ def test_hjdqn_on_car_states_learns_the_brs_and_shield_lowers_violations():
 
 @pytest.mark.expensive
 def test_image_quickstart_runs_end_to_end_and_learns_the_failure_set(tmp_path):
-    """The image-based quickstart (about 40 minutes on one thread): it must learn the BRS and lower violations.
+    """The image-based quickstart (about 45 minutes on one thread): it must learn the BRS and lower violations.
 
-    On the first 10 test episodes the README's run gives 2.3 shielded vs 8.2 unshielded violations per episode.
+    On the first 10 test episodes the README's run gives 3.1 shielded vs 8.2 unshielded violations per episode.
     Shortened runs are not a substitute: with 40,000 instead of 60,000 steps (a faster exploration schedule) the
     learned unsafe set stayed empty (IoU 0.0).
     """
