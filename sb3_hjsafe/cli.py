@@ -42,9 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     quick.add_argument("--n-timesteps", type=int, default=None, help="override the config's n_timesteps")
     quick.add_argument("--episodes", type=int, default=50, help="evaluation episodes (default: 50)")
     quick.add_argument("--tau", type=float, default=None, help="switching margin (default: chosen on validation episodes)")
-    quick.add_argument(
-        "--threads", type=int, default=1, help="torch threads (default: 1, whatever the machine's core count)"
-    )
+    quick.add_argument("--threads", type=int, default=1, help="torch threads (default: 1, whatever the machine's core count)")
 
     tr = commands.add_parser("train", help="train an HJ safety critic from an rl-zoo-format YAML config")
     tr.add_argument("--algo", required=True, help="hjdqn or hjddpg")
