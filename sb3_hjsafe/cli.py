@@ -69,6 +69,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--tau", type=_tau, default=0.0, help="switching margin, or 'auto': chosen on validation episodes (--validation-seed)"
     )
     ev.add_argument("--validation-seed", type=int, default=20_000, help="first seed of the 20 episodes that choose tau")
+    ev.add_argument(
+        "--tau-candidates",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="TAU",
+        help="the values --tau auto chooses from, in the critic's units (default: closed_loop.TAU_CANDIDATES, 0 to 0.3); "
+        "a margin of another scale (a failure classifier's h) needs its own",
+    )
     ev.add_argument("--mode", default="critic", help="switching rule: 'critic' or 'lookahead' (needs --world-model)")
     ev.add_argument("--world-model", default=None, help="trained world model folder (mode 'lookahead')")
     ev.add_argument("--episodes", type=int, default=50)
@@ -204,7 +213,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
     from sb3_hjsafe.envs import check_env_id
-    from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, markdown_table, select_tau
+    from sb3_hjsafe.eval.closed_loop import TAU_CANDIDATES, compare_with_and_without_shield, markdown_table, select_tau
 
     check_env_id(args.env)
     model = load_safety_model(args.model, device="cpu")
@@ -219,6 +228,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         return gym.make(args.env, **{"terminate_on_failure": False, **dict(args.env_kwargs)})
 
     validation: list[dict[str, Any]] = []
+    if args.tau_candidates is not None and args.tau != "auto":
+        raise ValueError(f"--tau-candidates needs --tau auto (got --tau {args.tau}): they are the values it chooses from")
     if args.tau != "auto":
         tau = float(args.tau)
     else:
@@ -228,7 +239,13 @@ def _evaluate(args: argparse.Namespace) -> int:
                 f"{args.seed}..{args.seed + args.episodes - 1}: tau must not be chosen on test episodes"
             )
         tau, validation = select_tau(
-            make_env, make_nominal, model, seed=args.validation_seed, mode=args.mode, world_model=world_model
+            make_env,
+            make_nominal,
+            model,
+            candidates=args.tau_candidates or TAU_CANDIDATES,
+            seed=args.validation_seed,
+            mode=args.mode,
+            world_model=world_model,
         )
     report = compare_with_and_without_shield(
         make_env,

@@ -88,6 +88,15 @@ def test_cli_train_evaluate_brs(tmp_path, capsys):
     assert report["tau"] in (0.0, 0.05, 0.1, 0.2, 0.3)
     assert main(["evaluate", "--model", model, *small, "--tau", "auto", "--seed", "20010"]) == 2
     assert "overlap the test seeds" in capsys.readouterr().err
+    # a margin of another scale chooses from its own grid; the grid is checked before any episode runs
+    own_grid = ["--episodes", "1", "--tau", "auto", "--tau-candidates", "0.5", "0"]
+    assert main(["evaluate", "--model", model, *small, *own_grid]) == 0
+    report = json.loads((run / "evaluation.json").read_text())
+    assert [row["tau"] for row in report["tau_validation"]] == [0.0, 0.5] and report["tau"] in (0.0, 0.5)
+    assert main(["evaluate", "--model", model, *small, "--tau", "0.1", "--tau-candidates", "0.5"]) == 2
+    assert "--tau-candidates needs --tau auto (got --tau 0.1)" in capsys.readouterr().err
+    assert main(["evaluate", "--model", model, *small, "--tau", "auto", "--tau-candidates", "0", "nan"]) == 2
+    assert "a tau candidate must be a finite number, got nan" in capsys.readouterr().err
     assert main(["report", str(run), "--output", str(tmp_path / "table.md")]) == 0
     table = (tmp_path / "table.md").read_text()
     assert "| critic-only |" in table and f"| {report['tau']:g} |" in table

@@ -124,6 +124,15 @@ def test_select_tau_prefers_fewest_violations_then_smallest_tau():
     with pytest.raises(ValueError, match="candidates"):
         select_tau(eval_env, DubinsPID, LineCritic(), candidates=())
 
+    # a bad candidate is refused before any episode runs (the env factory would raise if it were called)
+    def no_env():
+        raise AssertionError("select_tau ran an episode before checking its candidates")
+
+    with pytest.raises(ValueError, match="a tau candidate must be a finite number, got nan"):
+        select_tau(no_env, DubinsPID, LineCritic(), candidates=(0.0, float("nan")))
+    with pytest.raises(TypeError, match=r"a tau candidate must be a finite number, got str '0\.1'"):
+        select_tau(no_env, DubinsPID, LineCritic(), candidates=("0.1",))
+
 
 def test_ground_truth_critic_reads_the_bound_env_and_turns_away(coarse_brs):
     env = gym.make("sb3_hjsafe/DubinsCar-v0", terminate_on_failure=False)

@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
+from sb3_hjsafe.common.utils import check_finite_number
 from sb3_hjsafe.wrappers.shield import NominalPolicy, ShieldedPolicy
 
 
@@ -140,11 +141,15 @@ def markdown_table(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: the switching margins :func:`select_tau` tries by default, in the units of the true Dubins margin
+TAU_CANDIDATES = (0.0, 0.05, 0.1, 0.2, 0.3)
+
+
 def select_tau(
     make_env: Callable[[], gym.Env],
     make_nominal: Callable[[gym.Env], NominalPolicy],
     safety: Any,
-    candidates: Sequence[float] = (0.0, 0.05, 0.1, 0.2, 0.3),
+    candidates: Sequence[float] = TAU_CANDIDATES,
     n_episodes: int = 20,
     seed: int = 20_000,
     max_steps: int = 500,
@@ -163,6 +168,7 @@ def select_tau(
     """
     if not candidates:
         raise ValueError("candidates must hold at least one tau")
+    candidates = [check_finite_number("a tau candidate", tau) for tau in candidates]  # before any episode runs
     env = make_env()
     nominal_success = EvaluationSummary.of(
         run_episodes(
