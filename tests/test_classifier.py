@@ -28,6 +28,7 @@ from sb3_hjsafe.classifier import (
     probe_metrics,
     probe_table,
     train_classifier,
+    trajectory_correlation,
 )
 from sb3_hjsafe.common.margins import make_margin_source
 from sb3_hjsafe.data import split_episodes
@@ -146,6 +147,25 @@ def test_pearson_and_accuracies_on_hand_computed_arrays():
     assert np.isnan(class_accuracies([1.0], np.array([False]))[0])
 
 
+def test_trajectory_correlation_averages_the_episodes_that_reach_a_failure():
+    # episode 0: h = 2 m exactly (r = 1); episode 1: r = 11 / sqrt(130) (the hand-computed pair above, shifted
+    # so that its last frames fail); episode 2 never fails and h falls as m rises there (r = -1): not counted;
+    # episode 3 fails but its h is constant: skipped
+    h = [2.0, 0.0, -2.0, 1.0, 2.0, 3.0, 4.0, 3.0, 2.0, 1.0, -1.0, -1.0]
+    margin = [1.0, 0.0, -1.0, -2.0, 0.0, 1.0, 5.0, 1.0, 2.0, 3.0, -0.5, 0.5]
+    episodes = [0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 3, 3]
+    failure = np.array(margin) < 0
+    value, n = trajectory_correlation(h, margin, episodes, failure)
+    assert n == 2 and value == pytest.approx((1.0 + 11 / np.sqrt(130)) / 2)
+    metrics = probe_metrics(h, failure, margin, episodes)
+    assert (metrics["trajectory_correlation"], metrics["n_failure_trajectories"]) == (pytest.approx(value), 2)
+    assert "trajectory_correlation" not in probe_metrics(h, failure, margin)
+    none_fail = trajectory_correlation([1.0, 2.0], [1.0, 2.0], [0, 0], [False, False])
+    assert np.isnan(none_fail[0]) and none_fail[1] == 0
+    with pytest.raises(ValueError, match="one value per frame, got 2, 2, 3 and 2"):
+        trajectory_correlation([1.0, 2.0], [1.0, 2.0], [0, 0, 1], [False, True])
+
+
 def test_metrics_reject_bad_input():
     with pytest.raises(ValueError, match="h is constant"):
         pearson_correlation([1, 1, 1], [1, 2, 3])
@@ -226,6 +246,7 @@ def test_the_split_never_mixes_episodes(frozen_run, tmp_path):
     # the metrics are those of the validation episodes' frames, all of them
     metrics = frozen_run.metrics
     assert metrics["n_failure"] + metrics["n_non_failure"] == 16 * len(val)
+    assert 0 <= metrics["n_failure_trajectories"] <= len(val) and "val_trajectory_correlation" in frozen_run.history[-1]
 
 
 def test_early_stopping_keeps_the_best_epoch(tmp_path):

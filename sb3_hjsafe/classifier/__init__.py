@@ -13,7 +13,13 @@ from sb3_hjsafe.classifier.config import ClassifierConfig, config_from_entry, lo
 from sb3_hjsafe.classifier.figures import accuracy_scatter
 from sb3_hjsafe.classifier.losses import classifier_loss, gradient_penalty, hinge_loss
 from sb3_hjsafe.classifier.margin import ClassifierMargin
-from sb3_hjsafe.classifier.metrics import class_accuracies, pearson_correlation, probe_metrics, probe_table
+from sb3_hjsafe.classifier.metrics import (
+    class_accuracies,
+    pearson_correlation,
+    probe_metrics,
+    probe_table,
+    trajectory_correlation,
+)
 from sb3_hjsafe.classifier.model import ClassifierHead, FailureClassifier
 from sb3_hjsafe.classifier.trainer import ClassifierRun, build_classifier, encode_frames, train_classifier
 
@@ -36,4 +42,5 @@ __all__ = [
     "probe_metrics",
     "probe_table",
     "train_classifier",
+    "trajectory_correlation",
 ]

@@ -2,6 +2,9 @@
 
 * the Pearson correlation of ``h`` with the ground-truth margin where the simulator has one (the signed distance
   to the nearest hazard on the Dubins car), else with the binary labels (``+1`` non-failure, ``0`` failure);
+* the same correlation along each held-out trajectory that reaches a failure, averaged over those trajectories
+  (:func:`trajectory_correlation`: what the paper's code reports, on its first held-out batch of consecutive
+  frames that holds a failure);
 * the accuracy on failure states (``h <= 0``, the paper's ``F = {h(z) <= 0}``) and on non-failure states
   (``h > 0``);
 * :func:`probe_table`: the paper's correlation table (one row per backbone, FT / No FT columns per environment).
@@ -44,6 +47,45 @@ def pearson_correlation(h: Any, target: Any) -> float:
     return float(np.clip((x @ y) / np.sqrt((x @ x) * (y @ y)), -1.0, 1.0))
 
 
+def trajectory_correlation(h: Any, target: Any, episode_ids: Any, failure: Any) -> tuple[float, int]:
+    """Mean, over the episodes that reach a failure, of the correlation of ``h`` with ``target`` along the episode.
+
+    The paper reads its correlation as whether ``h`` follows "how the agent moves closer to an obstacle" along a
+    trajectory, and its code computes it on the first held-out batch of consecutive frames that holds a failure.
+    This is that measure on every such episode instead of one batch. Pooled over all states
+    (:func:`pearson_correlation`), ``h`` must also rank states of different episodes, far from any hazard.
+
+    Episode 0 reaches a failure; episode 1 never does; along episode 2, ``h`` is constant: only episode 0 counts.
+
+    >>> h = [3.0, 1.0, -1.0, 2.0, 2.0, -1.0, -1.0, -1.0]
+    >>> margin = [1.0, 0.5, -0.2, 2.0, 1.5, 0.1, -0.1, -0.3]
+    >>> failure = [m < 0 for m in margin]
+    >>> value, n = trajectory_correlation(h, margin, [0, 0, 0, 1, 1, 2, 2, 2], failure)
+    >>> round(value, 3), n
+    (0.995, 1)
+
+    :param h: the classifier's outputs ``(N,)``.
+    :param target: the true margin (or the safe labels) ``(N,)``.
+    :param episode_ids: the episode of each frame ``(N,)``.
+    :param failure: the failure labels ``(N,)`` (bool).
+    :return: the mean correlation (NaN where no episode reaches a failure with both ``h`` and ``target`` varying)
+        and the number of episodes averaged.
+    """
+    x, y = _vector("h", h), _vector("target", target)
+    episodes, labels = np.asarray(episode_ids).reshape(-1), np.asarray(failure, dtype=bool).reshape(-1)
+    if not x.shape == y.shape == episodes.shape == labels.shape:
+        raise ValueError(
+            f"h, target, episode_ids and failure must have one value per frame, got {x.size}, {y.size}, "
+            f"{episodes.size} and {labels.size}"
+        )
+    values = []
+    for episode in np.unique(episodes[labels]):
+        rows = episodes == episode
+        if np.ptp(x[rows]) > 0 and np.ptp(y[rows]) > 0:
+            values.append(pearson_correlation(x[rows], y[rows]))
+    return (float(np.mean(values)) if values else float("nan")), len(values)
+
+
 def class_accuracies(h: Any, failure: Any) -> tuple[float, float]:
     """Accuracy on failure states (``h <= 0``) and on non-failure states (``h > 0``); NaN for an absent class.
 
@@ -65,14 +107,16 @@ def class_accuracies(h: Any, failure: Any) -> tuple[float, float]:
     return failure_acc, safe_acc
 
 
-def probe_metrics(h: Any, failure: Any, margin: Any | None = None) -> dict[str, Any]:
+def probe_metrics(h: Any, failure: Any, margin: Any | None = None, episode_ids: Any | None = None) -> dict[str, Any]:
     """All probing metrics of one classifier on one set of states.
 
     :param h: the classifier's outputs ``(N,)``.
     :param failure: the failure labels ``(N,)`` (bool).
     :param margin: the ground-truth margin ``(N,)``, or ``None`` (or all NaN) where the simulator has none.
+    :param episode_ids: the episode of each state ``(N,)``, for the trajectory correlation (``None``: not computed).
     :return: ``correlation``, ``correlation_target`` (``"margin"`` or ``"labels"``), ``failure_accuracy``,
-        ``non_failure_accuracy``, ``n_failure``, ``n_non_failure``.
+        ``non_failure_accuracy``, ``n_failure``, ``n_non_failure``, and with ``episode_ids``
+        ``trajectory_correlation`` and ``n_failure_trajectories`` (:func:`trajectory_correlation`).
     """
     labels = np.asarray(failure).reshape(-1)
     failure_acc, safe_acc = class_accuracies(h, labels)
@@ -80,7 +124,7 @@ def probe_metrics(h: Any, failure: Any, margin: Any | None = None) -> dict[str, 
     if truth is not None and np.isnan(truth).all():
         truth = None
     target, name = (truth, "margin") if truth is not None else ((~labels).astype(np.float64), "labels")
-    return {
+    metrics: dict[str, Any] = {
         "correlation": pearson_correlation(h, target),
         "correlation_target": name,
         "failure_accuracy": failure_acc,
@@ -88,6 +132,10 @@ def probe_metrics(h: Any, failure: Any, margin: Any | None = None) -> dict[str, 
         "n_failure": int(labels.sum()),
         "n_non_failure": int((~labels).sum()),
     }
+    if episode_ids is not None:
+        value, n = trajectory_correlation(h, target, episode_ids, labels)
+        metrics.update(trajectory_correlation=value, n_failure_trajectories=n)
+    return metrics
 
 
 def _cell(value: float | None, best: bool) -> str:

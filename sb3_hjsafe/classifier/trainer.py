@@ -426,11 +426,9 @@ class _Loop:
         failure = self.frames.failure[self.val_rows]
         loss = float(hinge_loss(torch.as_tensor(h[~failure]), torch.as_tensor(h[failure]), self.cfg.alpha))
         margin = None if self.frames.margin is None else self.frames.margin[self.val_rows]
-        metrics = probe_metrics(h, failure, margin)
-        return {
-            "val_loss": loss,
-            **{f"val_{key}": metrics[key] for key in ("correlation", "failure_accuracy", "non_failure_accuracy")},
-        }
+        metrics = probe_metrics(h, failure, margin, self.frames.episode_id[self.val_rows])
+        keys = ("correlation", "trajectory_correlation", "failure_accuracy", "non_failure_accuracy")
+        return {"val_loss": loss, **{f"val_{key}": metrics[key] for key in keys}}
 
 
 def _draw(rows: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -450,7 +448,8 @@ def _final_metrics(
 ) -> dict[str, Any]:
     inputs = frames.inputs(val_rows, latents)
     h = classifier.predict_margin(inputs, cfg.encode_batch_size)
-    metrics = probe_metrics(h, frames.failure[val_rows], None if frames.margin is None else frames.margin[val_rows])
+    margin = None if frames.margin is None else frames.margin[val_rows]
+    metrics = probe_metrics(h, frames.failure[val_rows], margin, frames.episode_id[val_rows])
     return {
         "env": env_id,
         "backbone": cfg.backbone,
