@@ -21,6 +21,7 @@ from sb3_hjsafe.classifier import (
     accuracy_scatter,
     class_accuracies,
     classifier_loss,
+    first_batch_correlation,
     gradient_penalty,
     hinge_loss,
     load_classifier_config,
@@ -164,6 +165,28 @@ def test_trajectory_correlation_averages_the_episodes_that_reach_a_failure():
     assert np.isnan(none_fail[0]) and none_fail[1] == 0
     with pytest.raises(ValueError, match="one value per frame, got 2, 2, 3 and 2"):
         trajectory_correlation([1.0, 2.0], [1.0, 2.0], [0, 0, 1], [False, True])
+
+
+def test_first_batch_correlation_is_taken_on_the_first_batch_with_a_failure():
+    # batches of 3: [0, 1, 2] has no failure; [3, 4, 5] holds one, and there h = -m (r = -1); the last batch,
+    # where h = m, is never looked at
+    h = [1.0, 2.0, 3.0, 2.0, 1.0, 0.0, 1.0, 2.0]
+    margin = [0.5, 0.6, 0.7, -1.0, 0.0, 1.0, -0.5, 0.5]
+    failure = np.array(margin) < 0
+    assert first_batch_correlation(h, margin, failure, 3) == pytest.approx(-1.0)
+    # batches of 4: [0..3] holds the failure at frame 3: hand-computed r of (1, 2, 3, 2) and (0.5, 0.6, 0.7, -1)
+    dh, dm = np.array([-1.0, 0.0, 1.0, 0.0]), np.array([0.3, 0.4, 0.5, -1.2])
+    assert first_batch_correlation(h, margin, failure, 4) == pytest.approx(dh @ dm / np.sqrt((dh @ dh) * (dm @ dm)))
+    assert np.isnan(first_batch_correlation([1.0, 2.0], [1.0, 2.0], [False, False], 2))
+    assert np.isnan(first_batch_correlation([1.0, 1.0], [-1.0, 2.0], [True, False], 2))  # constant h in that batch
+    metrics = probe_metrics(h, failure, margin, [0, 0, 0, 1, 1, 1, 2, 2])
+    assert set(metrics["first_batch_correlation"]) == {32, 64, 128, 256}  # one batch of all 8 frames at each
+    assert metrics["first_batch_correlation"][32] == pytest.approx(pearson_correlation(h, margin))
+    for bad in (1, 2.0, True):
+        with pytest.raises(ValueError, match="batch_size must be an int >= 2"):
+            first_batch_correlation(h, margin, failure, bad)
+    with pytest.raises(ValueError, match="one value per frame, got 8, 8 and 2"):
+        first_batch_correlation(h, margin, [True, False], 4)
 
 
 def test_metrics_reject_bad_input():

@@ -15,6 +15,7 @@ from sb3_hjsafe.classifier.losses import classifier_loss, gradient_penalty, hing
 from sb3_hjsafe.classifier.margin import ClassifierMargin
 from sb3_hjsafe.classifier.metrics import (
     class_accuracies,
+    first_batch_correlation,
     pearson_correlation,
     probe_metrics,
     probe_table,
@@ -35,6 +36,7 @@ __all__ = [
     "classifier_loss",
     "config_from_entry",
     "encode_frames",
+    "first_batch_correlation",
     "gradient_penalty",
     "hinge_loss",
     "load_classifier_config",

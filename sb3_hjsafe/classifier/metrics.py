@@ -3,8 +3,8 @@
 * the Pearson correlation of ``h`` with the ground-truth margin where the simulator has one (the signed distance
   to the nearest hazard on the Dubins car), else with the binary labels (``+1`` non-failure, ``0`` failure);
 * the same correlation along each held-out trajectory that reaches a failure, averaged over those trajectories
-  (:func:`trajectory_correlation`: what the paper's code reports, on its first held-out batch of consecutive
-  frames that holds a failure);
+  (:func:`trajectory_correlation`), and on the first held-out batch of consecutive frames that holds a failure
+  (:func:`first_batch_correlation`: how a public version of the paper's training script computes it);
 * the accuracy on failure states (``h <= 0``, the paper's ``F = {h(z) <= 0}``) and on non-failure states
   (``h > 0``);
 * :func:`probe_table`: the paper's correlation table (one row per backbone, FT / No FT columns per environment).
@@ -51,7 +51,8 @@ def trajectory_correlation(h: Any, target: Any, episode_ids: Any, failure: Any) 
     """Mean, over the episodes that reach a failure, of the correlation of ``h`` with ``target`` along the episode.
 
     The paper reads its correlation as whether ``h`` follows "how the agent moves closer to an obstacle" along a
-    trajectory, and its code computes it on the first held-out batch of consecutive frames that holds a failure.
+    trajectory, and a public version of its training script computes it on the first held-out batch of consecutive
+    frames that holds a failure (:func:`first_batch_correlation`).
     This is that measure on every such episode instead of one batch. Pooled over all states
     (:func:`pearson_correlation`), ``h`` must also rank states of different episodes, far from any hazard.
 
@@ -86,6 +87,36 @@ def trajectory_correlation(h: Any, target: Any, episode_ids: Any, failure: Any) 
     return (float(np.mean(values)) if values else float("nan")), len(values)
 
 
+def first_batch_correlation(h: Any, target: Any, failure: Any, batch_size: int) -> float:
+    """The correlation on the first batch of consecutive frames that holds a failure (the paper's training script).
+
+    The frames are cut, in their order, into batches of ``batch_size`` (as an unshuffled loader over the held-out
+    episodes would), and the correlation is taken on the first batch with a failure frame. One batch of a few
+    episodes: the number moves with the batch size and with which episodes come first, so
+    :func:`trajectory_correlation` (every held-out episode) is the steadier measure.
+
+    >>> first_batch_correlation([5.0, 1.0, 2.0, -1.0], [0.1, 0.9, 0.5, -0.5], [False, False, False, True], 2)
+    1.0
+
+    :param h: the classifier's outputs ``(N,)``, frames in episode order.
+    :param target: the true margin (or the safe labels) ``(N,)``.
+    :param failure: the failure labels ``(N,)`` (bool).
+    :param batch_size: frames per batch (at least 2).
+    :return: the correlation, or NaN where no batch holds a failure with both ``h`` and ``target`` varying.
+    """
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer) or batch_size < 2:
+        raise ValueError(f"batch_size must be an int >= 2, got {batch_size!r}")
+    x, y = _vector("h", h), _vector("target", target)
+    labels = np.asarray(failure, dtype=bool).reshape(-1)
+    if not x.shape == y.shape == labels.shape:
+        raise ValueError(f"h, target and failure must have one value per frame, got {x.size}, {y.size} and {labels.size}")
+    for start in range(0, x.size, batch_size):
+        rows = slice(start, start + batch_size)
+        if labels[rows].any():
+            return pearson_correlation(x[rows], y[rows]) if np.ptp(x[rows]) > 0 and np.ptp(y[rows]) > 0 else float("nan")
+    return float("nan")
+
+
 def class_accuracies(h: Any, failure: Any) -> tuple[float, float]:
     """Accuracy on failure states (``h <= 0``) and on non-failure states (``h > 0``); NaN for an absent class.
 
@@ -107,16 +138,22 @@ def class_accuracies(h: Any, failure: Any) -> tuple[float, float]:
     return failure_acc, safe_acc
 
 
+#: batch sizes at which :func:`probe_metrics` reports :func:`first_batch_correlation` (the paper's is not published)
+FIRST_BATCH_SIZES = (32, 64, 128, 256)
+
+
 def probe_metrics(h: Any, failure: Any, margin: Any | None = None, episode_ids: Any | None = None) -> dict[str, Any]:
     """All probing metrics of one classifier on one set of states.
 
     :param h: the classifier's outputs ``(N,)``.
     :param failure: the failure labels ``(N,)`` (bool).
     :param margin: the ground-truth margin ``(N,)``, or ``None`` (or all NaN) where the simulator has none.
-    :param episode_ids: the episode of each state ``(N,)``, for the trajectory correlation (``None``: not computed).
+    :param episode_ids: the episode of each state ``(N,)``, states in episode order, for the correlations along
+        trajectories (``None``: not computed).
     :return: ``correlation``, ``correlation_target`` (``"margin"`` or ``"labels"``), ``failure_accuracy``,
         ``non_failure_accuracy``, ``n_failure``, ``n_non_failure``, and with ``episode_ids``
-        ``trajectory_correlation`` and ``n_failure_trajectories`` (:func:`trajectory_correlation`).
+        ``trajectory_correlation`` and ``n_failure_trajectories`` (:func:`trajectory_correlation`) and
+        ``first_batch_correlation`` (batch size -> :func:`first_batch_correlation`, at :data:`FIRST_BATCH_SIZES`).
     """
     labels = np.asarray(failure).reshape(-1)
     failure_acc, safe_acc = class_accuracies(h, labels)
@@ -135,6 +172,9 @@ def probe_metrics(h: Any, failure: Any, margin: Any | None = None, episode_ids: 
     if episode_ids is not None:
         value, n = trajectory_correlation(h, target, episode_ids, labels)
         metrics.update(trajectory_correlation=value, n_failure_trajectories=n)
+        metrics["first_batch_correlation"] = {
+            size: first_batch_correlation(h, target, labels, size) for size in FIRST_BATCH_SIZES
+        }
     return metrics
 
 
