@@ -323,8 +323,28 @@ def _train_classifier(args: argparse.Namespace) -> int:
         device=args.device,
     )
     print(f"saved {run.path}")
-    print(json.dumps({k: run.metrics[k] for k in ("correlation", "failure_accuracy", "non_failure_accuracy")}, indent=2))
+    keys = ("correlation", "trajectory_correlation", "failure_accuracy", "non_failure_accuracy")
+    print(json.dumps({k: run.metrics[k] for k in keys}, indent=2))
+    env_id = run.metrics.get("env")
+    if env_id is not None and env_id.startswith("sb3_hjsafe/DubinsCar"):
+        _dubins_margin_map(run.classifier, env_id, Path(args.output))
     return 0
+
+
+def _dubins_margin_map(classifier: Any, env_id: str, output: Path) -> None:
+    """On Dubins, where the truth is known everywhere: ``h`` over the whole arena (``margin_map.png`` / ``.json``)."""
+    import gymnasium as gym
+
+    from sb3_hjsafe.classifier import margin_map
+    from sb3_hjsafe.common.utils import write_json_atomic
+
+    _, height, _ = classifier.options["image_shape"]
+    env = gym.make(env_id, image_size=height, proprio=classifier.options["proprio_size"] is not None)
+    result = margin_map(classifier, env, output / "margin_map.png")
+    write_json_atomic(output / "margin_map.json", result)
+    print(
+        f"h over the arena: correlation {result['grid_correlation']:.3f}, failure-set IoU {result['failure_set']['iou']:.3f}"
+    )
 
 
 def _train_wm(args: argparse.Namespace) -> int:

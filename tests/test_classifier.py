@@ -25,6 +25,7 @@ from sb3_hjsafe.classifier import (
     gradient_penalty,
     hinge_loss,
     load_classifier_config,
+    margin_map,
     pearson_correlation,
     probe_metrics,
     probe_table,
@@ -449,8 +450,56 @@ def test_cli_trains_on_a_collected_dataset(tmp_path, capsys):
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["env"] == "sb3_hjsafe/DubinsCar-v0" and metrics["correlation_target"] == "margin"
     assert FailureClassifier.load(tmp_path / "run" / "classifier.safetensors").options["proprio_size"] == 3
+    # on Dubins the run also maps h over the whole arena
+    grid = json.loads((tmp_path / "run" / "margin_map.json").read_text())
+    assert -1 <= grid["grid_correlation"] <= 1 and 0 <= grid["failure_set"]["iou"] <= 1
+    assert (tmp_path / "run" / "margin_map.png").stat().st_size > 10_000 and "h over the arena: correlation" in out
     assert main([*argv, "--hyperparams", "learning_rte=0.1"]) == 2
     assert "Did you mean 'learning_rate'" in capsys.readouterr().err
+
+
+class BodyReader:
+    """A stand-in classifier that finds the car's body in the image and returns twice its true margin."""
+
+    def __init__(self, env):
+        self.env = env
+        xs, ys = env._pixel_centres()
+        self.x, self.y = np.meshgrid(xs, ys)  # image layout: rows are y (top is +arena), columns are x
+
+    def predict_margin(self, images):
+        body = np.abs(images.astype(np.float64) - [30, 60, 200]).max(axis=-1) < 30
+        x = (body * self.x).sum(axis=(1, 2)) / body.sum(axis=(1, 2))
+        y = (body * self.y).sum(axis=(1, 2)) / body.sum(axis=(1, 2))
+        return 2 * self.env.margin(x, y)
+
+
+def test_margin_map_of_a_classifier_that_reads_the_true_margin(tmp_path):
+    from sb3_hjsafe.envs import DubinsCarEnv
+
+    env = DubinsCarEnv(image_size=64)
+    result = margin_map(BodyReader(env), env, tmp_path / "map.png", n_points=21)
+    # the grid is indexed as the margin is: h = 2 m up to where the body's pixels put the car
+    assert result["grid_correlation"] > 0.99 and result["failure_set"]["iou"] > 0.9
+    assert (tmp_path / "map.png").stat().st_size > 10_000 and result["n_points"] == 21
+    # a classifier that has h of the wrong sign gets the opposite
+    flipped = BodyReader(env)
+    flipped.predict_margin = lambda images: -BodyReader.predict_margin(flipped, images)
+    assert margin_map(flipped, env, tmp_path / "flipped.png", n_points=11)["grid_correlation"] < -0.99
+
+
+def test_margin_map_rejects_bad_input(tmp_path):
+    import gymnasium as gym
+
+    from sb3_hjsafe.envs import DubinsCarEnv
+
+    env = DubinsCarEnv(image_size=64)
+    with pytest.raises(TypeError, match="env must be a DubinsCarEnv, got CartPoleEnv"):
+        margin_map(BodyReader(env), gym.make("CartPole-v1"), tmp_path / "map.png")
+    with pytest.raises(ValueError, match="n_points must be an int >= 2, got 1"):
+        margin_map(BodyReader(env), env, tmp_path / "map.png", n_points=1)
+    with pytest.raises(ValueError, match=r"must end in \.png, \.pdf or \.svg"):
+        margin_map(BodyReader(env), env, tmp_path / "map.jpg", n_points=3)
+    assert not list(tmp_path.iterdir())
 
 
 # ---------------------------------------------------------------------------------------------- margin source

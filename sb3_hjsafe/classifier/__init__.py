@@ -10,7 +10,7 @@ and figure, and :mod:`~sb3_hjsafe.classifier.margin` for its use as the margin o
 """
 
 from sb3_hjsafe.classifier.config import ClassifierConfig, config_from_entry, load_classifier_config
-from sb3_hjsafe.classifier.figures import accuracy_scatter
+from sb3_hjsafe.classifier.figures import accuracy_scatter, margin_map
 from sb3_hjsafe.classifier.losses import classifier_loss, gradient_penalty, hinge_loss
 from sb3_hjsafe.classifier.margin import ClassifierMargin
 from sb3_hjsafe.classifier.metrics import (
@@ -40,6 +40,7 @@ __all__ = [
     "gradient_penalty",
     "hinge_loss",
     "load_classifier_config",
+    "margin_map",
     "pearson_correlation",
     "probe_metrics",
     "probe_table",

@@ -1,10 +1,12 @@
-"""The paper's probing figure: accuracy on failure states against accuracy on non-failure states, per backbone."""
+"""Probing figures: the paper's accuracy scatter (failure vs non-failure accuracy) and, on Dubins, ``h`` over the arena."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from sb3_hjsafe.common.utils import atomic_path
 
@@ -72,3 +74,84 @@ def accuracy_scatter(results: Iterable[Mapping[str, Any]], path: str | Path, tit
     finally:
         plt.close(figure)
     return path
+
+
+def margin_map(
+    classifier: Any,
+    env: Any,
+    path: str | Path,
+    theta: float = 0.0,
+    n_points: int = 41,
+) -> dict[str, Any]:
+    """``h`` of a classifier next to the true margin over the Dubins arena, with the numbers that compare them.
+
+    Every ``(x, y)`` of an ``n_points x n_points`` grid is rendered with the car at heading ``theta`` (as the BRS
+    maps are) and scored by the classifier. The held-out frames of a dataset lie where its controller drove; the
+    grid weighs the whole arena evenly and shows where ``h`` stops following the distance. Written atomically.
+
+    :param classifier: a trained :class:`~sb3_hjsafe.classifier.FailureClassifier`.
+    :param env: a :class:`~sb3_hjsafe.envs.DubinsCarEnv` with the classifier's image size.
+    :param path: where to save the figure (``.png``, ``.pdf`` or ``.svg``).
+    :param theta: the car's heading in every image.
+    :param n_points: grid points per side (at least 2).
+    :return: ``grid_correlation`` (Pearson of ``h`` with the margin over the grid), ``failure_set`` (IoU of
+        ``{h <= 0}`` with the true failure set, and the shares of each set the other misses, as for BRS maps),
+        ``theta``, ``n_points`` and ``path``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import TwoSlopeNorm
+
+    from sb3_hjsafe.classifier.metrics import pearson_correlation
+    from sb3_hjsafe.envs import DubinsCarEnv
+    from sb3_hjsafe.eval.brs import compare_unsafe_sets, learned_value_map
+
+    env = getattr(env, "unwrapped", env)
+    if not isinstance(env, DubinsCarEnv):
+        raise TypeError(f"margin_map draws the Dubins arena: env must be a DubinsCarEnv, got {type(env).__name__}")
+    if isinstance(n_points, bool) or not isinstance(n_points, int) or n_points < 2:
+        raise ValueError(f"n_points must be an int >= 2, got {n_points!r}")
+    path = Path(path)
+    suffix = path.suffix.lstrip(".").lower()
+    if suffix not in ("png", "pdf", "svg"):
+        raise ValueError(f"figure path {path} must end in .png, .pdf or .svg")
+    arena = env.config.arena
+    xs = ys = np.linspace(-arena, arena, n_points)
+    h = learned_value_map(classifier.predict_margin, env, xs, ys, theta)
+    grid_x, grid_y = np.meshgrid(xs, ys, indexing="ij")
+    margin = np.asarray(env.margin(grid_x, grid_y))
+    # {h <= 0} is the classifier's failure set; compare_unsafe_sets takes sets as {value < 0}
+    failure_set = compare_unsafe_sets(np.where(h <= 0, -1.0, 1.0), margin)
+    figure, axes = plt.subplots(1, 2, figsize=(8.4, 3.8))
+    try:
+        extent = (-arena, arena, -arena, arena)
+        for ax, values, title in ((axes[0], margin, "true margin"), (axes[1], h, "classifier h(z)")):
+            # white at 0 on both panels: red is failure, blue is safe, whatever each one's scale
+            spread = max(float(np.abs(values).max()), 1e-6)
+            norm = TwoSlopeNorm(0.0, vmin=min(float(values.min()), -spread / 100), vmax=max(float(values.max()), spread / 100))
+            image = ax.imshow(values.T, origin="lower", extent=extent, cmap="RdBu", norm=norm)
+            ax.contour(xs, ys, values.T, levels=[0.0], colors="k", linewidths=0.8)
+            for cx, cy in env.config.hazards:
+                ax.add_patch(plt.Circle((cx, cy), env.config.hazard_radius, fill=False, ls="--", color="0.3"))
+            ax.set(title=title, xlabel="x", aspect="equal")
+            figure.colorbar(image, ax=ax, shrink=0.85)
+        axes[0].set_ylabel("y")
+        correlation = pearson_correlation(h, margin)
+        figure.suptitle(
+            f"theta = {theta:.2f} rad: correlation over the grid {correlation:.3f}, failure-set IoU {failure_set['iou']:.3f}",
+            fontsize=10,
+        )
+        figure.tight_layout()
+        with atomic_path(path) as tmp:
+            figure.savefig(tmp, format=suffix, dpi=120)
+    finally:
+        plt.close(figure)
+    return {
+        "grid_correlation": correlation,
+        "failure_set": failure_set,
+        "theta": theta,
+        "n_points": n_points,
+        "path": str(path),
+    }
