@@ -97,6 +97,12 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("runs", nargs="+", help="training output folders holding evaluation.json files")
     rep.add_argument("--output", default=None, help="markdown file to write (default: print only)")
 
+    pr = commands.add_parser(
+        "probe-report", help="the paper's correlation table and accuracy figure of several failure-classifier runs"
+    )
+    pr.add_argument("runs", nargs="+", help="train-classifier output folders (each holds a metrics.json)")
+    pr.add_argument("--output", required=True, help="folder for probe_table.md and accuracy.png")
+
     brs = commands.add_parser("brs", help="learned vs ground-truth BRS of a Dubins safety critic")
     brs.add_argument("--model", required=True)
     brs.add_argument("--theta", type=float, default=0.0)
@@ -152,6 +158,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "evaluate": _evaluate,
         "brs": _brs,
         "report": _report,
+        "probe-report": _probe_report,
         "collect": _collect,
         "train-classifier": _train_classifier,
         "train-wm": _train_wm,
@@ -275,6 +282,24 @@ def _report(args: argparse.Namespace) -> int:
     table = closed_loop_table(args.runs)
     if args.output:
         write_text_atomic(args.output, table)
+    print(table)
+    return 0
+
+
+def _probe_report(args: argparse.Namespace) -> int:
+    from sb3_hjsafe.classifier import accuracy_scatter, probe_table
+    from sb3_hjsafe.classifier.trainer import METRICS_FILE
+    from sb3_hjsafe.common.utils import write_text_atomic
+
+    results = []
+    for run in map(Path, args.runs):
+        if not (run / METRICS_FILE).is_file():
+            raise FileNotFoundError(f"no {METRICS_FILE} in {run}: pass the output folders of train-classifier runs")
+        results.append(json.loads((run / METRICS_FILE).read_text()))
+    output = Path(args.output)
+    table = probe_table(results)
+    write_text_atomic(output / "probe_table.md", table + "\n")
+    accuracy_scatter(results, output / "accuracy.png")
     print(table)
     return 0
 

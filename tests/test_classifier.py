@@ -454,6 +454,15 @@ def test_cli_trains_on_a_collected_dataset(tmp_path, capsys):
     grid = json.loads((tmp_path / "run" / "margin_map.json").read_text())
     assert -1 <= grid["grid_correlation"] <= 1 and 0 <= grid["failure_set"]["iou"] <= 1
     assert (tmp_path / "run" / "margin_map.png").stat().st_size > 10_000 and "h over the arena: correlation" in out
+    # the paper's table and figure of the runs
+    assert main(["probe-report", str(tmp_path / "run"), "--output", str(tmp_path / "report")]) == 0
+    table = (tmp_path / "report" / "probe_table.md").read_text()
+    assert "| scratch_cnn |" in table and f"{metrics['correlation']:.3f}" in table and "DubinsCar-v0 FT" in table
+    assert (tmp_path / "report" / "accuracy.png").stat().st_size > 10_000
+    capsys.readouterr()
+    assert main(["probe-report", str(tmp_path / "run"), str(tmp_path / "data"), "--output", str(tmp_path / "r2")]) == 2
+    assert f"no metrics.json in {tmp_path / 'data'}: pass the output folders" in capsys.readouterr().err
+    assert not (tmp_path / "r2").exists()
     assert main([*argv, "--hyperparams", "learning_rte=0.1"]) == 2
     assert "Did you mean 'learning_rate'" in capsys.readouterr().err
 
