@@ -11,6 +11,15 @@ import numpy as np
 from sb3_hjsafe.common.utils import atomic_path
 
 
+def _figure_path(path: str | Path) -> tuple[Path, str]:
+    """The path and its format, or a ValueError for a format matplotlib is not asked to write here."""
+    path = Path(path)
+    suffix = path.suffix.lstrip(".").lower()
+    if suffix not in ("png", "pdf", "svg"):
+        raise ValueError(f"figure path {path} must end in .png, .pdf or .svg")
+    return path, suffix
+
+
 def accuracy_scatter(results: Iterable[Mapping[str, Any]], path: str | Path, title: str | None = None) -> Path:
     """Scatter of failure accuracy (x) against non-failure accuracy (y), one point per classifier, ``y = x`` dashed.
 
@@ -43,10 +52,7 @@ def accuracy_scatter(results: Iterable[Mapping[str, Any]], path: str | Path, tit
         )
     if not points:
         raise ValueError("accuracy_scatter needs at least one result")
-    path = Path(path)
-    suffix = path.suffix.lstrip(".").lower()
-    if suffix not in ("png", "pdf", "svg"):
-        raise ValueError(f"figure path {path} must end in .png, .pdf or .svg")
+    path, suffix = _figure_path(path)
     figure, axes = plt.subplots(figsize=(4.5, 4.5))
     try:
         axes.plot([0, 1], [0, 1], linestyle="--", color="grey", linewidth=1, label="y = x")
@@ -113,10 +119,7 @@ def margin_map(
         raise TypeError(f"margin_map draws the Dubins arena: env must be a DubinsCarEnv, got {type(env).__name__}")
     if isinstance(n_points, bool) or not isinstance(n_points, int) or n_points < 2:
         raise ValueError(f"n_points must be an int >= 2, got {n_points!r}")
-    path = Path(path)
-    suffix = path.suffix.lstrip(".").lower()
-    if suffix not in ("png", "pdf", "svg"):
-        raise ValueError(f"figure path {path} must end in .png, .pdf or .svg")
+    path, suffix = _figure_path(path)
     arena = env.config.arena
     xs = ys = np.linspace(-arena, arena, n_points)
     h = learned_value_map(classifier.predict_margin, env, xs, ys, theta)
