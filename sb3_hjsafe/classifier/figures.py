@@ -67,9 +67,17 @@ def accuracy_scatter(results: Iterable[Mapping[str, Any]], path: str | Path, tit
                     edgecolors="C0",
                     label=name,
                 )
+        # points within a few hundredths of each other get their labels stacked, one line apart, not on top
+        placed: list[tuple[float, float]] = []
         for backbone, _, x, y in points:
-            axes.annotate(backbone, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
-        axes.set(xlim=(0, 1.02), ylim=(0, 1.02), xlabel="accuracy on failure states", ylabel="accuracy on non-failure states")
+            line = sum(abs(x - px) < 0.03 and abs(y - py) < 0.03 for px, py in placed)
+            placed.append((x, y))
+            axes.annotate(backbone, (x, y), textcoords="offset points", xytext=(4, 4 - 9 * line), fontsize=7)
+        # the whole square, unless every accuracy is high: then the corner that holds them (the usual case)
+        low = min(min(p[2] for p in points), min(p[3] for p in points))
+        start = 0.0 if low < 0.5 else max(0.0, np.floor((low - 0.05) * 20) / 20)
+        limits = (start, 1.0 + 0.02 * (1.0 - start))
+        axes.set(xlim=limits, ylim=limits, xlabel="accuracy on failure states", ylabel="accuracy on non-failure states")
         axes.set_aspect("equal")
         axes.legend(loc="lower left", fontsize=8)
         if title:
