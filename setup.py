@@ -24,8 +24,11 @@ extras = {
 
 setup(
     name="sb3_hjsafe",
-    packages=[package for package in find_packages() if package.startswith("sb3_hjsafe")],
-    package_data={"sb3_hjsafe": ["py.typed", "version.txt"]},
+    # The hyperparameter files stay in the top-level zoo_configs/ folder of the repository and are installed as the
+    # package data sb3_hjsafe/zoo_configs/ (found by sb3_hjsafe.zoo.config.config_dir).
+    packages=[package for package in find_packages() if package.startswith("sb3_hjsafe")] + ["sb3_hjsafe.zoo_configs"],
+    package_dir={"sb3_hjsafe.zoo_configs": "zoo_configs"},
+    package_data={"sb3_hjsafe": ["py.typed", "version.txt"], "sb3_hjsafe.zoo_configs": ["*.yml", "**/*.yml"]},
     install_requires=[
         "stable_baselines3>=2.4,<3",
         "gymnasium>=1.0,<1.5",

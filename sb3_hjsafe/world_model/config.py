@@ -17,9 +17,10 @@ from typing import Any
 import yaml
 
 from sb3_hjsafe.wrappers.latent import LATENT_DTYPES
+from sb3_hjsafe.zoo.config import config_dir, find_config
 
-#: where ``sb3-hjsafe train-wm`` finds its default YAML file
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "zoo_configs" / "world_model.yml"
+#: the default YAML file of ``sb3-hjsafe train-wm``, in the folder of shipped configs
+DEFAULT_CONFIG_NAME = "world_model.yml"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -256,9 +257,7 @@ def load_config(config: str | Path | Mapping[str, Any] | WorldModelConfig | None
     if isinstance(config, WorldModelConfig):
         return dataclasses.replace(config, **overrides) if overrides else config
     if config is None or isinstance(config, str | Path):
-        path = Path(config) if config is not None else DEFAULT_CONFIG
-        if not path.is_file():
-            raise FileNotFoundError(f"no world-model config file at {path}")
+        path = find_config(config if config is not None else config_dir() / DEFAULT_CONFIG_NAME)
         try:
             values = yaml.safe_load(path.read_text()) or {}
         except yaml.YAMLError as error:

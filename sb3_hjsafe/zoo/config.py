@@ -2,11 +2,15 @@
 
 Files are read with ``yaml.safe_load`` and nothing in them is evaluated: ``policy_kwargs`` and ``env_kwargs``
 are mappings, schedules are written ``lin_<start>`` (linear decay to 0, as in the zoo).
+
+The shipped files live in the repository's top-level ``zoo_configs/`` folder, which the wheel installs as the
+package data ``sb3_hjsafe/zoo_configs/``; :func:`config_dir` finds either.
 """
 
 from __future__ import annotations
 
 import difflib
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -16,15 +20,49 @@ from stable_baselines3.common.utils import LinearSchedule
 #: Keys the zoo reads itself; the rest go to the algorithm's constructor.
 RUN_KEYS = ("n_timesteps", "policy", "n_envs", "env_kwargs", "noise_type", "noise_std")
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "zoo_configs"
+
+def config_dir() -> Path:
+    """The folder of the shipped hyperparameter files (``hjdqn.yml``, ``world_model.yml``, ``dubins/...``).
+
+    An installed wheel holds them as package data (``sb3_hjsafe/zoo_configs/``); an editable install of a
+    checkout reads the repository's ``zoo_configs/`` folder.
+
+    :raises FileNotFoundError: if neither exists (an installation without its package data).
+    """
+    installed = Path(str(resources.files("sb3_hjsafe") / "zoo_configs"))
+    checkout = Path(__file__).resolve().parents[2] / "zoo_configs"
+    for folder in (installed, checkout):
+        if folder.is_dir():
+            return folder
+    raise FileNotFoundError(
+        f"the hyperparameter files of sb3_hjsafe are missing: neither {installed} (package data) nor {checkout} "
+        "(a checkout) exists; reinstall the package, or pass a YAML file explicitly"
+    )
+
+
+def find_config(config: str | Path) -> Path:
+    """A YAML file given by path: the file itself if it exists, else the shipped file of that relative name.
+
+    ``zoo_configs/dubins/hjdqn_dinov2_cls.yml`` (a checkout's path) and ``dubins/hjdqn_dinov2_cls.yml`` both name
+    the shipped file outside a checkout too.
+
+    :raises FileNotFoundError: naming both places looked at.
+    """
+    path = Path(config)
+    if path.is_file():
+        return path
+    if not path.is_absolute():
+        parts = path.parts[1:] if path.parts[:1] == ("zoo_configs",) else path.parts
+        shipped = config_dir().joinpath(*parts)
+        if shipped.is_file():
+            return shipped
+        raise FileNotFoundError(f"no hyperparameter file at {path}, nor {shipped} among the shipped configs")
+    raise FileNotFoundError(f"no hyperparameter file at {path}")
 
 
 def config_path(algo: str, config: str | Path | None = None) -> Path:
-    """The YAML file for ``algo``: ``config`` if given, else ``zoo_configs/<algo>.yml`` of this package."""
-    path = Path(config) if config is not None else CONFIG_DIR / f"{algo.lower()}.yml"
-    if not path.is_file():
-        raise FileNotFoundError(f"no hyperparameter file at {path}")
-    return path
+    """The YAML file for ``algo``: ``config`` if given (see :func:`find_config`), else :func:`config_dir`'s ``<algo>.yml``."""
+    return find_config(config if config is not None else config_dir() / f"{algo.lower()}.yml")
 
 
 def load_hyperparameters(path: str | Path, env_id: str) -> dict[str, Any]:
