@@ -4,16 +4,16 @@ sb3_hjsafe/DubinsCar-v0:
   policy: CnnPolicy
   # The registry's scratch_cnn (stride-2 convolutions, a linear projection of the whole map, LayerNorm) trained
   # end to end with the critic: the paper's "Scratch" encoder in CNN form. The flattened map keeps where the car
-  # is and where its nose points; a keypoint CNN (zoo_configs/dubins/hjdqn_keypoint_cnn.yml) learned the BRS less
-  # well (IoU 0.84 vs 0.90) and did not lower the violations.
+  # is and where its nose points; a keypoint CNN (zoo_configs/dubins/hjdqn_keypoint_cnn.yml) did worse.
+  # Results of both: docs/results/dubins.md.
   backbone: scratch_cnn
   finetune: true
   backbone_lr: 0.0005
   policy_kwargs:
     net_arch: [256, 256]
-    # LeakyReLU, not SB3's ReLU: in one ReLU run every unit of the critic's first layer died within 10,000 steps
-    # (the frames differ only where the car is, so all units see nearly the same input and die together), the
-    # encoder got no gradient after that, and the critic stayed constant (BRS IoU 0).
+    # LeakyReLU, not SB3's ReLU: the frames differ only where the car is, so all units of the critic's first layer
+    # see nearly the same input and can die together; the encoder then gets no gradient and the critic stays
+    # constant. What happened with ReLU: docs/notes/quickstart_encoder.md.
     activation_fn: LeakyReLU
   n_envs: 4
   # Training episodes start anywhere (also inside hazards) and go on through failures, so the critic sees the

@@ -1,6 +1,7 @@
 # HJDQN on a frozen EfficientNet-Lite0 (ImageNet weights shipped in a PyPI package), Dubins images at 64 px.
 # The backbone runs once per environment step (encode once) and the replay buffer holds its 1280-d latents, so a
-# gradient step costs ~2 ms: two per environment step are affordable here, unlike for a CNN trained from pixels.
+# gradient step is the head alone (docs/results/speed.md): two per environment step are affordable here, unlike
+# for a CNN trained from pixels.
 sb3_hjsafe/DubinsCar-v0:
   n_timesteps: 60000
   policy: CnnPolicy
