@@ -1,5 +1,5 @@
-"""The ``sb3-hjsafe`` command (also ``python -m sb3_hjsafe``): quickstart, train, evaluate, brs, collect, train-classifier,
-train-wm."""
+"""The ``sb3-hjsafe`` command (also ``python -m sb3_hjsafe``): quickstart, train, evaluate, report, probe-report, brs,
+collect, train-classifier, train-wm."""
 
 from __future__ import annotations
 

@@ -58,8 +58,8 @@ class DubinsConfig:
     nose_radius: float = 0.15
     nose_offset: float = 0.45
     """Heading marker: a disc of ``nose_radius`` drawn ``nose_offset`` ahead of the body, so theta is visible.
-    The heading is what an image critic struggles to see (``benchmarks/probe_action_gap.py``); this marker is
-    larger than the first one (0.25 / 0.12), which gave a slightly worse Q error in that probe (0.262 vs 0.247)."""
+    The heading is what an image critic struggles to see (``benchmarks/probe_action_gap.py``, which compares this
+    marker with a smaller one; results in ``docs/results/dubins.md``)."""
     extra: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:

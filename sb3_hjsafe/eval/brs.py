@@ -243,7 +243,7 @@ class GroundTruthCritic:
     turns only). Wrap it like any trained critic: ``ShieldedPolicy(DubinsPID(env), GroundTruthCritic(env, truth))``.
 
     :param env: the (single, not vectorized) Dubins environment it shields.
-    :param truth: the solved values (default: solved now for ``env``'s geometry, ~10 s).
+    :param truth: the solved values (default: solved now for ``env``'s geometry).
     """
 
     def __init__(self, env: Any, truth: DubinsBRS | None = None) -> None:
