@@ -84,3 +84,17 @@ def test_installed_wheel_trains_with_the_default_config(wheel, tmp_path):
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     assert (elsewhere / "run" / "model.zip").is_file()
+
+
+def test_relative_config_paths_name_the_shipped_files_from_any_folder(tmp_path, monkeypatch):
+    from sb3_hjsafe.zoo.config import config_dir, find_config
+
+    monkeypatch.chdir(tmp_path)
+    shipped = config_dir() / "dubins" / "hjdqn_dinov2_cls.yml"
+    assert find_config("zoo_configs/dubins/hjdqn_dinov2_cls.yml") == shipped
+    assert find_config("dubins/hjdqn_dinov2_cls.yml") == shipped
+    (tmp_path / "dubins").mkdir()
+    (tmp_path / "dubins" / "hjdqn_dinov2_cls.yml").write_text("default: {}\n")
+    assert find_config("dubins/hjdqn_dinov2_cls.yml") == Path("dubins/hjdqn_dinov2_cls.yml")  # a local file wins
+    with pytest.raises(FileNotFoundError, match=r"nor .* among the shipped configs"):
+        find_config("dubins/no_such_file.yml")
