@@ -10,10 +10,6 @@ import sb3_hjsafe  # noqa: F401  (registers the environments)
 
 th.set_num_threads(2)
 
-#: Small images keep CNN tests fast; 40 px is the smallest size SB3's NatureCNN accepts with margin.
-SMALL_IMAGE = 40
-TINY_CNN = {"features_extractor_kwargs": {"features_dim": 16}, "net_arch": [16]}
-
 
 @pytest.fixture(scope="module")
 def one_thread():

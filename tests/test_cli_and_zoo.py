@@ -4,7 +4,7 @@ import sys
 
 import pytest
 import yaml
-from conftest import SMALL_IMAGE
+from helpers import SMALL_IMAGE
 
 from sb3_hjsafe.cli import main
 from sb3_hjsafe.common.algorithms import get_algorithm, load_safety_model
