@@ -4,7 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from conftest import SMALL_IMAGE, TINY_CNN
+from helpers import SMALL_IMAGE, TINY_CNN
 from stable_baselines3 import DDPG, DQN
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.env_util import make_vec_env
@@ -131,10 +131,23 @@ def test_data_collection_matches_the_sb3_parent(cls, parent, env_id):
     np.testing.assert_array_equal(hj.replay_buffer.actions[:n], base.replay_buffer.actions[:n])
 
 
-def test_progress_bar_and_three_envs():
-    model = make(HJDQN, "sb3_hjsafe/DubinsCar-v0", n_envs=3)
+def test_progress_bar_and_three_envs(capsys):
+    env_id = "sb3_hjsafe/DubinsCar-v0"
+    model = make(
+        HJDQN, env_id, n_envs=3, env_kwargs={"proprio": True}, policy="MultiInputPolicy", learning_starts=60, train_freq=1
+    )
     model.learn(90, progress_bar=True)
-    assert model.num_timesteps >= 90
+    assert model.num_timesteps == 90 and model._n_updates > 0
+    assert "90/90" in capsys.readouterr().out  # the bar ran to its end
+    # 30 steps of each of the three envs, each its own trajectory, with the true margins of its states
+    buffer = model.replay_buffer
+    assert buffer.pos == 30 and buffer.margins.shape[1] == 3
+    proprio = buffer.observations["proprio"][:30]
+    assert len({tuple(proprio[0, e]) for e in range(3)}) == 3
+    ref = gym.make(env_id).unwrapped
+    np.testing.assert_allclose(buffer.margins[:30], ref.margin(proprio[..., 0], proprio[..., 1]), atol=1e-5)
+    next_proprio = buffer.next_observations["proprio"][:30]
+    np.testing.assert_allclose(buffer.next_margins[:30], ref.margin(next_proprio[..., 0], next_proprio[..., 1]), atol=1e-5)
 
 
 def test_missing_margin_key_is_a_clear_error():

@@ -1,4 +1,15 @@
-"""Replay buffers that keep the safety margins ``h(s)`` and ``h(s')`` of every transition."""
+"""Replay buffers that keep the safety margins ``h(s)`` and ``h(s')`` of every transition.
+
+``add`` and ``extend`` take the margins as keyword arguments, beside SB3's own arguments::
+
+    buffer.add(obs, next_obs, action, reward, done, infos, margins=h_s, next_margins=h_next)
+    buffer.extend(observations, next_observations, actions, rewards, dones, infos, margins=hs, next_margins=h_nexts)
+
+A transition added without them (SB3 code that knows nothing of margins) is stored with ``NaN`` margins, which
+mark it as unknown: sampling it raises a ``ValueError``, so that no reach-avoid target is ever computed from a
+made-up margin. HJDQN and HJDDPG add the transitions they collect with their margins (see
+:mod:`sb3_hjsafe.common.hj_mixin`).
+"""
 
 from __future__ import annotations
 
@@ -25,37 +36,88 @@ class MarginReplayBufferSamples(NamedTuple):
 
 
 class MarginStorage:
-    """Margin arrays beside SB3's replay storage.
+    """Margin arrays beside SB3's replay storage, written by ``add`` at the position of the transition.
 
-    The algorithm stages the margins of a step with :meth:`stage_margins` right before SB3's ``add`` (whose
-    signature is fixed), and ``add`` stores them at the same position as the transition.
+    SB3's off-policy algorithms call ``add`` with a fixed signature; an algorithm that knows the margins of the
+    step it is about to store hands them over first with :meth:`stage_margins`, and the next ``add`` that gets
+    no margins of its own stores them.
     """
 
     buffer_size: int
     n_envs: int
     pos: int
+    full: bool
     device: th.device
 
     def _init_margins(self) -> None:
-        self.margins = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
-        self.next_margins = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
+        self.margins = np.full((self.buffer_size, self.n_envs), np.nan, dtype=np.float32)
+        self.next_margins = np.full((self.buffer_size, self.n_envs), np.nan, dtype=np.float32)
         self._staged: tuple[np.ndarray, np.ndarray] | None = None
 
     def stage_margins(self, margins: np.ndarray, next_margins: np.ndarray) -> None:
-        """Margins ``h(s)`` and ``h(s')`` (shape ``(n_envs,)``) of the transitions the next ``add`` stores."""
-        self._staged = (np.asarray(margins, dtype=np.float32), np.asarray(next_margins, dtype=np.float32))
+        """Margins ``h(s)`` and ``h(s')`` (shape ``(n_envs,)``) of the transitions the next ``add`` stores.
 
-    def _store_staged(self) -> None:
-        if self._staged is None:
-            raise RuntimeError("a margin replay buffer got a transition without margins: call stage_margins() first")
-        self.margins[self.pos], self.next_margins[self.pos] = self._staged
+        :param margins: ``h(s)`` of each environment's transition.
+        :param next_margins: ``h(s')`` of each environment's transition.
+        """
+        self._staged = (self._margin_row("margins", margins), self._margin_row("next_margins", next_margins))
+
+    def _margin_row(self, name: str, values: Any) -> np.ndarray:
+        row = np.asarray(values, dtype=np.float32)
+        if row.size != self.n_envs:
+            raise ValueError(f"{name} must hold one margin per environment ({self.n_envs}), got an array of shape {row.shape}")
+        row = row.reshape(self.n_envs)
+        if not np.isfinite(row).all():
+            raise ValueError(f"{name} must be finite, got {row.tolist()}")
+        return row
+
+    def _store_margins(self, margins: Any, next_margins: Any) -> None:
+        """Write the margins of the transition ``add`` is storing at ``self.pos`` (before SB3 moves ``pos``)."""
+        if (margins is None) != (next_margins is None):
+            given, missing = ("margins", "next_margins") if next_margins is None else ("next_margins", "margins")
+            raise ValueError(f"add() got {given} without {missing}: pass both h(s) and h(s'), or neither")
+        if margins is not None:
+            row, next_row = self._margin_row("margins", margins), self._margin_row("next_margins", next_margins)
+        elif self._staged is not None:
+            row, next_row = self._staged
+        else:  # unknown: sampling this transition is refused
+            row = next_row = np.full(self.n_envs, np.nan, dtype=np.float32)
+        self.margins[self.pos], self.next_margins[self.pos] = row, next_row
         self._staged = None
 
-    def _margin_tensors(self, batch_inds: np.ndarray, env_indices: np.ndarray) -> tuple[th.Tensor, th.Tensor]:
-        def pick(array: np.ndarray) -> th.Tensor:
-            return th.as_tensor(array[batch_inds, env_indices].reshape(-1, 1), device=self.device)
+    def extend(self, *args: Any, margins: Any = None, next_margins: Any = None, **kwargs: Any) -> None:
+        """Add a batch of transitions: SB3's ``extend``, with their margins.
 
-        return pick(self.margins), pick(self.next_margins)
+        :param args: SB3's ``add`` arguments, each with the batch on its first axis.
+        :param margins: ``h(s)`` of each transition, shape ``(batch, n_envs)``; ``None`` (with ``next_margins``):
+            the transitions are stored without margins, and sampling them raises a ``ValueError``.
+        :param next_margins: ``h(s')`` of each transition, shape ``(batch, n_envs)``.
+        :param kwargs: ignored, as SB3's ``extend`` does.
+        """
+        if margins is None and next_margins is None:
+            for data in zip(*args, strict=True):
+                self.add(*data)  # type: ignore[attr-defined]
+            return
+        if margins is None or next_margins is None:
+            raise ValueError("extend() got only one of margins and next_margins: pass both h(s) and h(s'), or neither")
+        for transition, row, next_row in zip(zip(*args, strict=True), margins, next_margins, strict=True):
+            self.add(*transition, margins=row, next_margins=next_row)  # type: ignore[attr-defined]
+
+    def _margin_tensors(self, batch_inds: np.ndarray, env_indices: np.ndarray) -> tuple[th.Tensor, th.Tensor]:
+        margins, next_margins = self.margins[batch_inds, env_indices], self.next_margins[batch_inds, env_indices]
+        if np.isnan(margins).any() or np.isnan(next_margins).any():
+            size = (self.buffer_size if self.full else self.pos) * self.n_envs
+            unknown = int(np.isnan(self.margins).sum()) - (self.buffer_size * self.n_envs - size)
+            raise ValueError(
+                f"sampled transitions that have no safety margins ({unknown} of the {size} stored transitions were "
+                "added without them): the reach-avoid target needs h(s) and h(s') of every transition. Pass them to "
+                "add(..., margins=, next_margins=) or extend(..., margins=, next_margins=)"
+            )
+
+        def as_tensor(array: np.ndarray) -> th.Tensor:
+            return th.as_tensor(array.reshape(-1, 1), device=self.device)
+
+        return as_tensor(margins), as_tensor(next_margins)
 
 
 class MarginReplayBuffer(MarginStorage, ReplayBuffer):
@@ -65,9 +127,32 @@ class MarginReplayBuffer(MarginStorage, ReplayBuffer):
         super().__init__(*args, **kwargs)
         self._init_margins()
 
-    def add(self, *args: Any, **kwargs: Any) -> None:
-        self._store_staged()
-        super().add(*args, **kwargs)
+    def add(  # type: ignore[override]
+        self,
+        obs: Any,
+        next_obs: Any,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+        *,
+        margins: Any = None,
+        next_margins: Any = None,
+    ) -> None:
+        """SB3's ``add``, with the margins of the transitions.
+
+        :param obs: the observations ``s``.
+        :param next_obs: the next observations ``s'``.
+        :param action: the actions.
+        :param reward: the rewards.
+        :param done: the termination flags.
+        :param infos: the infos of the step.
+        :param margins: ``h(s)``, one per environment; ``None`` (with ``next_margins``): those handed over by
+            :meth:`stage_margins`, or none at all (``NaN``, refused when sampled).
+        :param next_margins: ``h(s')``, one per environment.
+        """
+        self._store_margins(margins, next_margins)
+        super().add(obs, next_obs, action, reward, done, infos)
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> MarginReplayBufferSamples:  # type: ignore[override]
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
@@ -97,9 +182,32 @@ class MarginDictReplayBuffer(MarginStorage, DictReplayBuffer):
         super().__init__(*args, **kwargs)
         self._init_margins()
 
-    def add(self, *args: Any, **kwargs: Any) -> None:  # type: ignore[override]
-        self._store_staged()
-        super().add(*args, **kwargs)
+    def add(  # type: ignore[override]
+        self,
+        obs: Any,
+        next_obs: Any,
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+        *,
+        margins: Any = None,
+        next_margins: Any = None,
+    ) -> None:
+        """SB3's ``add``, with the margins of the transitions.
+
+        :param obs: the observations ``s``.
+        :param next_obs: the next observations ``s'``.
+        :param action: the actions.
+        :param reward: the rewards.
+        :param done: the termination flags.
+        :param infos: the infos of the step.
+        :param margins: ``h(s)``, one per environment; ``None`` (with ``next_margins``): those handed over by
+            :meth:`stage_margins`, or none at all (``NaN``, refused when sampled).
+        :param next_margins: ``h(s')``, one per environment.
+        """
+        self._store_margins(margins, next_margins)
+        super().add(obs, next_obs, action, reward, done, infos)
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> MarginReplayBufferSamples:  # type: ignore[override]
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))

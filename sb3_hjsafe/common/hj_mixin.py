@@ -1,6 +1,9 @@
 """What HJDQN and HJDDPG add to their SB3 parents, written once.
 
-* the margins ``h(s)``, ``h(s')`` of every transition go into the replay buffer beside it;
+* the margins ``h(s)``, ``h(s')`` of every transition go into the replay buffer beside it; a margin function
+  sees the observation SB3 stores (the original one under ``VecNormalize``);
+* the margin of the state the agent is in is saved with the model, so that ``load(..., force_reset=False)``
+  continues with it;
 * the reach-avoid target replaces the reward target (one call, :meth:`HJMixin.hj_target`);
 * the discount follows an optional :class:`~sb3_hjsafe.common.reach_avoid.GammaSchedule`;
 * the logger records the discount and the fraction of sampled states inside the failure set.
@@ -8,21 +11,27 @@
 
 from __future__ import annotations
 
+import io
 import math
+import pathlib
+from collections.abc import Callable
 from copy import deepcopy
-from typing import Any
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_hjsafe.common.buffers import MarginDictReplayBuffer, MarginReplayBuffer, MarginReplayBufferSamples, MarginStorage
 from sb3_hjsafe.common.margins import CallableMargin, MarginFn, MarginSource, check_finite_margins, make_margin_source
 from sb3_hjsafe.common.reach_avoid import GammaSchedule, reach_avoid_target
 from sb3_hjsafe.common.torch_layers import resolve_class_names
+
+SelfHJMixin = TypeVar("SelfHJMixin", bound="HJMixin")
 
 
 class HJMixin:
@@ -39,7 +48,12 @@ class HJMixin:
     _n_updates: int
     _last_obs: Any
     _vec_normalize_env: VecNormalize | None
+    _last_original_obs: Any
+    replay_buffer_kwargs: dict[str, Any]
     logger: Logger
+
+    #: entries the parent algorithm adds to ``policy_kwargs`` when they are missing (DDPG: ``n_critics=1``)
+    _policy_kwargs_defaults: ClassVar[dict[str, Any]] = {}
 
     def _init_hj(
         self,
@@ -59,9 +73,23 @@ class HJMixin:
 
     def _setup_margin_buffer(self) -> None:
         """Pick the margin-keeping replay buffer (call before the parent's ``_setup_model``)."""
-        if self.n_steps != 1:
-            raise ValueError(f"n_steps={self.n_steps}: the reach-avoid target is one-step; use n_steps=1")
+        if self.n_steps != 1 or "n_steps" in (self.replay_buffer_kwargs or {}):
+            n_steps = self.n_steps if self.n_steps != 1 else self.replay_buffer_kwargs["n_steps"]
+            raise ValueError(
+                f"n_steps={n_steps}: the reach-avoid target is one-step (y = (1 - gamma) h(s) + gamma min(h(s), V(s'))), "
+                "n-step returns do not apply to it; use n_steps=1"
+            )
         self.policy_kwargs = resolve_class_names(self.policy_kwargs) or {}
+        refused = {
+            HerReplayBuffer: "HER relabels goals and recomputes rewards, never the margins h(s), h(s') of the target",
+            NStepReplayBuffer: "the reach-avoid target is one-step: n-step returns do not apply to it",
+        }
+        for buffer_class, reason in refused.items():
+            if self.replay_buffer_class is not None and issubclass(self.replay_buffer_class, buffer_class):
+                raise ValueError(
+                    f"replay_buffer_class={self.replay_buffer_class.__name__} is not supported: {reason}. Leave "
+                    "replay_buffer_class=None for the margin buffers of sb3_hjsafe.common.buffers"
+                )
         if self.replay_buffer_class is None:
             is_dict = isinstance(self.observation_space, spaces.Dict)
             self.replay_buffer_class = MarginDictReplayBuffer if is_dict else MarginReplayBuffer
@@ -74,8 +102,58 @@ class HJMixin:
             self.gamma = self.gamma_schedule(0)
         self.margin_source.bind(self)  # a failure classifier checks it was trained on this model's backbone
 
-    def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_current_margins"]  # type: ignore[misc]
+    @classmethod
+    def load(
+        cls: type[SelfHJMixin],
+        path: Any,
+        env: Any = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfHJMixin:
+        """SB3's ``load``; ``policy_kwargs`` given to check against the saved ones are completed as at construction.
+
+        The model stores its ``policy_kwargs`` with class names resolved and the parent's defaults filled in
+        (DDPG's ``n_critics=1``), without changing the caller's dict: the same dict is completed here before SB3
+        compares it with the saved one.
+
+        :param path: the saved model (path or file-like).
+        :param env: the environment to run it on; ``None`` to only predict.
+        :param device: device to load it on.
+        :param custom_objects: saved objects to replace instead of unpickling them.
+        :param print_system_info: print the system info saved with the model and the current one.
+        :param force_reset: reset ``env`` before training (``False`` continues from the saved last observation and
+            its margin).
+        :param kwargs: attributes to set on the loaded model.
+        """
+        if kwargs.get("policy_kwargs") is not None:
+            kwargs["policy_kwargs"] = {**cls._policy_kwargs_defaults, **(resolve_class_names(kwargs["policy_kwargs"]) or {})}
+        return super().load(  # type: ignore[misc]
+            path, env, device, custom_objects, print_system_info, force_reset, **kwargs
+        )
+
+    def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
+        """SB3's ``load_replay_buffer``, refusing a buffer that keeps no margins (the current buffer then stays).
+
+        :param path: the pickled replay buffer (from ``save_replay_buffer`` of an HJDQN / HJDDPG model).
+        :param truncate_last_traj: as in SB3 (``HerReplayBuffer`` only).
+        """
+        previous = self.replay_buffer
+        try:
+            super().load_replay_buffer(path, truncate_last_traj)  # type: ignore[misc]
+        except AssertionError:  # SB3 asserts that it unpickled a ReplayBuffer; the reason is given below
+            pass
+        loaded = self.replay_buffer
+        if not isinstance(loaded, MarginStorage):
+            self.replay_buffer = previous
+            raise TypeError(
+                f"{path} holds a {type(loaded).__name__}, which keeps no safety margins: {type(self).__name__} trains on "
+                "the margins h(s), h(s') stored with each transition. Load a buffer saved by an HJDQN/HJDDPG model's "
+                "save_replay_buffer, or copy the transitions into model.replay_buffer with "
+                "extend(..., margins=..., next_margins=...)"
+            )
 
     # ------------------------------------------------------------------ collecting margins
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
@@ -83,7 +161,9 @@ class HJMixin:
         result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]
         if self._last_obs is not previous_obs or self._current_margins is None:
             assert self.env is not None  # set by _setup_learn
-            margins = self.margin_source.reset_margins(self._last_obs, self.env.unwrapped.reset_infos)
+            # SB3 keeps the original observation beside the normalized one under VecNormalize
+            raw_obs = self._last_obs if self._vec_normalize_env is None else self._last_original_obs
+            margins = self.margin_source.reset_margins(raw_obs, self.env.unwrapped.reset_infos)
             self._current_margins = self._checked(margins, allow_nan=True)
         return result
 
@@ -97,9 +177,15 @@ class HJMixin:
         infos: list[dict[str, Any]],
     ) -> None:
         assert isinstance(replay_buffer, MarginStorage) and self._current_margins is not None and self.env is not None
-        original_reward = self._vec_normalize_env.get_original_reward() if self._vec_normalize_env is not None else reward
+        # Margins are those of the observations and rewards SB3 stores: the original ones under VecNormalize.
+        normalizer = self._vec_normalize_env
+        original_reward = normalizer.get_original_reward() if normalizer is not None else reward
+        raw_obs = normalizer.get_original_obs() if normalizer is not None else new_obs
+        unnormalize = normalizer.unnormalize_obs if normalizer is not None else None
         next_obs = (
-            _with_terminal_observations(new_obs, dones, infos) if isinstance(self.margin_source, CallableMargin) else new_obs
+            _with_terminal_observations(raw_obs, dones, infos, unnormalize)
+            if isinstance(self.margin_source, CallableMargin)
+            else raw_obs
         )
         next_margins = self._checked(self.margin_source.step_margins(next_obs, original_reward, infos))
         margins = np.where(np.isnan(self._current_margins), next_margins, self._current_margins)
@@ -108,7 +194,7 @@ class HJMixin:
         # The agent is now in the returned states, or in the first states of new episodes where one ended.
         current = next_margins.copy()
         if np.any(dones):
-            reset = self._checked(self.margin_source.reset_margins(new_obs, self.env.unwrapped.reset_infos), allow_nan=True)
+            reset = self._checked(self.margin_source.reset_margins(raw_obs, self.env.unwrapped.reset_infos), allow_nan=True)
             current[dones] = reset[dones]
         self._current_margins = current
 
@@ -131,8 +217,16 @@ class HJMixin:
         self.logger.record("train/unsafe_fraction", float(np.mean(unsafe_fractions)))
 
 
-def _with_terminal_observations(new_obs: Any, dones: np.ndarray, infos: list[dict[str, Any]]) -> Any:
-    """``new_obs`` with the terminal observation in place of the reset one for each finished episode."""
+def _with_terminal_observations(
+    new_obs: Any, dones: np.ndarray, infos: list[dict[str, Any]], unnormalize: Callable[[Any], Any] | None = None
+) -> Any:
+    """``new_obs`` with the terminal observation in place of the reset one for each finished episode.
+
+    :param new_obs: the observations a step returned (reset ones for finished episodes).
+    :param dones: which episodes finished.
+    :param infos: the infos of the step (``terminal_observation``).
+    :param unnormalize: maps a terminal observation back to the original one (``VecNormalize`` normalizes them).
+    """
     if not np.any(dones):
         return new_obs
     next_obs = deepcopy(new_obs)
@@ -140,6 +234,8 @@ def _with_terminal_observations(new_obs: Any, dones: np.ndarray, infos: list[dic
         terminal = infos[index].get("terminal_observation")
         if terminal is None:
             continue
+        if unnormalize is not None:
+            terminal = unnormalize(terminal)
         if isinstance(next_obs, dict):
             for key in next_obs:
                 next_obs[key][index] = terminal[key]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 import numpy as np
 import torch as th
@@ -63,6 +63,8 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
     :param kwargs: the keyword arguments of :class:`~stable_baselines3.DDPG`.
     """
 
+    _policy_kwargs_defaults: ClassVar[dict[str, Any]] = {"n_critics": 1}  # DDPG's single critic
+
     def __init__(
         self,
         policy: str | type[TD3Policy],
@@ -83,7 +85,8 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
         self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale)
         self._init_backbone(backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype)
         if kwargs.get("policy_kwargs") is not None:
-            # DDPG writes n_critics into policy_kwargs: a copy keeps the caller's dict (often reused) unchanged.
+            # DDPG writes n_critics into policy_kwargs: a copy keeps the caller's dict (often reused) unchanged, and
+            # load() completes a dict given to check against the saved one the same way.
             kwargs["policy_kwargs"] = dict(kwargs["policy_kwargs"])
         super().__init__(policy, env, **kwargs)
 
