@@ -1,7 +1,7 @@
 """Shield decision latency per step and model size per backbone: the paper's Table "Inference time and model size".
 
 One decision is what a deployed filter does each control step, at batch 1: a raw uint8 Dubins frame (as the
-environment returns it, channel last) -> :meth:`~sb3_hjsafe.filters.SafetyFilter.decide`, which encodes it with
+environment returns it, channel last) -> :meth:`~sb3_hjsafe.shield.SafetyFilter.decide`, which encodes it with
 the frozen backbone (resize, value range, mean/std, network), evaluates the HJDQN ``Q`` of every action and
 switches to ``argmax_a Q`` when ``Q(z, a_nom) < tau``. The target is 20 ms (50 Hz) for a DINOv2-S CLS filter at
 112 px on these 2 CPU cores.
@@ -66,7 +66,7 @@ from benchmarks.common import RESULTS, save
 from sb3_hjsafe import HJDQN
 from sb3_hjsafe.backbones import Backbone, WeightsUnavailableError
 from sb3_hjsafe.common.utils import write_text_atomic
-from sb3_hjsafe.filters import SafetyFilter
+from sb3_hjsafe.shield import SafetyFilter
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
 #: name -> backbone_kwargs of HJDQN: the default size and resolution, the offline weights where they exist

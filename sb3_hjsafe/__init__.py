@@ -9,10 +9,10 @@ from pathlib import Path
 
 from sb3_hjsafe.common.reach_avoid import GammaSchedule, reach_avoid_target
 from sb3_hjsafe.envs import DubinsCarEnv, DubinsPID, register_envs
-from sb3_hjsafe.filters import SafetyFilter
 from sb3_hjsafe.hj_ddpg import HJDDPG
 from sb3_hjsafe.hj_dqn import HJDQN
-from sb3_hjsafe.wrappers import SafetyShieldWrapper, ShieldedPolicy
+from sb3_hjsafe.shield import SafetyFilter, ShieldedPolicy
+from sb3_hjsafe.wrappers import SafetyShieldWrapper
 
 register_envs()
 

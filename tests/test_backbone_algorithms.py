@@ -179,7 +179,8 @@ def test_one_backbone_module_is_shared():
     frozen = make(HJDDPG, "sb3_hjsafe/DubinsCarContinuous-v0")
     # A frozen backbone is not in the networks at all: they read the latents the env wrapper computed with it.
     assert not backbones_in(frozen.policy) and isinstance(frozen.actor.features_extractor, LatentExtractor)
-    assert isinstance(frozen.env, LatentVecEnv) and frozen.env.backbone is frozen.backbone
+    assert isinstance(frozen.env, LatentVecEnv) and frozen.env.encoder is frozen.latent_encoder
+    assert frozen.latent_encoder.backbone is frozen.backbone
 
 
 def test_backbone_none_keeps_sb3_extractors():
@@ -196,14 +197,20 @@ def test_backbone_none_keeps_sb3_extractors():
 
 # ---------------------------------------------------------------------------------------------- raw observations in
 @pytest.mark.parametrize("cls, env_id", CASES)
-def test_raw_and_latent_observations_give_the_same_answers(cls, env_id):
+def test_raw_and_latent_methods_give_the_same_answers(cls, env_id):
     model = make(cls, env_id)
     model.learn(40)
     obs = raw_observations(env_id)
     latents = model.encode_observation(obs)
     assert latents.dtype == np.float16 and latents.shape == (4, 1, 16)
-    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], model.predict(latents, deterministic=True)[0])
-    np.testing.assert_array_equal(model.value(obs), model.value(latents))
+    np.testing.assert_array_equal(model.value(obs), model.latent_value(latents))
+    np.testing.assert_array_equal(model.safe_action(obs), model.latent_safe_action(latents))
+    actions = model.safe_action(obs)
+    np.testing.assert_array_equal(model.q_value(obs, actions), model.latent_q_value(latents, actions))
+    np.testing.assert_array_equal(model.encode_batch(obs.transpose(0, 3, 1, 2)), latents)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], actions)
+    with pytest.raises(ValueError, match="observation has shape"):
+        model.predict(latents)  # latents are not raw observations: nothing guesses which one it was given
     single = model.predict(obs[0], deterministic=True)[0]  # one observation, without a batch axis
     assert single.shape == model.action_space.shape
     np.testing.assert_allclose(single, model.predict(obs, deterministic=True)[0][0], rtol=1e-5)

@@ -9,16 +9,15 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnvWrapper, VecTransposeImage
 
 from sb3_hjsafe.backbones import make_backbone
-from sb3_hjsafe.wrappers.latent import (
+from sb3_hjsafe.backbones.encoding import (
     FP16_TOLERANCE,
-    LatentVecEnv,
+    LatentEncoder,
     encode_images,
-    encode_observation,
     float16_error,
-    is_latent_observation,
     latent_space_of,
     resolve_latent_dtype,
 )
+from sb3_hjsafe.wrappers.latent import LatentVecEnv
 
 IMAGE = 32
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
@@ -117,22 +116,43 @@ def test_wrapper_refuses_bad_arguments():
         latent_space_of(spaces.Dict({"rgb": spaces.Box(0, 255, (3, 8, 8), np.uint8)}), frozen(), "float16")
 
 
-def test_raw_and_latent_observations_are_told_apart():
+def test_latent_encoder_converts_raw_observations_once_and_refuses_anything_else():
     backbone = frozen()
     raw_space = spaces.Box(0, 255, (3, IMAGE, IMAGE), np.uint8)
-    latent_space = latent_space_of(raw_space, backbone, "float16")
+    encoder = LatentEncoder(backbone, raw_space, "float16")
+    assert encoder.latent_space == latent_space_of(raw_space, backbone, "float16") and not encoder.has_proprio
     image = gym.make(ENV_ID, image_size=IMAGE).reset(seed=0)[0]  # channel last, as the env returns it
-    single = encode_observation(backbone, image, raw_space, latent_space)
-    assert single.shape == (1, 16) and single.dtype == np.float16 and is_latent_observation(single, latent_space)
-    batch = encode_observation(backbone, np.stack([image, image]), raw_space, latent_space)
+    single = encoder.encode(image)
+    assert single.shape == (1, 16) and single.dtype == np.float16
+    batch = encoder.encode(np.stack([image, image]))
     assert batch.shape == (2, 1, 16)
     np.testing.assert_allclose(batch[0], single, atol=2e-3)
-    assert encode_observation(backbone, batch, raw_space, latent_space) is batch  # latents pass through
-    assert not is_latent_observation(image, latent_space)
+    np.testing.assert_array_equal(encoder.encode(image.transpose(2, 0, 1)), single)  # channel first, as SB3 stores it
+    np.testing.assert_array_equal(single, encode_images(backbone, image.transpose(2, 0, 1)[None], np.float16)[0])
+    with pytest.raises(ValueError, match=r"observation has shape \(2, 1, 16\)"):
+        encoder.encode(batch)  # latents are not raw observations: nothing guesses which one it was given
     with pytest.raises(TypeError, match="dtype float32; expected uint8"):
-        encode_observation(backbone, image.astype(np.float32), raw_space, latent_space)
+        encoder.encode(image.astype(np.float32))
     with pytest.raises(ValueError, match=r"shape \(40, 40, 3\)"):
-        encode_observation(backbone, np.zeros((40, 40, 3), np.uint8), raw_space, latent_space)
+        encoder.encode(np.zeros((40, 40, 3), np.uint8))
+    with pytest.raises(ValueError, match="resolve 'auto' first"):
+        LatentEncoder(backbone, raw_space, "auto")
+
+
+def test_latent_encoder_passes_proprioception_through_under_its_own_keys():
+    backbone = frozen()
+    raw_space = spaces.Dict(
+        {"rgb": spaces.Box(0, 255, (3, IMAGE, IMAGE), np.uint8), "joints": spaces.Box(-1, 1, (2,), np.float32)}
+    )
+    encoder, error = LatentEncoder.resolved(backbone, raw_space, "auto", image_key="rgb", proprio_key="joints")
+    assert encoder.has_proprio and encoder.latent_dtype == np.float16 and error["relative_error"] <= FP16_TOLERANCE
+    joints = np.array([0.5, -0.5], np.float32)
+    latent = encoder.encode({"rgb": np.zeros((IMAGE, IMAGE, 3), np.uint8), "joints": joints})
+    assert latent["rgb"].shape == (1, 16)
+    np.testing.assert_array_equal(encoder.proprio(latent), joints)
+    np.testing.assert_array_equal(encoder.images(latent), latent["rgb"])
+    with pytest.raises(ValueError, match="lacks key"):
+        encoder.encode({"rgb": np.zeros((IMAGE, IMAGE, 3), np.uint8)})
 
 
 def test_float16_is_chosen_only_where_lossless_enough():

@@ -45,21 +45,40 @@ class ToyWorldModel:
         return z_history[:, -1] + step[:, None, None]
 
 
+class IdentityEncoder:
+    """The toy critic's encoder: its observations are their own latents (one token of size 1)."""
+
+    latent_dtype = np.dtype(np.float32)
+    has_proprio, proprio_key = False, "proprio"
+
+    def images(self, observation):
+        return observation
+
+    def proprio(self, observation):
+        return None
+
+    def with_tokens(self, observation, tokens):
+        return tokens
+
+
 class ToyLatentCritic:
     """A critic on the toy latents: ``V(z) = z``, ``Q(z, a) = z`` and the safe action is always 2."""
 
     observation_space = spaces.Box(-10, 10, (1, 1), np.float32)
-    latent_observation_space = observation_space
     action_space = spaces.Discrete(3)
     backbone_spec = SPEC
+    latent_encoder = IdentityEncoder()
 
-    def value(self, obs):
+    def encode_batch(self, batch):
+        return batch
+
+    def latent_value(self, obs):
         return np.asarray(obs, dtype=np.float32).reshape(len(obs), -1)[:, 0]
 
-    def q_value(self, obs, actions):
-        return self.value(obs)
+    def latent_q_value(self, obs, actions):
+        return self.latent_value(obs)
 
-    def safe_action(self, obs):
+    def latent_safe_action(self, obs):
         return np.full(len(obs), 2)
 
 
@@ -174,7 +193,7 @@ def test_reported_value_is_the_critic_at_the_predicted_latent():
     actions[:, -1, 2] = 1.0
     with torch.no_grad():
         predicted = world.next_visual_tokens(z_history, actions).numpy().astype(model.latent_observation_space.dtype)
-    assert info["value"] == pytest.approx(float(model.value(predicted)[0]), abs=1e-5)
+    assert info["value"] == pytest.approx(float(model.latent_value(predicted)[0]), abs=1e-5)
 
 
 def test_closed_loop_evaluation_in_lookahead_mode():

@@ -1,20 +1,31 @@
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import SMALL_IMAGE, TINY_CNN
 from gymnasium import spaces
+from helpers import SMALL_IMAGE, TINY_CNN
 from stable_baselines3 import DQN
 
 from sb3_hjsafe import DubinsPID, SafetyFilter, SafetyShieldWrapper, ShieldedPolicy
 
 
 class LineCritic:
-    """Hand-made critic on Dubins images: Q(s, a) = (x of the car's body) - 0.1 * a, safe action always 0."""
+    """Hand-made critic on Dubins images: Q(s, a) = (x of the car's body) - 0.1 * a, safe action always 0.
+
+    It reads raw images (no encoder), channel-last as the env gives them; ``encode_batch`` counts the conversions.
+    """
 
     observation_space = spaces.Box(0, 255, (64, 64, 3), np.uint8)
+    action_space = spaces.Discrete(3)
+    latent_encoder = backbone_spec = None
 
     def __init__(self):
         self.calls = 0
+        self.encoded = 0
+
+    def encode_batch(self, batch):
+        self.encoded += 1
+        assert batch.shape[1:] == self.observation_space.shape  # the filter hands over a checked batch
+        return batch
 
     @staticmethod
     def body_column(images):
@@ -22,15 +33,15 @@ class LineCritic:
         cols = np.arange(images.shape[2])[None, None, :]
         return (blue * cols).sum(axis=(1, 2)) / np.maximum(blue.sum(axis=(1, 2)), 1)
 
-    def q_value(self, obs, actions):
+    def latent_q_value(self, obs, actions):
         self.calls += 1
         x = self.body_column(obs) / 64 * 6 - 3
         return x - 0.1 * np.asarray(actions, dtype=float).reshape(-1)
 
-    def value(self, obs):
+    def latent_value(self, obs):
         return self.body_column(obs) / 64 * 6 - 3
 
-    def safe_action(self, obs):
+    def latent_safe_action(self, obs):
         return np.zeros(len(obs), dtype=np.int64)
 
 

@@ -101,7 +101,7 @@ def write_encoder_file(backbone: Backbone, path: str | os.PathLike, spec: Mappin
 
     :param backbone: the encoder.
     :param path: the file to write (atomically).
-    :param spec: its backbone spec (``sb3_hjsafe.common.backbone_setup.make_backbone_spec``), stored beside.
+    :param spec: its backbone spec (:class:`~sb3_hjsafe.backbones.spec.BackboneSpec`), stored beside.
     :return: the path.
     """
     from safetensors.torch import save_file

@@ -6,13 +6,13 @@
 
 See :mod:`sb3_hjsafe.classifier.trainer` for training (its options: :mod:`~sb3_hjsafe.classifier.config`),
 :mod:`~sb3_hjsafe.classifier.metrics` and :mod:`~sb3_hjsafe.classifier.figures` for the paper's probing table
-and figure, and :mod:`~sb3_hjsafe.classifier.margin` for its use as the margin of an HJ model.
+and figure, and :class:`~sb3_hjsafe.classifier.ClassifierMargin` for its use as the margin of an HJ model.
 """
 
 from sb3_hjsafe.classifier.config import ClassifierConfig, config_from_entry, load_classifier_config
 from sb3_hjsafe.classifier.figures import accuracy_scatter, margin_map
+from sb3_hjsafe.classifier.head import ClassifierHead
 from sb3_hjsafe.classifier.losses import classifier_loss, gradient_penalty, hinge_loss
-from sb3_hjsafe.classifier.margin import ClassifierMargin
 from sb3_hjsafe.classifier.metrics import (
     class_accuracies,
     first_batch_correlation,
@@ -21,7 +21,7 @@ from sb3_hjsafe.classifier.metrics import (
     probe_table,
     trajectory_correlation,
 )
-from sb3_hjsafe.classifier.model import ClassifierHead, FailureClassifier
+from sb3_hjsafe.classifier.model import ClassifierMargin, FailureClassifier
 from sb3_hjsafe.classifier.trainer import ClassifierRun, build_classifier, encode_frames, train_classifier
 
 __all__ = [

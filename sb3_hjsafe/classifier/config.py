@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sb3_hjsafe.backbones.encoding import LATENT_DTYPES
+from sb3_hjsafe.classifier.head import HIDDEN
 from sb3_hjsafe.classifier.losses import ALPHA, GP_LAMBDA, GP_WEIGHT
-from sb3_hjsafe.classifier.model import HIDDEN
-from sb3_hjsafe.wrappers.latent import LATENT_DTYPES
 
 
 @dataclass

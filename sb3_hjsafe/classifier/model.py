@@ -10,8 +10,19 @@ it, in its own optimizer parameter group), or trained from scratch (a random-ini
 ``scratch_vit``, fine-tuned end to end: the paper's "Scratch").
 
 A classifier is saved as one safetensors file: the weights of the backbone and the head, with its options, its
-backbone spec (:func:`~sb3_hjsafe.common.backbone_setup.make_backbone_spec`), its training config and the
+backbone spec (:class:`~sb3_hjsafe.backbones.spec.BackboneSpec`), its training config and the
 package versions in the file's metadata. Loading rebuilds the backbone from the spec without fetching weights.
+
+As the margin source of an HJ model (``HJDQN(..., margin=classifier)``, or ``HJDDPG``; the classifier offers
+itself as one, :meth:`FailureClassifier.as_margin_source`), :class:`ClassifierMargin` receives the observation of
+every state the HJ model stores (the terminal one at the end of an episode), as SB3 keeps them:
+
+* **frozen HJ backbone**: the observations are already the backbone's latents (encoded once per step by the HJ
+  model's :class:`~sb3_hjsafe.backbones.encoding.LatentEncoder`), and only the classifier's head runs on them. The
+  classifier must then have been trained on exactly that backbone (same name, size, image size and weights):
+  another one is refused, naming both.
+* **fine-tuned HJ backbone** (of the same name, size and image size) **or SB3's own extractors**: the
+  observations are raw images, and the classifier encodes them with its own backbone.
 """
 
 from __future__ import annotations
@@ -24,22 +35,18 @@ from typing import Any
 import numpy as np
 import torch
 from gymnasium import spaces
-from stable_baselines3.common.utils import is_vectorized_observation
 from torch import nn
 
-from sb3_hjsafe.backbones import Backbone, LatentExtractor, make_backbone
-from sb3_hjsafe.backbones.weights import state_sha256
-from sb3_hjsafe.common.backbone_setup import make_backbone_spec
-from sb3_hjsafe.common.utils import atomic_path, check_observation, package_versions, read_safetensors
-from sb3_hjsafe.wrappers.latent import ENCODE_BATCH, channels_first, image_space_of, is_latent_observation
+from sb3_hjsafe.backbones import Backbone
+from sb3_hjsafe.backbones.encoding import ENCODE_BATCH, image_space_of
+from sb3_hjsafe.backbones.spec import BackboneSpec
+from sb3_hjsafe.classifier.head import HEAD_OPTIONS, HIDDEN, ClassifierHead, batched_forward, latent_space, select_inputs
+from sb3_hjsafe.common.margins import CallableMargin
+from sb3_hjsafe.common.utils import atomic_path, observation_batch, package_versions, read_safetensors
 
 #: what a classifier file says it is, in its safetensors metadata
 FILE_FORMAT = "sb3_hjsafe.failure_classifier"
 FORMAT_VERSION = 1
-#: the paper's head: d -> 512 -> 256 -> 1
-HIDDEN = (512, 256)
-#: the options of a classifier that shape its head
-HEAD_OPTIONS = ("pool", "proprio_dim", "proprio_hidden", "proprio_fusion", "hidden", "image_key", "proprio_key")
 #: constructor options saved with a classifier (everything but the backbone module)
 OPTION_NAMES = (
     "image_shape",
@@ -53,97 +60,6 @@ OPTION_NAMES = (
     "image_key",
     "proprio_key",
 )
-
-
-def latent_space(
-    n_tokens: int, embed_dim: int, proprio_size: int | None, image_key: str = "image", proprio_key: str = "proprio"
-) -> spaces.Space:
-    """The latent observation a classifier head reads: tokens ``(T, D)``, with the proprioception beside them.
-
-    :param n_tokens: tokens per image ``T``.
-    :param embed_dim: token size ``D``.
-    :param proprio_size: length of the proprioception vector, ``None`` without proprioception.
-    :param image_key: key of the tokens in the Dict space.
-    :param proprio_key: key of the proprioception in the Dict space.
-    """
-    tokens = spaces.Box(-np.inf, np.inf, (n_tokens, embed_dim), dtype=np.float32)
-    if proprio_size is None:
-        return tokens
-    return spaces.Dict({image_key: tokens, proprio_key: spaces.Box(-np.inf, np.inf, (proprio_size,), dtype=np.float32)})
-
-
-class ClassifierHead(nn.Module):
-    """``h`` on latents: :class:`~sb3_hjsafe.backbones.LatentExtractor` (pooling, proprioception) then the MLP.
-
-    :param space: the latent space (from :func:`latent_space`).
-    :param pool: ``"flatten"`` or ``"mean"`` over tokens.
-    :param proprio_dim: size of the proprioception embedding.
-    :param proprio_hidden: hidden width of the proprioception encoder.
-    :param proprio_fusion: ``"concat"`` or ``"tokens"``.
-    :param hidden: widths of the MLP's hidden layers.
-    :param image_key: key of the tokens in Dict latents.
-    :param proprio_key: key of the proprioception in Dict latents.
-    """
-
-    def __init__(
-        self,
-        space: spaces.Space,
-        *,
-        pool: str = "flatten",
-        proprio_dim: int = 16,
-        proprio_hidden: int = 64,
-        proprio_fusion: str = "concat",
-        hidden: Sequence[int] = HIDDEN,
-        image_key: str = "image",
-        proprio_key: str = "proprio",
-    ) -> None:
-        super().__init__()
-        if not (len(hidden) > 0 and all(isinstance(w, int) and not isinstance(w, bool) and w > 0 for w in hidden)):
-            raise ValueError(f"hidden must be a non-empty list of positive ints (the paper: [512, 256]), got {hidden!r}")
-        self.image_key = image_key
-        #: the latents it reads
-        self.latent_space = space
-        self.extractor = LatentExtractor(
-            space,
-            pool=pool,
-            image_key=image_key,
-            proprio_key=proprio_key,
-            proprio_dim=proprio_dim,
-            proprio_hidden=proprio_hidden,
-            proprio_fusion=proprio_fusion,
-        )
-        layers: list[nn.Module] = []
-        width = self.extractor.features_dim
-        for size in hidden:
-            layers += [nn.Linear(width, size), nn.ReLU()]
-            width = size
-        #: the MLP from ``z`` (``(B, d)``) to ``h`` (``(B,)``)
-        self.mlp = nn.Sequential(*layers, nn.Linear(width, 1), nn.Flatten(0))
-
-    @property
-    def latent_dim(self) -> int:
-        """Size ``d`` of the latent state ``z`` the MLP reads."""
-        return self.extractor.features_dim
-
-    def features(self, latents: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
-        """The latent state ``z`` ``(B, d)``: tokens pooled and fused with the proprioception embedding."""
-        return self.extractor(latents)
-
-    def forward(self, latents: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
-        """``h`` ``(B,)`` of latents (tokens ``(B, T, D)``, or a dict of them and the proprioception)."""
-        return self.mlp(self.features(latents))
-
-    def predict_margin(self, latents: Any, batch_size: int = ENCODE_BATCH) -> np.ndarray:
-        """``h`` of latents in numpy (tokens ``(T, D)`` or ``(B, T, D)`` in any float dtype, or a dict of them).
-
-        :param latents: the latents, as :class:`~sb3_hjsafe.wrappers.latent.LatentVecEnv` returns them.
-        :param batch_size: latents per forward pass.
-        :return: ``h``, shape ``(B,)`` for a batch, ``()`` for one.
-        """
-        tokens = np.asarray(latents[self.image_key] if isinstance(latents, Mapping) else latents)
-        if not np.all(np.isfinite(tokens)):
-            raise ValueError("the latents contain NaN or infinite values")
-        return _batched(self, latents, tokens.ndim == 3, batch_size, self.image_key)
 
 
 class FailureClassifier(nn.Module):
@@ -238,14 +154,18 @@ class FailureClassifier(nn.Module):
             backbone.eval()
         if backbone_kwargs is None and backbone_weights is None:
             backbone_weights = "those of the module passed in (saved with the classifier)"
-        self._spec = make_backbone_spec(backbone, dict(backbone_kwargs or {}), finetune, backbone_weights)
+        self._spec = BackboneSpec.of(backbone, backbone_kwargs, finetune, backbone_weights)
         #: the training config it was saved with (filled by :meth:`load`)
         self.config: dict[str, Any] = {}
 
     @property
-    def backbone_spec(self) -> dict[str, Any]:
+    def backbone_spec(self) -> BackboneSpec:
         """The backbone's spec, with the checksum of its current weights (fine-tuning changes them)."""
-        return {**self._spec, "sha256": state_sha256(self.backbone.state_dict())}
+        return self._spec.with_weights_of(self.backbone)
+
+    def as_margin_source(self) -> ClassifierMargin:
+        """This classifier's ``h(z)`` as the margin source of an HJ model (``HJDQN(..., margin=classifier)``)."""
+        return ClassifierMargin(self)
 
     def train(self, mode: bool = True) -> FailureClassifier:
         """Set training mode, keeping a frozen backbone in eval mode (no dropout, no BatchNorm statistics updates).
@@ -294,23 +214,29 @@ class FailureClassifier(nn.Module):
 
     # ------------------------------------------------------------------ numpy interface
     def predict_margin(self, observation: Any, batch_size: int = ENCODE_BATCH) -> np.ndarray:
-        """``h`` of raw observations or of their latents (numpy; one observation or a batch), without autograd.
+        """``h`` of raw observations (numpy; one observation or a batch), without autograd.
 
-        Raw images may be channel-last (as environments and datasets give them) or channel-first (as SB3 stores
-        them); latents are the backbone's tokens ``(T, D)`` (any float dtype), as
-        :class:`~sb3_hjsafe.wrappers.latent.LatentVecEnv` computes them: then only the head runs.
+        Images may be channel-last (as environments and datasets give them) or channel-first (as SB3 stores them).
+        For latents (the backbone's tokens, as a frozen HJ model's encoder makes them) use :meth:`latent_margin`.
 
-        :param observation: an image ``(H, W, 3)``/``(3, H, W)``, tokens ``(T, D)``, a batch of either, or a dict
-            holding one of them under ``image_key`` (and the proprioception when the classifier reads it).
+        :param observation: an image ``(H, W, 3)``/``(3, H, W)``, a batch of them, or a dict holding one of them
+            under ``image_key`` (and the proprioception when the classifier reads it).
         :param batch_size: observations per forward pass.
         :return: ``h``, shape ``(B,)`` for a batch, ``()`` for one observation.
         """
-        obs = select_inputs(observation, self.options)
-        if is_latent_observation(obs, self.latent_space, self.image_key):
-            return self.head.predict_margin(obs, batch_size)
-        obs = channels_first(obs, self.raw_space)
-        check_observation(obs, self.raw_space)  # names a wrong shape or dtype before the backbone sees it
-        return _batched(self, obs, is_vectorized_observation(obs, self.raw_space), batch_size, self.image_key)
+        batch, vectorized = observation_batch(select_inputs(observation, self.options), self.raw_space)
+        margins = batched_forward(self, batch, True, batch_size, self.image_key)
+        return margins if vectorized else margins[0]
+
+    def latent_margin(self, latents: Any, batch_size: int = ENCODE_BATCH) -> np.ndarray:
+        """``h`` of latents: the backbone's tokens ``(T, D)`` or a batch of them (any float dtype), or a dict of them
+        and the proprioception; only the head runs.
+
+        :param latents: the latents.
+        :param batch_size: latents per forward pass.
+        :return: ``h``, shape ``(B,)`` for a batch, ``()`` for one.
+        """
+        return self.head.predict_margin(select_inputs(latents, self.options), batch_size)
 
     # ------------------------------------------------------------------ saving and loading
     def save(self, path: str | Path, config: Mapping[str, Any] | None = None) -> Path:
@@ -336,7 +262,7 @@ class FailureClassifier(nn.Module):
             "format": FILE_FORMAT,
             "format_version": str(FORMAT_VERSION),
             "options": json.dumps(self.options),
-            "backbone_spec": json.dumps(self.backbone_spec),
+            "backbone_spec": json.dumps(self.backbone_spec.to_dict()),
             "config": json.dumps(dict(config or {})),
             "versions": json.dumps(package_versions()),
         }
@@ -375,77 +301,25 @@ class FailureClassifier(nn.Module):
                 f"{where} has classifier format version {metadata.get('format_version')!r}; "
                 f"this package reads {FORMAT_VERSION}"
             )
-        options, spec = json.loads(metadata["options"]), json.loads(metadata["backbone_spec"])
-        backbone = make_backbone(spec["name"], size=spec["size"], image_size=spec["image_size"], **spec["builder_kwargs"])
-        if not isinstance(backbone, Backbone):
-            raise TypeError(
-                f"backbone {spec['name']!r} built a {type(backbone).__name__}, not a sb3_hjsafe.backbones.Backbone"
-            )
+        options, spec = json.loads(metadata["options"]), BackboneSpec.from_dict(json.loads(metadata["backbone_spec"]))
         kwargs = {key: options[key] for key in OPTION_NAMES if key not in ("image_shape",)}
         classifier = cls(
-            backbone,
+            spec.build(),
             options["image_shape"],
-            backbone_kwargs={"size": spec["size"], "image_size": spec["image_size"], **spec["builder_kwargs"]},
-            backbone_weights=spec["weights"],
+            backbone_kwargs={"size": spec.size, "image_size": spec.image_size, **spec.builder_kwargs},
+            backbone_weights=spec.weights,
             **kwargs,
         )
         try:
             classifier.load_state_dict(dict(state), strict=True)
         except RuntimeError as error:
             raise ValueError(
-                f"{where} does not hold the weights of a classifier with backbone {spec['name']!r}: {error}"
+                f"{where} does not hold the weights of a classifier with backbone {spec.name!r}: {error}"
             ) from error
-        if state_sha256(classifier.backbone.state_dict()) != spec["sha256"]:
-            raise ValueError(
-                f"the backbone weights in {where} do not match the checksum saved with them ({spec['sha256'][:12]}...): "
-                "the file is corrupt or was modified"
-            )
-        classifier._spec = {**spec}
+        spec.verify(classifier.backbone, where)
+        classifier._spec = spec
         classifier.config = json.loads(metadata.get("config", "{}"))
         return classifier
-
-
-def select_inputs(observation: Any, options: Mapping[str, Any]) -> Any:
-    """The parts of an observation a classifier reads: the image (or its tokens), with the proprioception if it reads it.
-
-    :param observation: an array, or a dict holding ``options["image_key"]`` (and ``options["proprio_key"]``).
-    :param options: the classifier's options (:attr:`FailureClassifier.options`).
-    :return: an array, or a dict of the two arrays when the classifier reads proprioception.
-    """
-    image_key, proprio_key, reads_proprio = options["image_key"], options["proprio_key"], options["proprio_size"] is not None
-    if isinstance(observation, Mapping):
-        if image_key not in observation:
-            raise ValueError(f"observation lacks the image key {image_key!r}; it has {sorted(observation)}")
-        if not reads_proprio:
-            return observation[image_key]
-        if proprio_key not in observation:
-            raise ValueError(f"this classifier reads proprioception {proprio_key!r}; observation keys: {sorted(observation)}")
-        return {image_key: observation[image_key], proprio_key: observation[proprio_key]}
-    if reads_proprio:
-        raise ValueError(
-            f"this classifier reads images and proprioception: pass a dict with {image_key!r} and {proprio_key!r}"
-        )
-    return observation
-
-
-def _batched(module: nn.Module, inputs: Any, vectorized: bool, batch_size: int, image_key: str) -> np.ndarray:
-    """``module`` on numpy inputs in batches, in eval mode and without autograd, as float32 numpy."""
-    if not vectorized:
-        inputs = (
-            {k: np.asarray(v)[None] for k, v in inputs.items()} if isinstance(inputs, Mapping) else np.asarray(inputs)[None]
-        )
-    n = len(inputs[image_key] if isinstance(inputs, Mapping) else inputs)
-    device = next(module.parameters()).device
-    was_training, parts = module.training, []
-    module.eval()
-    try:
-        with torch.no_grad():
-            for start in range(0, n, batch_size):
-                parts.append(module(_to_tensors(inputs, slice(start, start + batch_size), device)).float().cpu().numpy())
-    finally:
-        module.train(was_training)
-    margins = np.concatenate(parts) if parts else np.zeros(0, np.float32)
-    return margins if vectorized else margins[0]
 
 
 def _contiguous(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -453,9 +327,144 @@ def _contiguous(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {key: value.detach().cpu().contiguous().clone() for key, value in state.items()}
 
 
-def _to_tensors(obs: Any, rows: slice, device: torch.device) -> Any:
-    if isinstance(obs, Mapping):
-        return {
-            key: torch.as_tensor(np.ascontiguousarray(np.asarray(value)[rows]), device=device) for key, value in obs.items()
-        }
-    return torch.as_tensor(np.ascontiguousarray(np.asarray(obs)[rows]), device=device)
+# ---------------------------------------------------------------------------------------------- as a margin source
+class ClassifierMargin(CallableMargin):
+    """The margin ``h(z)`` of a trained :class:`~sb3_hjsafe.classifier.FailureClassifier`, for HJ training.
+
+    One batched classifier call per environment step. Saved with the HJ model (as safetensors bytes in its
+    data); bound to a frozen-backbone model, it stores only the head, since that model's backbone computes the
+    latents.
+
+    >>> from sb3_hjsafe.backbones import make_backbone
+    >>> classifier = FailureClassifier(make_backbone("scratch_cnn", size="tiny", image_size=32), (3, 32, 32))
+    >>> ClassifierMargin(classifier).step_margins(np.zeros((2, 3, 32, 32), np.uint8), np.zeros(2), [{}, {}]).shape
+    (2,)
+
+    :param classifier: the trained classifier.
+    :param batch_size: observations per classifier call.
+    """
+
+    def __init__(self, classifier: FailureClassifier, batch_size: int = ENCODE_BATCH) -> None:
+        if not isinstance(classifier, FailureClassifier):
+            raise TypeError(f"ClassifierMargin needs a FailureClassifier, got {type(classifier).__name__}")
+        self.classifier: FailureClassifier | None = classifier
+        self.options = dict(classifier.options)
+        self.spec = classifier.backbone_spec
+        self.head: ClassifierHead = classifier.head
+        self.batch_size = batch_size
+        self.latents_only = False
+        self._set_name()
+
+    def _set_name(self) -> None:
+        self.name = f"failure classifier h(z) on a {self.spec.describe()}"
+        self.fn = self._margin_of_one
+
+    def _margin_of_one(self, observation: Any, info: dict[str, Any]) -> float:
+        return float(self._apply(_batch_of_one(observation), [info])[0])
+
+    def _apply(self, observations: Any, infos: Sequence[dict[str, Any]]) -> np.ndarray:
+        inputs = select_inputs(observations, self.options)
+        if self.latents_only:  # bound to a frozen-backbone HJ model: it hands over latents
+            margins = self.head.predict_margin(inputs, self.batch_size)
+        elif self.classifier is not None:
+            margins = self.classifier.predict_margin(inputs, self.batch_size)
+        else:
+            raise ValueError(
+                f"this {self.name} holds only its head (it was saved with a frozen-backbone HJ model, whose backbone "
+                "computes its latents): load the classifier from its own file to read raw images"
+            )
+        return np.asarray(margins, dtype=np.float32).reshape(len(infos))
+
+    # ------------------------------------------------------------------ the HJ model it serves
+    def bind(self, model: Any) -> None:
+        """Check that the classifier suits ``model`` and whether it will receive latents or raw images.
+
+        :param model: the HJ model (its ``backbone_spec``, ``finetune`` and raw ``observation_space``).
+        """
+        model_spec = getattr(model, "backbone_spec", None)
+        frozen = model_spec is not None and not getattr(model, "finetune", False)
+        if model_spec is not None:
+            problems = self.spec.differences(model_spec, weights=frozen)
+            if problems:
+                hint = (
+                    " A classifier with a fine-tuned backbone reads raw images: train the HJ model with finetune=True "
+                    "or backbone=None, or train the classifier on the HJ model's frozen backbone."
+                    if frozen and self.spec.get("finetune")
+                    else " Train the classifier on the HJ model's backbone (or the HJ model on the classifier's)."
+                )
+                raise ValueError(
+                    f"the failure classifier was trained on a {self.spec.describe()}, but this HJ model has a "
+                    f"{BackboneSpec.from_dict(model_spec).describe()} ({'; '.join(problems)}).{hint}"
+                )
+        if not frozen and self.classifier is not None and getattr(model, "backbone", None) is self.classifier.backbone:
+            raise ValueError(
+                "this HJ model would fine-tune the classifier's own backbone module, and h(z) would change as it "
+                "trains: pass a copy (copy.deepcopy(classifier.backbone)) or the registry name as backbone="
+            )
+        self._check_observation_space(model.observation_space)
+        if not frozen and self.classifier is None:
+            raise ValueError(
+                f"this {self.name} holds only its head, but this HJ model passes raw images (its backbone is "
+                "fine-tuned or absent): build the margin from the classifier's own file (FailureClassifier.load)"
+            )
+        self.latents_only = frozen
+
+    def _check_observation_space(self, space: spaces.Space) -> None:
+        image_key, proprio_key = self.options["image_key"], self.options["proprio_key"]
+        image = image_space_of(space, image_key)
+        if list(image.shape) != list(self.options["image_shape"]):
+            raise ValueError(
+                f"the failure classifier was trained on images of shape {tuple(self.options['image_shape'])}, but this "
+                f"model's observations have {image.shape}: use the image size of the classifier's dataset"
+            )
+        size = self.options["proprio_size"]
+        if size is None:
+            return
+        proprio = space.spaces.get(proprio_key) if isinstance(space, spaces.Dict) else None
+        if proprio is None or proprio.shape != (size,):
+            raise ValueError(
+                f"the failure classifier reads proprioception {proprio_key!r} of size {size}, but this model's "
+                f"observations have {proprio}: use an environment with proprioception (e.g. proprio=True)"
+            )
+
+    # ------------------------------------------------------------------ saved inside the HJ model
+    def __getstate__(self) -> dict[str, Any]:
+        from safetensors.torch import save
+
+        state = {key: getattr(self, key) for key in ("options", "batch_size", "latents_only")}
+        state["spec"] = self.spec.to_dict()
+        if self.latents_only or self.classifier is None:
+            state["head"] = save({k: v.detach().cpu().contiguous() for k, v in self.head.state_dict().items()})
+        else:
+            state["classifier"] = save(
+                {k: v.detach().cpu().contiguous().clone() for k, v in self.classifier.state_dict().items()}
+            )
+            state["classifier_metadata"] = self.classifier.metadata(self.classifier.config)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        from safetensors.torch import load
+
+        for key in ("options", "batch_size", "latents_only"):
+            setattr(self, key, state[key])
+        self.spec = BackboneSpec.from_dict(state["spec"])
+        if "classifier" in state:
+            self.classifier = FailureClassifier.from_state(load(state["classifier"]), state["classifier_metadata"])
+            self.classifier.eval()
+            self.head = self.classifier.head
+        else:
+            self.classifier = None
+            opts = self.options
+            space = latent_space(
+                self.spec["n_tokens"], self.spec["embed_dim"], opts["proprio_size"], opts["image_key"], opts["proprio_key"]
+            )
+            self.head = ClassifierHead(space, **{key: opts[key] for key in HEAD_OPTIONS})
+            self.head.load_state_dict(load(state["head"]), strict=True)
+            self.head.eval()
+        self._set_name()
+
+
+def _batch_of_one(observation: Any) -> Any:
+    if isinstance(observation, Mapping):
+        return {key: np.asarray(value)[None] for key, value in observation.items()}
+    return np.asarray(observation)[None]

@@ -6,7 +6,7 @@ and the classifier of the best epoch is kept. Batches are class-balanced: half n
 (the rarer class is drawn again once it runs out).
 
 With a frozen backbone every frame is encoded once, in batches, before training (float16 where the rounding is
-negligible, see :mod:`sb3_hjsafe.wrappers.latent`) and a gradient step is the head alone. A fine-tuned (or
+negligible, see :mod:`sb3_hjsafe.backbones.encoding`) and a gradient step is the head alone. A fine-tuned (or
 from-scratch) backbone encodes each batch and learns at ``backbone_lr`` in its own optimizer parameter group.
 
 A run writes into its output folder, each file atomically:
@@ -39,6 +39,7 @@ import yaml
 from tqdm.auto import tqdm
 
 from sb3_hjsafe.backbones import Backbone, backbone_param_groups, make_backbone
+from sb3_hjsafe.backbones.encoding import encode_images, resolve_latent_dtype
 from sb3_hjsafe.classifier.config import ClassifierConfig, config_from_entry, load_classifier_config
 from sb3_hjsafe.classifier.losses import classifier_loss, hinge_loss
 from sb3_hjsafe.classifier.metrics import probe_metrics
@@ -50,7 +51,6 @@ from sb3_hjsafe.common.utils import (
     write_json_atomic,
     write_text_atomic,
 )
-from sb3_hjsafe.wrappers.latent import encode_images, resolve_latent_dtype
 
 if TYPE_CHECKING:
     from sb3_hjsafe.data import TrajectoryDataset
@@ -72,9 +72,20 @@ class _Frames:
     episode_id: np.ndarray
 
     def inputs(self, rows: np.ndarray, latents: np.ndarray | None = None) -> Any:
-        """Observations (or latents) of ``rows`` as :meth:`FailureClassifier.predict_margin` takes them."""
+        """Observations of ``rows`` as :meth:`FailureClassifier.predict_margin` takes them (with ``latents``: the
+        latents of those rows, as :meth:`FailureClassifier.latent_margin` takes them)."""
         image = self.pixels[rows] if latents is None else latents[rows]
         return image if self.proprio is None else {"image": image, "proprio": self.proprio[rows]}
+
+
+def margins_of(
+    classifier: FailureClassifier, frames: _Frames, rows: np.ndarray, latents: np.ndarray | None, batch_size: int
+) -> np.ndarray:
+    """``h`` of the frames ``rows``: from their cached latents with a frozen backbone (``latents``), else their pixels."""
+    inputs = frames.inputs(rows, latents)
+    if latents is None:
+        return classifier.predict_margin(inputs, batch_size)
+    return classifier.latent_margin(inputs, batch_size)
 
 
 def _check_frames(frames: Mapping[str, Any], use_proprio: bool | str) -> _Frames:
@@ -414,8 +425,7 @@ class _Loop:
 
     def predict(self, classifier: FailureClassifier, rows: np.ndarray) -> np.ndarray:
         """``h`` of the frames ``rows`` (from the cached latents when the backbone is frozen)."""
-        inputs = self.frames.inputs(rows, self.latents)
-        h = classifier.predict_margin(inputs, self.cfg.encode_batch_size)
+        h = margins_of(classifier, self.frames, rows, self.latents, self.cfg.encode_batch_size)
         if not np.all(np.isfinite(h)):
             raise ValueError("the classifier gave non-finite outputs on the held-out frames")
         return h
@@ -446,8 +456,7 @@ def _final_metrics(
     env_id: str | None,
     state: _State,
 ) -> dict[str, Any]:
-    inputs = frames.inputs(val_rows, latents)
-    h = classifier.predict_margin(inputs, cfg.encode_batch_size)
+    h = margins_of(classifier, frames, val_rows, latents, cfg.encode_batch_size)
     margin = None if frames.margin is None else frames.margin[val_rows]
     metrics = probe_metrics(h, frames.failure[val_rows], margin, frames.episode_id[val_rows])
     return {

@@ -8,8 +8,10 @@
   :class:`~sb3_hjsafe.wrappers.latent.LatentVecEnv`, which encodes each observation once, when it is returned.
   The policy is built on the latent space (:class:`~sb3_hjsafe.backbones.LatentExtractor`: pooling and the
   proprioception encoder), the replay buffer stores latents (float16 where lossless enough, see
-  :mod:`sb3_hjsafe.wrappers.latent`), and gradient steps never run the backbone. ``predict``, ``q_value``,
-  ``value`` and ``safe_action`` still take raw observations: they encode them first (latents pass through).
+  :mod:`sb3_hjsafe.backbones.encoding`), and gradient steps never run the backbone. The model's
+  :class:`~sb3_hjsafe.backbones.encoding.LatentEncoder` (``model.latent_encoder``) is the one place raw
+  observations become latents: ``predict``, ``q_value``, ``value`` and ``safe_action`` take raw observations and
+  encode them there; ``latent_q_value``, ``latent_value`` and ``latent_safe_action`` take latents.
   ``model.observation_space`` stays the raw space, as the shield and ``load(path, env)`` expect. A callable
   ``margin`` then receives the latent observations, which is what a latent failure classifier ``h(z)`` needs.
 * **fine-tuned** (``finetune=True``): the networks' extractors are
@@ -20,11 +22,12 @@
   times below the heads' the backbone moves far less per update than the target heads lag; the target's lag
   comes from its heads. Target updates skip the shared tensors
   (:func:`~sb3_hjsafe.backbones.polyak_update_unshared`), which SB3's ``polyak_update`` would scale in place.
-* **saving**: the saved data holds a spec of the backbone (registry name, size, image size, builder options,
-  weight source, SHA-256 of its state), never the module. A frozen backbone's weights are one ``backbone`` entry
-  of the zip; a fine-tuned one's are in the policy's state dict, stored once (the networks share its tensors).
-  ``load`` rebuilds the module from the spec without fetching any weights, loads the saved ones and checks the
-  checksum; a request for another backbone, or parameters from another backbone, are refused.
+* **saving**: the saved data holds the backbone's :class:`~sb3_hjsafe.backbones.spec.BackboneSpec` (registry
+  name, size, image size, builder options, weight source, SHA-256 of its state), never the module. A frozen
+  backbone's weights are one ``backbone`` entry of the zip; a fine-tuned one's are in the policy's state dict,
+  stored once (the networks share its tensors). ``load`` rebuilds the module from the spec without fetching any
+  weights, loads the saved ones and checks the checksum; a request for another backbone, or parameters from
+  another backbone, are refused.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 import numpy as np
 import torch as th
@@ -43,81 +46,21 @@ from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 from torch import nn
 
-from sb3_hjsafe.wrappers.latent import (
-    LATENT_DTYPES,
-    LatentVecEnv,
-    encode_observation,
-    image_space_of,
-    latent_space_of,
-    resolve_latent_dtype,
-)
-
 if TYPE_CHECKING:
     from sb3_hjsafe.backbones import Backbone
+    from sb3_hjsafe.backbones.encoding import LatentEncoder
+    from sb3_hjsafe.backbones.spec import BackboneSpec
+    from sb3_hjsafe.wrappers.latent import LatentVecEnv
 
 # sb3_hjsafe.backbones is imported where a backbone is used: it loads timm and torchvision, which
 # backbone=None models (and ``import sb3_hjsafe``) never need.
 
 #: the features_extractor_kwargs a backbone model accepts: options of the head around the backbone
 EXTRACTOR_OPTIONS = ("pool", "image_key", "proprio_key", "proprio_dim", "proprio_hidden", "proprio_fusion")
-#: make_backbone arguments that choose weights; a loaded model takes its weights from the saved file instead
-_WEIGHT_ARGS = ("pretrained", "weights")
 #: the keys of a fine-tuned backbone inside a policy state dict
-_IN_POLICY = ".features_extractor.backbone."
+IN_POLICY = ".features_extractor.backbone."
 
 SelfBackboneMixin = TypeVar("SelfBackboneMixin", bound="BackboneMixin")
-
-
-def _make(name: str, **kwargs: Any) -> Backbone:
-    from sb3_hjsafe.backbones import Backbone, make_backbone
-
-    module = make_backbone(name, **kwargs)
-    if not isinstance(module, Backbone):  # every registry builder returns one; a custom registration may not
-        raise TypeError(f"backbone {name!r} built a {type(module).__name__}, not a sb3_hjsafe.backbones.Backbone")
-    return module
-
-
-def _describe_weights(backbone: Backbone, kwargs: Mapping[str, Any]) -> str:
-    weights, pretrained = kwargs.get("weights"), kwargs.get("pretrained", False)
-    if isinstance(weights, Mapping):
-        return "a state dict"
-    if weights is not None:
-        names = {source.name for source in backbone.cfg.sources}
-        return f"source {weights!r}" if isinstance(weights, str) and weights in names else f"file {str(weights)!r}"
-    if pretrained:
-        return f"source {backbone.cfg.sources[0].name!r}"
-    return "random initialisation"
-
-
-def make_backbone_spec(backbone: Backbone, kwargs: Mapping[str, Any], finetune: bool, weights: str | None = None) -> dict:
-    """What identifies a model's backbone: enough to rebuild the module (then loaded with the saved weights).
-
-    :param backbone: the module.
-    :param kwargs: the ``make_backbone`` arguments it was built with (other than the name).
-    :param finetune: whether it is fine-tuned.
-    :param weights: description of its weights (default: from ``kwargs``).
-    """
-    from sb3_hjsafe.backbones.weights import state_sha256
-
-    cfg = backbone.cfg
-    builder_kwargs = {k: v for k, v in kwargs.items() if k not in (*_WEIGHT_ARGS, "size", "image_size")}
-    return {
-        "name": cfg.name,
-        "size": cfg.size,
-        "arch": cfg.arch,
-        "image_size": backbone.image_size,
-        "embed_dim": backbone.embed_dim,
-        "n_tokens": backbone.n_tokens(),
-        "builder_kwargs": builder_kwargs,
-        "weights": weights or _describe_weights(backbone, kwargs),
-        "finetune": finetune,
-        "sha256": state_sha256(backbone.state_dict()),
-    }
-
-
-def _spec_text(spec: Mapping[str, Any]) -> str:
-    mode = "fine-tuned" if spec["finetune"] else "frozen"
-    return f"{mode} {spec['name']} (size {spec['size']!r}, {spec['image_size']} px, weights: {spec['weights']})"
 
 
 def _mismatch(ours: Mapping[str, th.Tensor], theirs: Mapping[str, th.Tensor]) -> str | None:
@@ -145,6 +88,9 @@ class BackboneMixin:
     before the policy sees them. See the module docstring for the design.
     """
 
+    #: set while SB3 samples a training action from ``self._last_obs``: those observations are latents already
+    _sampling_from_latents = False
+
     # Provided by the SB3 algorithm this mixin is combined with.
     env: VecEnv | None
     observation_space: spaces.Space
@@ -163,25 +109,21 @@ class BackboneMixin:
         backbone_lr: float,
         latent_dtype: str,
     ) -> None:
-        from sb3_hjsafe.backbones import Backbone
-
         if not isinstance(finetune, bool):
             raise TypeError(f"finetune must be True or False, got {type(finetune).__name__} {finetune!r}")
         if isinstance(backbone_lr, bool) or not (isinstance(backbone_lr, int | float) and math.isfinite(backbone_lr)):
             raise TypeError(f"backbone_lr must be a positive finite number, got {backbone_lr!r}")
         if backbone_lr <= 0:
             raise ValueError(f"backbone_lr must be a positive finite number, got {backbone_lr!r}")
-        if latent_dtype not in LATENT_DTYPES:
-            raise ValueError(f"latent_dtype must be one of {LATENT_DTYPES}, got {latent_dtype!r}")
         if backbone_kwargs is not None and not isinstance(backbone_kwargs, dict):
             raise TypeError(f"backbone_kwargs must be a dict of make_backbone arguments, got {type(backbone_kwargs).__name__}")
         self.finetune = finetune
         self.backbone_lr = float(backbone_lr)
         self.latent_dtype = latent_dtype
         self.backbone: Backbone | None = None
-        self.backbone_spec: dict[str, Any] | None = None
-        self.latent_observation_space: spaces.Space | None = None
-        self._image_key = "image"
+        self.backbone_spec: BackboneSpec | None = None
+        #: the raw -> latent boundary of a frozen backbone (``None`` with a fine-tuned backbone or none)
+        self.latent_encoder: LatentEncoder | None = None
         if backbone is None:
             if finetune or backbone_kwargs:
                 given = "finetune=True" if finetune else f"backbone_kwargs={backbone_kwargs!r}"
@@ -190,10 +132,16 @@ class BackboneMixin:
                     "sb3_hjsafe.backbones.list_backbones()), or drop it to keep SB3's own feature extractors"
                 )
             return
+        from sb3_hjsafe.backbones import Backbone, make_backbone
+        from sb3_hjsafe.backbones.encoding import LATENT_DTYPES
+        from sb3_hjsafe.backbones.spec import BackboneSpec
+
+        if latent_dtype not in LATENT_DTYPES:
+            raise ValueError(f"latent_dtype must be one of {LATENT_DTYPES}, got {latent_dtype!r}")
         kwargs = dict(backbone_kwargs or {})
+        weights = None
         if isinstance(backbone, str):
-            module = _make(backbone, **kwargs)
-            weights = None
+            module = make_backbone(backbone, **kwargs)
         elif isinstance(backbone, Backbone):
             if kwargs:
                 raise ValueError(
@@ -204,13 +152,19 @@ class BackboneMixin:
             kwargs = {"resize": module.resize}
         else:
             raise TypeError(f"backbone must be a registry name, a Backbone module or None, got {type(backbone).__name__}")
+        spec = BackboneSpec.of(module, kwargs, finetune, weights)  # also refuses a module that is not a Backbone
         if not finetune:
             module.requires_grad_(False)
             module.eval()
         elif not any(p.requires_grad for p in module.parameters()):
             raise ValueError("finetune=True, but the backbone module passed in is frozen (requires_grad_(False))")
-        self.backbone = module
-        self.backbone_spec = make_backbone_spec(module, kwargs, finetune, weights)
+        self.backbone = cast("Backbone", module)
+        self.backbone_spec = spec
+
+    @property
+    def latent_observation_space(self) -> spaces.Space | None:
+        """The observation space the policy and the replay buffer see with a frozen backbone (``None`` otherwise)."""
+        return None if self.latent_encoder is None else self.latent_encoder.latent_space
 
     # ------------------------------------------------------------------ building the model
     def _extractor_options(self) -> dict[str, Any]:
@@ -254,18 +208,20 @@ class BackboneMixin:
             yield
             return
         from sb3_hjsafe.backbones import BackboneExtractor, LatentExtractor
+        from sb3_hjsafe.backbones.encoding import LatentEncoder, image_space_of, resolve_latent_dtype
+        from sb3_hjsafe.backbones.spec import BackboneSpec
 
-        spec = self.backbone_spec
+        spec = self.backbone_spec = BackboneSpec.from_dict(self.backbone_spec)  # a loaded model's data holds a dict
         backbone = self.backbone
         if backbone is None:  # loading: the saved file supplies the weights, nothing is fetched
-            backbone = _make(spec["name"], size=spec["size"], image_size=spec["image_size"], **spec["builder_kwargs"])
+            backbone = spec.build()
             backbone.requires_grad_(self.finetune).train(self.finetune)
             self.backbone = backbone
         backbone.to(self.device)
         options = self._extractor_options()
-        self._image_key = options.get("image_key", "image")
+        image_key, proprio_key = options.get("image_key", "image"), options.get("proprio_key", "proprio")
         raw_space = self.observation_space
-        image_space = image_space_of(raw_space, self._image_key)
+        image_space = image_space_of(raw_space, image_key)
         self._probe_backbone(image_space)
         policy_kwargs = self.policy_kwargs
         if self.finetune:
@@ -276,14 +232,13 @@ class BackboneMixin:
             injected = {"features_extractor_class": BackboneExtractor, "normalize_images": normalize}
             policy_space = raw_space
         else:
-            if "latent_dtype" not in spec:
-                spec["latent_dtype"], spec["float16_error"] = resolve_latent_dtype(
-                    self.latent_dtype, backbone, image_space.shape
-                )
-            self.latent_dtype = spec["latent_dtype"]
-            self.latent_observation_space = latent_space_of(raw_space, backbone, self.latent_dtype, self._image_key)
+            if spec.latent_dtype is None:
+                dtype, error = resolve_latent_dtype(self.latent_dtype, backbone, image_space.shape)
+                spec = self.backbone_spec = spec.replace(latent_dtype=dtype, float16_error=error)
+            self.latent_dtype = str(spec.latent_dtype)
+            self.latent_encoder = LatentEncoder(backbone, raw_space, self.latent_dtype, image_key, proprio_key)
             extractor, injected = options, {"features_extractor_class": LatentExtractor}
-            policy_space = self.latent_observation_space
+            policy_space = self.latent_encoder.latent_space
             if self.env is not None:
                 self.env = self._latent_env(self.env)
         self.policy_kwargs = {**policy_kwargs, **injected, "features_extractor_kwargs": extractor}
@@ -295,7 +250,9 @@ class BackboneMixin:
             self.observation_space = raw_space
 
     def _latent_env(self, env: VecEnv) -> LatentVecEnv:
-        assert self.backbone is not None
+        from sb3_hjsafe.wrappers.latent import LatentVecEnv
+
+        assert self.latent_encoder is not None
         if isinstance(env, LatentVecEnv):
             env = env.venv
         if unwrap_vec_normalize(env) is not None:
@@ -303,7 +260,7 @@ class BackboneMixin:
                 "VecNormalize cannot be used with a frozen backbone: SB3 would store its original (raw image) "
                 "observations in the replay buffer instead of the latents. Remove VecNormalize, or use finetune=True"
             )
-        return LatentVecEnv(env, self.backbone, self.latent_dtype, self._image_key)
+        return LatentVecEnv(env, self.latent_encoder)
 
     def _finetune_optimizer(self, module: nn.Module, train_backbone: bool = True) -> th.optim.Optimizer:
         """An optimizer of the policy's class and options over ``module``: the backbone in its own parameter group.
@@ -333,18 +290,44 @@ class BackboneMixin:
 
     # ------------------------------------------------------------------ raw observations in
     def encode_observation(self, observation: Any) -> Any:
-        """The observation the policy takes: a frozen backbone's latents of a raw observation (latents pass through).
+        """The observation the policy takes, for a raw one (single or batched, channel-last or channel-first images).
 
-        With a fine-tuned backbone or none, the observation itself. Shield and filter code call it once per
-        decision, so that ``q_value`` and ``safe_action`` then reuse the latents.
+        With a frozen backbone, its latents (:meth:`LatentEncoder.encode`); with a fine-tuned backbone or none, the
+        observation itself (SB3's policy converts it).
 
-        :param observation: a raw observation or batch (channel-first or channel-last images), or latents.
+        :param observation: a raw observation or batch, as the environment returns it.
         """
-        if self.latent_observation_space is None or self.backbone is None:
+        if self.latent_encoder is None:
             return observation
-        return encode_observation(
-            self.backbone, observation, self.observation_space, self.latent_observation_space, self._image_key
-        )
+        return self.latent_encoder.encode(observation)
+
+    def encode_batch(self, batch: Any) -> Any:
+        """The latents of a batch of raw observations already in the model's layout (see ``observation_batch``).
+
+        The safety-critic interface: a filter converts an observation once and calls the ``latent_*`` methods on
+        what this returns. Without a frozen backbone the batch itself is the critic's input.
+
+        :param batch: a batch of raw observations, channel-first and checked.
+        """
+        return batch if self.latent_encoder is None else self.latent_encoder.encode_batch(batch)
+
+    if TYPE_CHECKING:  # the algorithm defines these three on latents (the outputs of encode_batch)
+
+        def latent_q_value(self, latents: Any, actions: np.ndarray) -> np.ndarray: ...
+        def latent_value(self, latents: Any) -> np.ndarray: ...
+        def latent_safe_action(self, latents: Any) -> np.ndarray: ...
+
+    def q_value(self, observation: Any, actions: np.ndarray) -> np.ndarray:
+        """``Q(s, a)`` for a batch of raw observations and env actions, shape ``(B,)``."""
+        return self.latent_q_value(self.encode_observation(observation), actions)
+
+    def value(self, observation: Any) -> np.ndarray:
+        """``V(s)``, the value of the safest action, for a batch of raw observations, shape ``(B,)``."""
+        return self.latent_value(self.encode_observation(observation))
+
+    def safe_action(self, observation: Any) -> np.ndarray:
+        """The safest action for a batch of raw observations, in the env's action space."""
+        return self.latent_safe_action(self.encode_observation(observation))
 
     def predict(
         self,
@@ -353,14 +336,24 @@ class BackboneMixin:
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """SB3's ``predict``, on raw observations (or latents) whatever the backbone.
+        """SB3's ``predict``, on raw observations whatever the backbone.
 
         :param observation: the input observation (raw, as the environment returns it).
         :param state: the last states (recurrent policies).
         :param episode_start: the last masks (recurrent policies).
         :param deterministic: whether to return deterministic actions.
         """
-        return super().predict(self.encode_observation(observation), state, episode_start, deterministic)  # type: ignore[misc]
+        if not self._sampling_from_latents:
+            observation = self.encode_observation(observation)
+        return super().predict(observation, state, episode_start, deterministic)  # type: ignore[misc]
+
+    def _sample_action(self, *args: Any, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:
+        """SB3's ``_sample_action``: it predicts from ``self._last_obs``, which the LatentVecEnv already encoded."""
+        self._sampling_from_latents = self.latent_encoder is not None
+        try:
+            return super()._sample_action(*args, **kwargs)  # type: ignore[misc]
+        finally:
+            self._sampling_from_latents = False
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:
         """SB3's ``set_env`` for a raw environment; with a frozen backbone it is then wrapped to encode once.
@@ -368,13 +361,15 @@ class BackboneMixin:
         :param env: the environment (raw observations, as at construction).
         :param force_reset: reset it before training.
         """
+        from sb3_hjsafe.wrappers.latent import LatentVecEnv
+
         super().set_env(env.venv if isinstance(env, LatentVecEnv) else env, force_reset)  # type: ignore[misc]
-        if self.latent_observation_space is not None and self.env is not None:
+        if self.latent_encoder is not None and self.env is not None:
             self.env = self._latent_env(self.env)
 
     # ------------------------------------------------------------------ saving and loading
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "backbone", "latent_observation_space", "_image_key"]  # type: ignore[misc]
+        return [*super()._excluded_save_params(), "backbone", "latent_encoder", "_sampling_from_latents"]  # type: ignore[misc]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()  # type: ignore[misc]
@@ -390,21 +385,26 @@ class BackboneMixin:
         :param exclude: names of parameters to leave out, in addition to the defaults.
         :param include: names of parameters to keep, even if excluded by default.
         """
-        if self.backbone is not None and self.backbone_spec is not None:
-            from sb3_hjsafe.backbones.weights import state_sha256
-
-            # Fine-tuning, or set_parameters from another file, changes the weights the checksum must describe.
-            self.backbone_spec = {**self.backbone_spec, "sha256": state_sha256(self.backbone.state_dict())}
-        super().save(path, exclude, include)  # type: ignore[misc]
+        spec = self.backbone_spec
+        if self.backbone is None or spec is None:
+            super().save(path, exclude, include)  # type: ignore[misc]
+            return
+        # Fine-tuning, or set_parameters from another file, changes the weights the checksum must describe.
+        current = spec.with_weights_of(self.backbone)
+        vars(self)["backbone_spec"] = current.to_dict()  # the saved data holds plain values, readable as JSON
+        try:
+            super().save(path, exclude, include)  # type: ignore[misc]
+        finally:
+            self.backbone_spec = current
 
     def _saved_backbone_state(self, params: Mapping[str, Any]) -> tuple[str, dict[str, th.Tensor]] | None:
         if "backbone" in params:
             return "frozen", dict(params["backbone"])
         policy = params.get("policy") or {}
-        prefixes = sorted({key.split(_IN_POLICY)[0] for key in policy if _IN_POLICY in key})
+        prefixes = sorted({key.split(IN_POLICY)[0] for key in policy if IN_POLICY in key})
         if not prefixes:
             return None
-        head = prefixes[0] + _IN_POLICY  # the networks share the module: one copy of the keys is its state
+        head = prefixes[0] + IN_POLICY  # the networks share the module: one copy of the keys is its state
         return "fine-tuned", {key[len(head) :]: value for key, value in policy.items() if key.startswith(head)}
 
     def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True, device: th.device | str = "auto") -> None:
@@ -425,16 +425,16 @@ class BackboneMixin:
                 raise ValueError(f"{where} hold a {saved[0]} backbone, but this model has backbone=None")
         elif saved is None:
             if exact_match:
-                raise ValueError(f"{where} hold no backbone weights, but this model has a {_spec_text(self.backbone_spec)}")
+                raise ValueError(f"{where} hold no backbone weights, but this model has a {self.backbone_spec.describe()}")
         else:
             mode = "fine-tuned" if self.finetune else "frozen"
             if saved[0] != mode:
-                raise ValueError(f"{where} hold a {saved[0]} backbone, but this model has a {_spec_text(self.backbone_spec)}")
+                raise ValueError(f"{where} hold a {saved[0]} backbone, but this model has a {self.backbone_spec.describe()}")
             problem = _mismatch(self.backbone.state_dict(), saved[1])
             if problem is not None:
                 raise ValueError(
                     f"{where} hold the weights of another backbone than this model's "
-                    f"{_spec_text(self.backbone_spec)}: {problem}"
+                    f"{self.backbone_spec.describe()}: {problem}"
                 )
         super().set_parameters(params, exact_match, device)  # type: ignore[misc]
 
@@ -483,7 +483,6 @@ class BackboneMixin:
                 raise ValueError(f"{path} holds a model without a backbone; got backbone={requested['backbone']!r}")
             return
         from sb3_hjsafe.backbones import Backbone
-        from sb3_hjsafe.backbones.weights import state_sha256
 
         assert self.backbone is not None
         name = requested.get("backbone")
@@ -502,11 +501,7 @@ class BackboneMixin:
         ]
         if clashes:
             raise ValueError(
-                f"{path} holds a model trained with a {_spec_text(spec)}; it cannot be loaded with {', '.join(clashes)}. "
+                f"{path} holds a model trained with a {spec.describe()}; it cannot be loaded with {', '.join(clashes)}. "
                 "A saved model keeps its backbone: load it without these arguments, or train a new model"
             )
-        if state_sha256(self.backbone.state_dict()) != spec["sha256"]:
-            raise ValueError(
-                f"the backbone weights in {path} do not match the checksum saved with them ({spec['sha256'][:12]}...): "
-                "the file is corrupt or was modified"
-            )
+        spec.verify(self.backbone, str(path))

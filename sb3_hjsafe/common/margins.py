@@ -6,14 +6,28 @@ episode (``reset_margins``) and for the state each step returns (``step_margins`
 
 from __future__ import annotations
 
+import importlib
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from torch import nn
 
 MarginFn = Callable[[Any, dict[str, Any]], float]
+
+#: ``margin: {KIND: PATH}`` in a config: the class (as ``"module:Class"``) whose ``load(PATH)`` gives an object
+#: that offers itself as a margin source. Named, not imported, so that this module needs none of them.
+MARGIN_FILES: dict[str, str] = {"classifier": "sb3_hjsafe.classifier:FailureClassifier"}
+
+
+@runtime_checkable
+class ProvidesMargin(Protocol):
+    """Anything that can serve as the margin source of an HJ model (a trained failure classifier does)."""
+
+    def as_margin_source(self) -> MarginSource:
+        """The margin source that reads ``h`` from this object."""
+        ...
 
 
 class MarginSource(ABC):
@@ -105,31 +119,53 @@ class CallableMargin(MarginSource):
         return self._apply(observations, infos)
 
 
-def make_margin_source(spec: str | MarginFn | MarginSource, key: str = "margin") -> MarginSource:
-    """Build a margin source from ``"info"`` (``info[key]``), ``"reward"``, a callable, a :class:`MarginSource`
-    or a trained :class:`~sb3_hjsafe.classifier.FailureClassifier` (its ``h(z)``, see
-    :class:`~sb3_hjsafe.classifier.ClassifierMargin`)."""
+def make_margin_source(spec: Any, key: str = "margin") -> MarginSource:
+    """The one resolver of margin specs, for the Python API and for configs alike.
+
+    :param spec: ``"info"`` (``info[key]``), ``"reward"``, a callable ``fn(obs, info) -> float``, a
+        :class:`MarginSource`, an object offering one (:class:`ProvidesMargin`, such as a trained
+        :class:`~sb3_hjsafe.classifier.FailureClassifier`: its ``h(z)``), or a config's mapping
+        ``{classifier: PATH}`` (a saved classifier; kinds in :data:`MARGIN_FILES`).
+    :param key: the ``info`` key read by ``"info"``.
+    """
     if isinstance(spec, MarginSource):
         return spec
-    if isinstance(spec, nn.Module):
-        from sb3_hjsafe.classifier import ClassifierMargin, FailureClassifier  # loads the backbones: only when used
-
-        if not isinstance(spec, FailureClassifier):
-            raise TypeError(f"a module as margin must be a sb3_hjsafe.classifier.FailureClassifier, not {type(spec).__name__}")
-        return ClassifierMargin(spec)
+    if isinstance(spec, ProvidesMargin):
+        return spec.as_margin_source()
+    if isinstance(spec, nn.Module):  # callable, but not a margin function: forward() takes a batch of tensors
+        raise TypeError(f"a module as margin must offer as_margin_source() (a FailureClassifier), not {type(spec).__name__}")
+    if isinstance(spec, Mapping):
+        return make_margin_source(load_margin_file(spec), key)
     if isinstance(spec, str):
         if spec == "info":
             return InfoMargin(key)
         if spec == "reward":
             return RewardMargin()
-        raise ValueError(
-            f"unknown margin source {spec!r}; valid: 'info', 'reward', a callable, a MarginSource or a FailureClassifier"
-        )
+        raise ValueError(f"unknown margin source {spec!r}; valid: {VALID_SPECS}")
     if callable(spec):
         return CallableMargin(spec)
-    raise TypeError(
-        f"margin must be 'info', 'reward', a callable, a MarginSource or a FailureClassifier, got {type(spec).__name__}"
-    )
+    raise TypeError(f"margin must be {VALID_SPECS}, got {type(spec).__name__}")
+
+
+#: the margin specs :func:`make_margin_source` takes, in words
+VALID_SPECS = "'info', 'reward', a callable, a MarginSource, a FailureClassifier, or {classifier: PATH}"
+
+
+def load_margin_file(spec: Mapping[str, Any]) -> ProvidesMargin:
+    """The object a config's ``{KIND: PATH}`` names, loaded (``{classifier: PATH}``: a saved failure classifier).
+
+    :param spec: a one-entry mapping from a kind in :data:`MARGIN_FILES` to a path.
+    """
+    if len(spec) != 1 or next(iter(spec)) not in MARGIN_FILES:
+        raise ValueError(
+            f"margin as a mapping must be one of {[f'{{{kind}: PATH}}' for kind in MARGIN_FILES]}, got {dict(spec)!r}"
+        )
+    kind, path = next(iter(spec.items()))
+    module, name = MARGIN_FILES[kind].split(":")
+    loaded = getattr(importlib.import_module(module), name).load(path)
+    if not isinstance(loaded, ProvidesMargin):
+        raise TypeError(f"{MARGIN_FILES[kind]}.load({path!r}) gave a {type(loaded).__name__}, which offers no margin source")
+    return loaded
 
 
 def check_finite_margins(margins: np.ndarray, source: MarginSource, allow_nan: bool = False) -> None:

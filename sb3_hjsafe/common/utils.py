@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.preprocessing import maybe_transpose
+from stable_baselines3.common.utils import is_vectorized_observation, polyak_update
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)  # reading the umask means setting it: set it straight back
@@ -63,10 +64,11 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 
 
 def write_json_atomic(path: str | Path, data: Any) -> Path:
-    return write_text_atomic(path, json.dumps(data, indent=2, sort_keys=False, default=_jsonable) + "\n")
+    return write_text_atomic(path, json.dumps(data, indent=2, sort_keys=False, default=to_jsonable) + "\n")
 
 
-def _jsonable(value: Any) -> Any:
+def to_jsonable(value: Any) -> Any:
+    """``json.dumps``' ``default=`` for numpy scalars and arrays and paths."""
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):
@@ -106,6 +108,38 @@ def check_observation(observation: Any, space: spaces.Space) -> None:
         raise TypeError(f"observation has dtype {array.dtype}; expected {space.dtype} (images are uint8 in [0, 255])")
     if np.issubdtype(array.dtype, np.floating) and not np.all(np.isfinite(array)):
         raise ValueError("observation contains NaN or infinite values")
+
+
+def channels_first(observation: Any, space: spaces.Space) -> Any:
+    """Channel-last images, as gymnasium environments return them, in the channel-first layout of ``space``.
+
+    :param observation: one observation or a batch (an array, or a dict of arrays).
+    :param space: the channel-first observation space (as SB3's image policies see it).
+    """
+    if isinstance(space, spaces.Dict) and isinstance(observation, dict):
+        return {key: channels_first(value, space[key]) if key in space.spaces else value for key, value in observation.items()}
+    if isinstance(space, spaces.Box):
+        return maybe_transpose(np.asarray(observation), space)
+    return observation
+
+
+def observation_batch(observation: Any, space: spaces.Space) -> tuple[Any, bool]:
+    """One observation or a batch, in the layout of ``space``, checked, as a batch.
+
+    The one place where what an environment returns becomes what a model reads: images channel-first, a clear
+    error for a wrong shape, dtype or a NaN, and a leading batch dimension.
+
+    :param observation: a raw observation or a batch (channel-last or channel-first images).
+    :param space: the observation space the model was built with.
+    :return: the batch, and whether ``observation`` already was one.
+    """
+    observation = channels_first(observation, space)
+    check_observation(observation, space)
+    if is_vectorized_observation(observation, space):
+        return observation, True
+    if isinstance(observation, dict):
+        return {key: np.asarray(value)[None] for key, value in observation.items()}, False
+    return np.asarray(observation)[None], False
 
 
 def package_versions() -> dict[str, str]:

@@ -24,7 +24,7 @@ import numpy as np
 from gymnasium import spaces
 from tqdm.auto import tqdm
 
-from sb3_hjsafe.common.utils import _jsonable, check_finite_number, package_versions, write_json_atomic
+from sb3_hjsafe.common.utils import check_finite_number, package_versions, to_jsonable, write_json_atomic
 from sb3_hjsafe.data.dataset import (
     COLLECTION_FILE,
     DATASET_FORMAT,
@@ -235,9 +235,12 @@ def safety_info(info: dict[str, Any]) -> dict[str, Any]:
 
 @contextmanager
 def _minari_root(root: Path) -> Iterator[None]:
-    """Point Minari at ``root`` (it reads ``MINARI_DATASETS_PATH`` when a collector or dataset is created)."""
+    """Point Minari at ``root`` (it reads ``MINARI_DATASETS_PATH`` when a collector or dataset is created).
+
+    The path is made absolute: Minari joins a relative root onto paths it has already built from it.
+    """
     previous = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    os.environ["MINARI_DATASETS_PATH"] = str(Path(root).absolute())
     try:
         yield
     finally:
@@ -273,7 +276,7 @@ def _start_or_resume(path: Path, args: dict[str, Any]) -> None:
 
 
 def _json_round_trip(data: dict[str, Any]) -> dict[str, Any]:
-    return json.loads(json.dumps(data, default=_jsonable))
+    return json.loads(json.dumps(data, default=to_jsonable))
 
 
 def _chunk_done(path: Path, chunk: int) -> bool:

@@ -149,7 +149,7 @@ class DubinsCarEnv(gym.Env):
         new = np.empty(np.broadcast_shapes(state.shape, (*np.shape(turn), 3)), dtype=np.float64)
         new[..., 0] = x + cfg.speed * cfg.dt * np.cos(theta)
         new[..., 1] = y + cfg.speed * cfg.dt * np.sin(theta)
-        new[..., 2] = _wrap(theta + cfg.max_turn_rate * cfg.dt * turn)
+        new[..., 2] = wrap_angle(theta + cfg.max_turn_rate * cfg.dt * turn)
         return new
 
     def turn_command(self, action: Any) -> float:
@@ -178,7 +178,7 @@ class DubinsCarEnv(gym.Env):
             state = np.asarray(options["state"], dtype=np.float64).reshape(-1)
             if state.shape != (3,) or not np.all(np.isfinite(state)):
                 raise ValueError(f"options['state'] must be three finite numbers (x, y, theta), got {options['state']!r}")
-            self.state = np.array([state[0], state[1], _wrap(state[2])])
+            self.state = np.array([state[0], state[1], wrap_angle(state[2])])
         else:
             self.state = self._sample_state()
         return self._observation(), self._info(success=False)
@@ -263,6 +263,6 @@ class DubinsCarEnv(gym.Env):
         return {"margin": margin, "failure": bool(margin < 0), "success": bool(success), "state": self.state.copy()}
 
 
-def _wrap(angle: np.ndarray | float) -> Any:
+def wrap_angle(angle: np.ndarray | float) -> Any:
     """Angle wrapped to ``[-pi, pi)``."""
     return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi

@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_hjsafe.envs.dubins import DISCRETE_TURNS, DubinsCarEnv, _wrap
+from sb3_hjsafe.envs.dubins import DISCRETE_TURNS, DubinsCarEnv, wrap_angle
 
 
 class DubinsPID:
@@ -56,8 +56,8 @@ class DubinsPID:
             starts = np.asarray(episode_start, dtype=bool).reshape(-1)
             self._integral[starts], self._previous_error[starts] = 0.0, np.nan
         bearing = np.arctan2(self.goal[1] - states[:, 1], self.goal[0] - states[:, 0])
-        error = _wrap(bearing - states[:, 2])
-        derivative = np.where(np.isnan(self._previous_error), 0.0, _wrap(error - self._previous_error) / self.dt)
+        error = wrap_angle(bearing - states[:, 2])
+        derivative = np.where(np.isnan(self._previous_error), 0.0, wrap_angle(error - self._previous_error) / self.dt)
         self._integral += error * self.dt
         self._previous_error = error
         turn = np.clip(self.kp * error + self.ki * self._integral + self.kd * derivative, -1.0, 1.0)

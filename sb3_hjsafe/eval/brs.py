@@ -19,7 +19,7 @@ from scipy.ndimage import map_coordinates
 from tqdm.auto import tqdm
 
 from sb3_hjsafe.envs.dubins import DISCRETE_TURNS, DubinsCarEnv
-from sb3_hjsafe.filters import SafetyCritic
+from sb3_hjsafe.shield import SafetyCritic
 
 
 @dataclass
@@ -194,7 +194,7 @@ def plot_brs(
     return path
 
 
-def dubins_options_of(model: SafetyCritic) -> dict[str, Any]:
+def dubins_options_of(model: SafetyCritic | Any) -> dict[str, Any]:
     """The Dubins image size and proprioception setting a safety model was trained with (from its observation space)."""
     space = model.observation_space
     proprio = isinstance(space, spaces.Dict)
@@ -206,7 +206,7 @@ def dubins_options_of(model: SafetyCritic) -> dict[str, Any]:
 
 
 def brs_comparison(
-    model: SafetyCritic,
+    model: Any,
     env: DubinsCarEnv,
     figure_path: str | Path | None = None,
     theta: float = 0.0,
@@ -215,6 +215,8 @@ def brs_comparison(
     progress_bar: bool = True,
 ) -> dict[str, Any]:
     """IoU of the learned unsafe set ``{max_a Q < 0}`` with the true BRS at ``theta``, on an ``n_xy^2`` grid.
+
+    ``model`` is a trained HJ model (anything with ``value(raw observations)``).
 
     The ground truth (``truth``, else solved here on a 121 x 121 x 72 grid) is read at the learned map's grid points.
     """
@@ -246,12 +248,20 @@ class GroundTruthCritic:
     :param truth: the solved values (default: solved now for ``env``'s geometry).
     """
 
+    #: it reads the env's state, not latents: the batch a filter converts is its input as it is
+    latent_encoder = None
+    backbone_spec = None
+
     def __init__(self, env: Any, truth: DubinsBRS | None = None) -> None:
         car = getattr(env, "unwrapped", None)
         if not isinstance(car, DubinsCarEnv) or car.continuous:
             raise TypeError(f"GroundTruthCritic needs a discrete sb3_hjsafe Dubins env, got {type(car).__name__}")
-        self.car, self.observation_space = car, env.observation_space
+        self.car, self.observation_space, self.action_space = car, env.observation_space, env.action_space
         self.truth = truth if truth is not None else solve_dubins_brs(car)
+
+    def encode_batch(self, batch: Any) -> Any:
+        """The batch itself: the critic ignores observations."""
+        return batch
 
     def _q_values(self, observation: Any) -> np.ndarray:
         first = observation[next(iter(observation))] if isinstance(observation, dict) else observation
@@ -260,14 +270,14 @@ class GroundTruthCritic:
         successors = self.car.dynamics(self.car.state, DISCRETE_TURNS)  # (n_turns, 3)
         return self.truth.value_at(successors)[None]
 
-    def q_value(self, observation: Any, actions: np.ndarray) -> np.ndarray:
+    def latent_q_value(self, observation: Any, actions: np.ndarray) -> np.ndarray:
         """``V(f(s, a))`` of the bound env's current state ``s``, shape ``(1,)``."""
         return self._q_values(observation)[0, np.asarray(actions, dtype=np.int64).reshape(-1)]
 
-    def value(self, observation: Any) -> np.ndarray:
+    def latent_value(self, observation: Any) -> np.ndarray:
         """``max_a V(f(s, a))``, shape ``(1,)``."""
         return self._q_values(observation).max(axis=1)
 
-    def safe_action(self, observation: Any) -> np.ndarray:
+    def latent_safe_action(self, observation: Any) -> np.ndarray:
         """``argmax_a V(f(s, a))``, shape ``(1,)``."""
         return self._q_values(observation).argmax(axis=1)

@@ -18,7 +18,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from sb3_hjsafe.common.utils import check_finite_number
-from sb3_hjsafe.wrappers.shield import NominalPolicy, ShieldedPolicy
+from sb3_hjsafe.shield import NominalPolicy, ShieldedPolicy
 
 
 @dataclass

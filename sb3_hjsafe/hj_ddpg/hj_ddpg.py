@@ -59,7 +59,7 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
     :param backbone_lr: learning rate of a fine-tuned backbone (the heads use ``learning_rate``); it follows the
         learning-rate schedule in proportion.
     :param latent_dtype: dtype of cached latents with a frozen backbone: ``"auto"`` (float16 where its rounding is
-        negligible, see :mod:`sb3_hjsafe.wrappers.latent`), ``"float16"`` or ``"float32"``.
+        negligible, see :mod:`sb3_hjsafe.backbones.encoding`), ``"float16"`` or ``"float32"``.
     :param kwargs: the keyword arguments of :class:`~stable_baselines3.DDPG`.
     """
 
@@ -152,26 +152,26 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
             self.logger.record("train/actor_loss", np.mean(actor_losses))
         self._record_hj(critic_losses, unsafe_fractions)
 
-    # ------------------------------------------------------------------ the safety-critic interface
-    def q_value(self, observation: Any, actions: np.ndarray) -> np.ndarray:
-        """``Q(s, a)`` (first critic) for a batch of raw observations (or latents) and env actions, shape ``(B,)``."""
-        obs_tensor, _ = self.policy.obs_to_tensor(self.encode_observation(observation))
+    # ------------------------------------------------------------------ the safety-critic interface (latents in)
+    def latent_q_value(self, latents: Any, actions: np.ndarray) -> np.ndarray:
+        """``Q(z, a)`` (first critic) for a batch of :meth:`encode_batch` outputs and env actions, shape ``(B,)``."""
+        obs_tensor, _ = self.policy.obs_to_tensor(latents)
         shape = self.action_space.shape or ()
         scaled = self.policy.scale_action(np.asarray(actions, dtype=np.float32).reshape(-1, *shape))
         with th.no_grad():
             q = self.critic.q1_forward(obs_tensor, th.as_tensor(scaled, device=self.device))  # type: ignore[arg-type]
         return q.squeeze(1).cpu().numpy()
 
-    def value(self, observation: Any) -> np.ndarray:
-        """``V(s) = Q(s, mu(s))``: the value of the actor's (safest) action, shape ``(B,)``."""
-        obs_tensor, _ = self.policy.obs_to_tensor(self.encode_observation(observation))
+    def latent_value(self, latents: Any) -> np.ndarray:
+        """``V(z) = Q(z, mu(z))``: the value of the actor's (safest) action, shape ``(B,)``."""
+        obs_tensor, _ = self.policy.obs_to_tensor(latents)
         with th.no_grad():
             q = self.critic.q1_forward(obs_tensor, self.actor(obs_tensor))  # type: ignore[arg-type]
         return q.squeeze(1).cpu().numpy()
 
-    def safe_action(self, observation: Any) -> np.ndarray:
+    def latent_safe_action(self, latents: Any) -> np.ndarray:
         """The actor's (safest) action in the env's action space, shape ``(B, *action_shape)``."""
-        obs_tensor, _ = self.policy.obs_to_tensor(self.encode_observation(observation))
+        obs_tensor, _ = self.policy.obs_to_tensor(latents)
         with th.no_grad():
             scaled = self.actor(obs_tensor).cpu().numpy()
         return self.policy.unscale_action(scaled)

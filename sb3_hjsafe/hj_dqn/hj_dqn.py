@@ -65,7 +65,7 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
     :param backbone_lr: learning rate of a fine-tuned backbone (the heads use ``learning_rate``); it follows the
         learning-rate schedule in proportion.
     :param latent_dtype: dtype of cached latents with a frozen backbone: ``"auto"`` (float16 where its rounding is
-        negligible, see :mod:`sb3_hjsafe.wrappers.latent`), ``"float16"`` or ``"float32"``.
+        negligible, see :mod:`sb3_hjsafe.backbones.encoding`), ``"float16"`` or ``"float32"``.
     :param kwargs: the keyword arguments of :class:`~stable_baselines3.DQN`.
     """
 
@@ -136,23 +136,27 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         self.logger.record("train/loss", np.mean(losses))
         self._record_hj(losses, unsafe_fractions)
 
-    # ------------------------------------------------------------------ the safety-critic interface
-    def q_values(self, observation: Any) -> th.Tensor:
-        """``Q(s, .)`` for a batch of raw observations (or their latents), shape ``(B, n_actions)``."""
-        obs_tensor, _ = self.policy.obs_to_tensor(self.encode_observation(observation))
+    # ------------------------------------------------------------------ the safety-critic interface (latents in)
+    def latent_q_values(self, latents: Any) -> th.Tensor:
+        """``Q(z, .)`` for a batch of :meth:`encode_batch` outputs, shape ``(B, n_actions)``."""
+        obs_tensor, _ = self.policy.obs_to_tensor(latents)
         with th.no_grad():
             return self.q_net(obs_tensor)
 
-    def q_value(self, observation: Any, actions: np.ndarray) -> np.ndarray:
-        """``Q(s, a)`` for a batch of raw observations and env actions, shape ``(B,)``."""
-        q = self.q_values(observation)
+    def q_values(self, observation: Any) -> th.Tensor:
+        """``Q(s, .)`` for a batch of raw observations, shape ``(B, n_actions)``."""
+        return self.latent_q_values(self.encode_observation(observation))
+
+    def latent_q_value(self, latents: Any, actions: np.ndarray) -> np.ndarray:
+        """``Q(z, a)`` for a batch of latents and env actions, shape ``(B,)``."""
+        q = self.latent_q_values(latents)
         index = th.as_tensor(np.asarray(actions).reshape(-1, 1), device=q.device).long()
         return th.gather(q, 1, index).squeeze(1).cpu().numpy()
 
-    def value(self, observation: Any) -> np.ndarray:
-        """``V(s) = max_a Q(s, a)`` for a batch of raw observations, shape ``(B,)``."""
-        return self.q_values(observation).max(dim=1).values.cpu().numpy()
+    def latent_value(self, latents: Any) -> np.ndarray:
+        """``V(z) = max_a Q(z, a)`` for a batch of latents, shape ``(B,)``."""
+        return self.latent_q_values(latents).max(dim=1).values.cpu().numpy()
 
-    def safe_action(self, observation: Any) -> np.ndarray:
-        """The safest action ``argmax_a Q(s, a)`` for a batch of raw observations, shape ``(B,)``."""
-        return self.q_values(observation).argmax(dim=1).cpu().numpy()
+    def latent_safe_action(self, latents: Any) -> np.ndarray:
+        """The safest action ``argmax_a Q(z, a)`` for a batch of latents, shape ``(B,)``."""
+        return self.latent_q_values(latents).argmax(dim=1).cpu().numpy()

@@ -16,7 +16,7 @@ from typing import Any
 
 import yaml
 
-from sb3_hjsafe.wrappers.latent import LATENT_DTYPES
+from sb3_hjsafe.backbones.encoding import LATENT_DTYPES
 from sb3_hjsafe.zoo.config import config_dir, find_config
 
 #: the default YAML file of ``sb3-hjsafe train-wm``, in the folder of shipped configs

@@ -22,28 +22,28 @@ import shutil
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
 from sb3_hjsafe.backbones import Backbone, make_backbone
-from sb3_hjsafe.backbones.weights import load_state_strict, state_sha256
+from sb3_hjsafe.backbones.encoding import ENCODE_BATCH
+from sb3_hjsafe.backbones.spec import BackboneSpec
+from sb3_hjsafe.backbones.weights import load_state_strict
 from sb3_hjsafe.backbones.wmr import ENCODER_FILE, read_encoder_file, write_encoder_file
-from sb3_hjsafe.common.backbone_setup import _spec_text, make_backbone_spec
 from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic
 from sb3_hjsafe.world_model.config import WorldModelConfig, make_config
 from sb3_hjsafe.world_model.decoder import TokenDecoder
 from sb3_hjsafe.world_model.encoders import VectorEncoder
 from sb3_hjsafe.world_model.predictor import ViTPredictor
-from sb3_hjsafe.wrappers.latent import ENCODE_BATCH
 
 FORMAT = "sb3_hjsafe.world_model"
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
-#: the spec fields that identify an encoder (the others describe how it was built)
-_IDENTITY = ("name", "size", "image_size", "sha256")
+#: the spec fields that identify an encoder the world model's latents must come from (the checksum besides)
+IDENTITY = ("name", "size", "image_size")
 
 
 def _as_tensor(x: Any, name: str) -> torch.Tensor:
@@ -131,16 +131,16 @@ class LatentWorldModel(nn.Module):
         self.decoder = TokenDecoder(self.n_tokens, self.embed_dim, self.image_shape, config.decoder_width)
         if backbone_spec is None:
             weights = "trained end to end with this world model" if self.trains_encoder else None
-            backbone_spec = make_backbone_spec(backbone, dict(backbone_kwargs or {}), self.trains_encoder, weights)
-        self._backbone_spec = dict(backbone_spec)
+            backbone_spec = BackboneSpec.of(backbone, backbone_kwargs, self.trains_encoder, weights)
+        self._backbone_spec = BackboneSpec.from_dict(backbone_spec)
 
     # ------------------------------------------------------------------ identity of the encoder
     @property
-    def backbone_spec(self) -> dict[str, Any]:
+    def backbone_spec(self) -> BackboneSpec:
         """The spec of the backbone (registry name, size, image size, builder options, weights, checksum)."""
         if self.trains_encoder:  # its weights change while it trains
-            self._backbone_spec["sha256"] = state_sha256(self.backbone.state_dict())
-        return dict(self._backbone_spec)
+            self._backbone_spec = self._backbone_spec.with_weights_of(self.backbone)
+        return self._backbone_spec
 
     def check_backbone(self, backbone: str | Backbone | Mapping[str, Any]) -> None:
         """Refuse an encoder other than this model's: an HJ critic must read the tokens the predictor predicts.
@@ -149,27 +149,21 @@ class LatentWorldModel(nn.Module):
         """
         spec = self.backbone_spec
         if isinstance(backbone, str):
-            if backbone != spec["name"]:
-                raise ValueError(f"this world model was trained on a {_spec_text(spec)}, not on backbone {backbone!r}")
+            if backbone != spec.name:
+                raise ValueError(f"this world model was trained on a {spec.describe()}, not on backbone {backbone!r}")
             return
         if isinstance(backbone, Backbone):
-            other = {
-                "name": backbone.cfg.name,
-                "size": backbone.cfg.size,
-                "image_size": backbone.image_size,
-                "sha256": state_sha256(backbone.state_dict()),
-            }
+            other: Mapping[str, Any] = BackboneSpec.of(backbone)
         elif isinstance(backbone, Mapping):
-            other = dict(backbone)
+            other = backbone
         else:
             raise TypeError(f"backbone must be a name, a Backbone module or a spec, got {type(backbone).__name__}")
-        clashes = [
-            f"{key} {other.get(key)!r} (world model: {spec[key]!r})" for key in _IDENTITY if other.get(key) != spec[key]
-        ]
+        clashes = spec.differences(other, weights=True, fields=IDENTITY)
         if clashes:
             raise ValueError(
-                f"this world model was trained on a {_spec_text(spec)}; the encoder given differs: {', '.join(clashes)}. "
-                "The world model, the HJ critic and the shield must share one encoder"
+                f"this world model was trained on a {spec.describe()}; the encoder given differs "
+                f"(world model vs given: {', '.join(clashes)}). The world model, the HJ critic and the shield must "
+                "share one encoder"
             )
 
     # ------------------------------------------------------------------ encoding
@@ -366,7 +360,7 @@ class LatentWorldModel(nn.Module):
             "format": FORMAT,
             "format_version": 1,
             "config": self.config.to_dict(),
-            "backbone": self.backbone_spec,
+            "backbone": self.backbone_spec.to_dict(),
             "image_shape": list(self.image_shape),
             "proprio_size": self.proprio_size,
             "action_size": self.action_size,
@@ -430,14 +424,13 @@ class LatentWorldModel(nn.Module):
 
         path = Path(path)
         info = read_description(path)
-        spec = info["backbone"]
-        module = make_backbone(spec["name"], size=spec["size"], image_size=spec["image_size"], **spec["builder_kwargs"])
+        spec = BackboneSpec.from_dict(info["backbone"])
+        module = spec.build()
         state, _ = read_encoder_file(path / ENCODER_FILE)
-        load_state_strict(module, state, f"the backbone {_spec_text(spec)}")
-        if state_sha256(module.state_dict()) != spec["sha256"]:
-            raise ValueError(f"the encoder weights in {path} do not match the checksum in {CONFIG_FILE}: corrupt or modified")
+        load_state_strict(module, state, f"the backbone {spec.describe()}")
+        spec.verify(module, str(path / ENCODER_FILE))
         model = cls(
-            cast(Backbone, module),
+            module,
             make_config(info["config"]),
             image_shape=tuple(info["image_shape"]),
             proprio_size=info["proprio_size"],

@@ -31,7 +31,7 @@ import yaml
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
-from sb3_hjsafe.common.backbone_setup import _spec_text
+from sb3_hjsafe.backbones.spec import BackboneSpec
 from sb3_hjsafe.common.utils import (
     atomic_path,
     package_versions,
@@ -279,7 +279,7 @@ def save_checkpoint(
         "format": CHECKPOINT_FORMAT,
         "step": str(step),
         "config": json.dumps(model.config.to_dict()),
-        "backbone": json.dumps(model.backbone_spec, default=str),
+        "backbone": json.dumps(model.backbone_spec.to_dict(), default=str),
         "optimizer": json.dumps(optimizer_info),
         "versions": json.dumps(package_versions()),
     }
@@ -296,12 +296,13 @@ def _read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str
 
 def _check_checkpoint_backbone(path: Path, saved: Mapping[str, Any], model: LatentWorldModel) -> None:
     ours = model.backbone_spec
-    keys = ("name", "size", "image_size", "finetune") + (() if model.trains_encoder else ("sha256",))
-    clashes = [f"{key} {saved.get(key)!r} (this run: {ours[key]!r})" for key in keys if saved.get(key) != ours[key]]
+    # A trained encoder's checksum changes with every step: the checkpoint restores it.
+    clashes = ours.differences(saved, weights=not model.trains_encoder, fields=("name", "size", "image_size", "finetune"))
     if clashes:
         raise ValueError(
-            f"the checkpoint {path} was trained with a {_spec_text(saved)}, but this run has a {_spec_text(ours)} "
-            f"({', '.join(clashes)}): resume with the checkpoint's backbone, or use another output folder"
+            f"the checkpoint {path} was trained with a {BackboneSpec.from_dict(saved).describe()}, but this run has a "
+            f"{ours.describe()} (this run vs checkpoint: {', '.join(clashes)}): resume with the checkpoint's backbone, "
+            "or use another output folder"
         )
 
 

@@ -6,7 +6,7 @@ them: ``"pixels"`` uint8 ``(H + 1, h, w, 3)``, ``"proprio"`` ``(H + 1, P)``, ``"
 Precomputed-latent mode (:class:`LatentCache`) runs a frozen backbone once per distinct frame of the dataset:
 its tokens are a pure function of the pixels, so frames are looked up by the hash of their bytes, and the
 frames that consecutive windows share are encoded once. The tokens are kept as float16 where the rounding is
-negligible (:func:`sb3_hjsafe.wrappers.latent.resolve_latent_dtype`), beside the frames' pixels (the decoder's
+negligible (:func:`sb3_hjsafe.backbones.encoding.resolve_latent_dtype`), beside the frames' pixels (the decoder's
 targets); each window is then a row of frame indices. The cache is saved next to the run, so a resumed run does
 not encode again.
 """
@@ -27,8 +27,8 @@ from torch.utils.data._utils.collate import default_collate
 from tqdm.auto import tqdm
 
 from sb3_hjsafe.backbones import Backbone
+from sb3_hjsafe.backbones.encoding import ENCODE_BATCH, encode_images, resolve_latent_dtype
 from sb3_hjsafe.common.utils import atomic_path
-from sb3_hjsafe.wrappers.latent import ENCODE_BATCH, encode_images, resolve_latent_dtype
 
 CACHE_FORMAT = "sb3_hjsafe.latent_cache"
 #: windows whose proprioception and actions give the standardisation statistics (when not cached)

@@ -69,7 +69,6 @@ def train(
         model = cls.load(latest, env=env, device=device)
         remaining = max(total - model.num_timesteps, 0)
     else:
-        algo_kwargs = resolve_margin(algo_kwargs)
         if "noise_type" in run:
             algo_kwargs["action_noise"] = action_noise(run["noise_type"], float(run.get("noise_std", 0.1)), env.action_space)
         model = cls(run.get("policy", "CnnPolicy"), env, seed=seed, verbose=verbose, device=device, **algo_kwargs)
@@ -82,18 +81,6 @@ def train(
         model.save(tmp)  # the temporary name has a suffix, so SB3 writes to it as is
     env.close()
     return TrainResult(model_path, hyperparams, latest)
-
-
-def resolve_margin(algo_kwargs: dict[str, Any]) -> dict[str, Any]:
-    """YAML's ``margin: {classifier: PATH}`` as the trained failure classifier saved at ``PATH``."""
-    margin = algo_kwargs.get("margin")
-    if not isinstance(margin, dict):
-        return algo_kwargs
-    if set(margin) != {"classifier"}:
-        raise ValueError(f"margin as a mapping must be {{classifier: <path of a trained classifier>}}, got {margin!r}")
-    from sb3_hjsafe.classifier import FailureClassifier  # loads the backbones: only when used
-
-    return {**algo_kwargs, "margin": FailureClassifier.load(margin["classifier"])}
 
 
 def action_noise(kind: str, std: float, action_space: spaces.Space) -> ActionNoise:

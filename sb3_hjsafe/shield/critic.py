@@ -1,0 +1,86 @@
+"""What a safety filter needs of a safety model: the :class:`SafetyCritic` protocol.
+
+:class:`~sb3_hjsafe.HJDQN` and :class:`~sb3_hjsafe.HJDDPG` provide it. A filter converts each observation once
+(:func:`~sb3_hjsafe.common.utils.observation_batch`), asks the critic for the latents of that batch
+(:meth:`SafetyCritic.encode_batch`: a frozen backbone runs there, once per decision) and then calls only the
+``latent_*`` methods.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+from gymnasium import spaces
+
+if TYPE_CHECKING:
+    from sb3_hjsafe.backbones.encoding import LatentEncoder
+    from sb3_hjsafe.backbones.spec import BackboneSpec
+
+
+@runtime_checkable
+class SafetyCritic(Protocol):
+    """A safety value ``Q(z, a)`` over latents ``z`` of raw observations, and the action it deems safest."""
+
+    @property
+    def observation_space(self) -> spaces.Space:
+        """The raw observation space (channel-first images), as the model was built on."""
+        ...
+
+    @property
+    def action_space(self) -> spaces.Space:
+        """The action space of the environment."""
+        ...
+
+    @property
+    def latent_encoder(self) -> LatentEncoder | None:
+        """The frozen-backbone encoder whose latents the critic reads; ``None`` when it reads raw observations."""
+        ...
+
+    @property
+    def backbone_spec(self) -> BackboneSpec | None:
+        """The identity of the critic's backbone; ``None`` without one."""
+        ...
+
+    def encode_batch(self, batch: Any) -> Any:
+        """The critic's input for a checked batch of raw observations in :attr:`observation_space`'s layout."""
+        ...
+
+    def latent_q_value(self, latents: Any, actions: np.ndarray) -> np.ndarray:
+        """``Q(z, a)``, shape ``(B,)``."""
+        ...
+
+    def latent_value(self, latents: Any) -> np.ndarray:
+        """``V(z) = max_a Q(z, a)``, shape ``(B,)``."""
+        ...
+
+    def latent_safe_action(self, latents: Any) -> np.ndarray:
+        """``argmax_a Q(z, a)`` in the env's action space, shape ``(B, ...)``."""
+        ...
+
+
+#: the members :func:`check_safety_critic` requires
+CRITIC_MEMBERS = (
+    "observation_space",
+    "action_space",
+    "latent_encoder",
+    "backbone_spec",
+    "encode_batch",
+    "latent_q_value",
+    "latent_value",
+    "latent_safe_action",
+)
+
+
+def check_safety_critic(model: Any) -> SafetyCritic:
+    """``model`` if it offers the :class:`SafetyCritic` interface, else a ``TypeError`` naming what it lacks.
+
+    :param model: the safety model a filter was given.
+    """
+    missing = [name for name in CRITIC_MEMBERS if not hasattr(model, name)]
+    if missing:
+        raise TypeError(
+            f"{type(model).__name__} cannot act as a safety critic: it lacks {missing}. "
+            f"Use a trained HJDQN or HJDDPG model (sb3_hjsafe.HJDQN.load(path))."
+        )
+    return model

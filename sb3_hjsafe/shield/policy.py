@@ -1,0 +1,80 @@
+"""A shielded agent: any SB3 model (or controller with SB3's ``predict``) whose actions pass a safety filter."""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import numpy as np
+
+from sb3_hjsafe.shield.critic import SafetyCritic
+from sb3_hjsafe.shield.filter import SafetyFilter
+
+
+class NominalPolicy(Protocol):
+    """Anything with SB3's ``predict``: a trained SB3 model, a policy, or a reference controller."""
+
+    def predict(
+        self,
+        observation: Any,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]: ...
+
+
+def as_filter(safety: SafetyCritic | SafetyFilter, tau: float, mode: str, world_model: Any = None) -> SafetyFilter:
+    """``safety`` if it already is a filter, else a filter around the critic with these settings."""
+    if isinstance(safety, SafetyFilter):
+        return safety
+    return SafetyFilter(safety, tau=tau, mode=mode, world_model=world_model)
+
+
+class ShieldedPolicy:
+    """Any SB3 agent (or controller with SB3's ``predict``) whose actions pass through a safety filter.
+
+    ``predict`` keeps SB3's signature, so a shielded agent drops into existing evaluation loops. After each call,
+    ``last_info`` holds the filter's decision and ``episode_interventions`` the per-env counts since
+    ``episode_start`` was last set.
+
+    >>> from stable_baselines3 import PPO                        # doctest: +SKIP
+    >>> agent = ShieldedPolicy(PPO.load("ppo_dubins"), HJDQN.load("safety"), tau=0.1)  # doctest: +SKIP
+    >>> action, state = agent.predict(obs, deterministic=True)  # doctest: +SKIP
+
+    :param nominal: the agent to protect.
+    :param safety: a trained safety critic (HJDQN / HJDDPG) or a ready :class:`SafetyFilter`.
+    :param tau: switching margin (ignored when ``safety`` is already a filter).
+    :param mode: switching rule (ignored when ``safety`` is already a filter).
+    :param world_model: the world model of ``mode="lookahead"`` (ignored when ``safety`` is already a filter).
+    """
+
+    def __init__(
+        self,
+        nominal: NominalPolicy,
+        safety: SafetyCritic | SafetyFilter,
+        tau: float = 0.0,
+        mode: str = "critic",
+        world_model: Any = None,
+    ) -> None:
+        if not callable(getattr(nominal, "predict", None)):
+            raise TypeError(f"the nominal policy must have SB3's predict(observation, ...); got {type(nominal).__name__}")
+        self.nominal = nominal
+        self.filter = as_filter(safety, tau, mode, world_model)
+        self.last_info: dict[str, Any] = {}
+        self.episode_interventions = np.zeros(0, dtype=np.int64)
+
+    def predict(
+        self,
+        observation: Any,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        nominal_action, state = self.nominal.predict(observation, state, episode_start, deterministic)
+        action, self.last_info = self.filter.decide(observation, nominal_action, episode_start)
+        intervened = np.atleast_1d(self.last_info["intervened"])
+        if self.episode_interventions.shape != intervened.shape:
+            self.episode_interventions = np.zeros(intervened.shape, dtype=np.int64)
+        if episode_start is not None:
+            self.episode_interventions[np.asarray(episode_start, dtype=bool).reshape(-1)] = 0
+        self.episode_interventions += intervened
+        return np.asarray(action), state  # an ndarray for one observation too, as SB3's predict returns
