@@ -606,7 +606,7 @@ def test_a_fine_tuned_classifier_needs_raw_images():
 
 def test_only_a_failure_classifier_module_is_a_margin():
     assert isinstance(make_margin_source(tiny_classifier()), ClassifierMargin)
-    with pytest.raises(TypeError, match=r"must be a sb3_hjsafe\.classifier\.FailureClassifier, not Linear"):
+    with pytest.raises(TypeError, match=r"must offer as_margin_source\(\) \(a FailureClassifier\), not Linear"):
         make_margin_source(nn.Linear(2, 1))
     with pytest.raises(TypeError, match="ClassifierMargin needs a FailureClassifier"):
         ClassifierMargin(nn.Linear(2, 1))

@@ -82,11 +82,14 @@ def test_bfloat16_values_stay_close_to_float32_and_float32_is_unchanged():
 
 def test_bfloat16_through_the_shield_wrapper():
     hj = model()
-    backbone_dtypes = output_dtypes([hj.backbone])
     env = SafetyShieldWrapper(gym.make("sb3_hjsafe/DubinsCar-v0", **ENV), SafetyFilter(hj, encoder_dtype="bfloat16"))
-    env.reset(seed=0)
+    obs, _ = env.reset(seed=0)
+    _, fp32 = SafetyFilter(hj).decide(obs, 1)
+    backbone_dtypes = output_dtypes([hj.backbone])  # from here on, every backbone call runs under bf16
+    _, expected = SafetyFilter(hj, encoder_dtype="bfloat16").decide(obs, 1)
     _, _, _, _, info = env.step(1)
-    assert "shield" in info and set(backbone_dtypes) == {th.bfloat16}
+    assert info["shield"]["value"] == expected["value"] != fp32["value"] and info["shield"]["nominal_action"] == 1
+    assert backbone_dtypes and set(backbone_dtypes) == {th.bfloat16}
 
 
 def test_bfloat16_leaves_models_without_a_frozen_backbone_in_float32():

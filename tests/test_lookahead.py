@@ -203,15 +203,23 @@ def test_closed_loop_evaluation_in_lookahead_mode():
         return gym.make("sb3_hjsafe/DubinsCar-v0", image_size=32, terminate_on_failure=False, max_episode_steps=20)
 
     model = HJDQN("CnnPolicy", make_env(), backbone=make_backbone("scratch_cnn", size="tiny", image_size=32), buffer_size=100)
-    report = compare_with_and_without_shield(
-        make_env,
-        DubinsPID,
-        model,
-        tau=0.0,
-        mode="lookahead",
-        n_episodes=2,
-        seed=0,
-        progress_bar=False,
-        world_model=_tiny_world_model(model.backbone, model),
-    )
-    assert report["mode"] == "lookahead" and report["shielded"]["n_episodes"] == 2
+    world = _tiny_world_model(model.backbone, model)
+
+    def evaluate(tau):
+        return compare_with_and_without_shield(
+            make_env, DubinsPID, model, tau=tau, mode="lookahead", n_episodes=2, seed=0, progress_bar=False, world_model=world
+        )
+
+    never, always = evaluate(-1e9), evaluate(1e9)
+    assert never["mode"] == "lookahead" and never["shielded"]["n_episodes"] == 2
+    # A filter that never switches leaves the PID's episodes exactly as they were...
+    for key in ("seed", "steps", "violations", "success"):
+        assert [e[key] for e in never["shielded_episodes"]] == [e[key] for e in never["unshielded_episodes"]]
+    assert never["shielded"]["interventions_per_episode"] == 0
+    # ... one that always switches intervenes at every step, and drives the car with the critic's safe actions.
+    assert [e["interventions"] for e in always["shielded_episodes"]] == [e["steps"] for e in always["shielded_episodes"]]
+    env = make_env()
+    agent = ShieldedPolicy(DubinsPID(env), model, tau=1e9, mode="lookahead", world_model=world)
+    obs, _ = env.reset(seed=0)
+    action, _ = agent.predict(obs, episode_start=np.array([True]))
+    assert int(action) == int(model.safe_action(obs[None])[0]) and agent.last_info["intervened"]

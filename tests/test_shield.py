@@ -147,3 +147,13 @@ def test_wrong_observation_shape_or_dtype_is_a_clear_error():
         filt.decide(np.zeros((64, 64, 3), np.float32), 1)
     with pytest.raises(ValueError, match="nominal action"):
         filt.decide(np.zeros((2, 64, 64, 3), np.uint8), np.array([1, 1, 1]))
+
+
+def test_shielded_predict_returns_what_sb3_returns_for_one_observation(tmp_path):
+    env = gym.make("sb3_hjsafe/DubinsCar-v0")
+    nominal = DubinsPID(env)
+    obs, _ = env.reset(seed=0)
+    expected, _ = nominal.predict(obs, deterministic=True)
+    for tau in (-100.0, 100.0):  # keeping the nominal action, and switching to the safe one
+        action, _ = ShieldedPolicy(nominal, LineCritic(), tau=tau).predict(obs, deterministic=True)
+        assert isinstance(action, np.ndarray) and action.shape == np.shape(expected) and action.dtype == np.int64
