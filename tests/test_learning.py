@@ -65,12 +65,10 @@ def test_hjdqn_on_car_states_learns_the_brs_and_shield_lowers_violations():
 
 @pytest.mark.expensive
 def test_image_quickstart_runs_end_to_end_and_learns_the_failure_set(tmp_path):
-    """The image-based quickstart (about 45 minutes on one thread): it must learn the BRS and lower violations.
+    """The image-based quickstart (the full run, on one thread): it must learn the BRS and lower violations.
 
-    On the first 10 test episodes the README's run gives 3.1 shielded vs 8.2 unshielded violations per episode.
-    Shortened runs are not a substitute: with 40,000 instead of 60,000 steps (a faster exploration schedule, and
-    SB3's ReLU critic, which can die on these frames: see zoo_configs/hjdqn.yml) the learned unsafe set stayed
-    empty (IoU 0.0).
+    Shortened runs are not a substitute (docs/notes/quickstart_encoder.md: a shorter schedule with SB3's ReLU
+    critic learned an empty unsafe set).
     """
     results = run_quickstart(tmp_path, n_episodes=10, progress_bar=False)
     assert results["brs_iou"] > 0.8

@@ -180,8 +180,8 @@ def reconstruction_loss(
 ) -> torch.Tensor:
     """The decoder's MSE, with the pixels that differ from the background weighted ``1 + recon_foreground_weight``.
 
-    What moves (the Dubins car: under 1% of the pixels) would otherwise hardly count next to the static scene;
-    on cached Dubins tokens, weight 5 halved the error on those pixels at the same number of steps.
+    What moves (a car covering a few pixels of the frame) would otherwise hardly count next to the static scene
+    (see ``docs/notes/world_models.md``).
 
     :param decoded: decoded images ``(N, 3, h, w)`` in [0, 1].
     :param images: the true images, same shape.
@@ -202,8 +202,7 @@ def variance_loss(tokens: torch.Tensor, target_std: float = 1.0) -> torch.Tensor
 
     A trained encoder needs it beside the reconstruction loss: the prediction loss pulls the latents of
     consecutive frames together, and the decoder still reconstructs from differences that have shrunk to a tiny
-    fraction of the latent's scale (measured on WM-R without it: a spread over frames of 0.2% of the features'),
-    which no critic reading the latent could use.
+    fraction of the latent's scale, which no critic reading the latent could use (``docs/notes/world_models.md``).
 
     :param tokens: visual tokens ``(..., D)`` of a batch of frames.
     :param target_std: the spread each dimension is kept at or above.
