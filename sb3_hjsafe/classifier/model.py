@@ -38,7 +38,7 @@ from gymnasium import spaces
 from torch import nn
 
 from sb3_hjsafe.backbones import Backbone
-from sb3_hjsafe.backbones.encoding import ENCODE_BATCH, image_space_of
+from sb3_hjsafe.backbones.encoding import ENCODE_BATCH, LatentEncoder, image_space_of
 from sb3_hjsafe.backbones.spec import BackboneSpec
 from sb3_hjsafe.classifier.head import HEAD_OPTIONS, HIDDEN, ClassifierHead, batched_forward, latent_space, select_inputs
 from sb3_hjsafe.common.margins import CallableMargin
@@ -155,6 +155,8 @@ class FailureClassifier(nn.Module):
         if backbone_kwargs is None and backbone_weights is None:
             backbone_weights = "those of the module passed in (saved with the classifier)"
         self._spec = BackboneSpec.of(backbone, backbone_kwargs, finetune, backbone_weights)
+        #: a frozen backbone's raw -> latent boundary, the one the HJ models use (``None`` when fine-tuning)
+        self.latent_encoder = None if finetune else LatentEncoder(backbone, self.raw_space, "float32", image_key, proprio_key)
         #: the training config it was saved with (filled by :meth:`load`)
         self.config: dict[str, Any] = {}
 
@@ -225,7 +227,10 @@ class FailureClassifier(nn.Module):
         :return: ``h``, shape ``(B,)`` for a batch, ``()`` for one observation.
         """
         batch, vectorized = observation_batch(select_inputs(observation, self.options), self.raw_space)
-        margins = batched_forward(self, batch, True, batch_size, self.image_key)
+        if self.latent_encoder is not None:
+            margins = self.head.predict_margin(self.latent_encoder.encode_batch(batch), batch_size)
+        else:
+            margins = batched_forward(self, batch, True, batch_size, self.image_key)
         return margins if vectorized else margins[0]
 
     def latent_margin(self, latents: Any, batch_size: int = ENCODE_BATCH) -> np.ndarray:
