@@ -137,7 +137,11 @@ def _oracle(truth: DubinsBRS, make_env: Any, n_episodes: int, progress_bar: bool
 
 def _report(results: dict[str, Any], report: dict[str, Any]) -> str:
     shielded, unshielded = results["shielded"], results["unshielded"]
-    ratio = shielded["violations_per_episode"] / max(unshielded["violations_per_episode"], 1e-9)
+    kept, alone = shielded["violations_per_episode"], unshielded["violations_per_episode"]
+    if alone > 0:
+        ratio = f"Shielded violations are {100 * kept / alone:.1f}% of the unshielded PID's. "
+    else:  # no ratio to give: the PID alone had no violation on these episodes
+        ratio = f"The unshielded PID had no violation on these episodes (shielded: {kept:.2f} per episode). "
     recoverable = results["recoverable_starts"]
     first, last = results["test_seeds"]
     parts = [
@@ -145,7 +149,7 @@ def _report(results: dict[str, Any], report: dict[str, Any]) -> str:
         f"HJDQN safety filter on {results['env']} images (encoder trained from scratch), PID reference controller, "
         f"{results['n_episodes']} fixed-seed test episodes (seeds {first}-{last}), tau = {results['tau']}.\n\n",
         markdown_table(report),
-        f"\nShielded violations are {100 * ratio:.1f}% of the unshielded PID's. "
+        f"\n{ratio}"
         f"{recoverable['starts_in_true_brs']} of the test starts lie inside the true BRS (no filter can avoid their "
         f"violations); over the other {recoverable['n_episodes']}: {recoverable['shielded_violations_per_episode']:.2f} "
         f"shielded vs {recoverable['unshielded_violations_per_episode']:.2f} unshielded violations per episode.\n\n",
