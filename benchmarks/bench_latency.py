@@ -132,8 +132,9 @@ class _Tokens(nn.Module):
 class VariantBackbone(nn.Module):
     """A frozen backbone whose network part runs through ``run``; preprocessing stays the backbone's own.
 
-    It stands in for ``model.backbone`` in a shallow copy of the model, so that the decision path around it
-    (:meth:`SafetyFilter.decide`, ``encode_observation``, the Q head) is the package's, unchanged.
+    It stands in for the backbone of the model's latent encoder in a shallow copy (:func:`with_encoder_running`), so
+    that the decision path around it (:meth:`SafetyFilter.decide`, the critic's ``encode_batch``, the Q head) is
+    the package's, unchanged.
 
     :param backbone: the model's frozen backbone (its parameters are shared, not copied).
     :param run: preprocessed images ``(B, 3, S, S)`` -> tokens ``(B, T, D)``.
@@ -398,13 +399,22 @@ def build_shields(
     mode = "critic" if world_model is None else "lookahead"
     for variant in variants:
         start = time.perf_counter()
-        twin = copy.copy(model)  # shares the policy and the spaces; only the backbone differs
-        twin.backbone, dtype, facts[variant] = make_variant(variant, model.backbone, th.get_num_threads())
+        module, dtype, facts[variant] = make_variant(variant, model.backbone, th.get_num_threads())
+        twin = with_encoder_running(model, module)
         shields[variant] = SafetyFilter(twin, tau=0.0, mode=mode, world_model=world_model, encoder_dtype=dtype)
         for index in range(WARMUP):  # the first calls compile, allocate and tune
             shields[variant].decide(frames[index], actions[index])
         facts[variant]["setup_s"] = time.perf_counter() - start
     return shields, facts
+
+
+def with_encoder_running(model: HJDQN, module: nn.Module) -> HJDQN:
+    """A shallow copy of the model whose latent encoder runs ``module``: the policy, spaces and keys are shared."""
+    assert model.latent_encoder is not None
+    twin = copy.copy(model)
+    twin.latent_encoder = copy.copy(model.latent_encoder)
+    twin.latent_encoder.backbone = module  # type: ignore[assignment]
+    return twin
 
 
 def untrained_world_model(model: HJDQN, env_image_size: int) -> nn.Module:
@@ -447,9 +457,8 @@ def measure(
     variants = tuple(v for v in variants if not (is_vit and v in CNN_ONLY) and (is_vit or v not in VIT_ONLY))
     shields, facts = build_shields(model, variants, frames, actions, None)
     loops = {variant: decision_loop(shield, frames, actions) for variant, shield in shields.items()}
-    bare = copy.copy(model)
     with th.inference_mode():
-        bare.backbone = _FixedTokens(backbone, backbone(th.as_tensor(frames[0]).permute(2, 0, 1)[None]))
+        bare = with_encoder_running(model, _FixedTokens(backbone, backbone(th.as_tensor(frames[0]).permute(2, 0, 1)[None])))
     loops[BARE] = decision_loop(SafetyFilter(bare, tau=0.0), frames, actions)
     if name == TARGET:
         world_model = untrained_world_model(model, env_image_size)
