@@ -138,14 +138,14 @@ def test_ground_truth_critic_reads_the_bound_env_and_turns_away(coarse_brs):
     env = gym.make("sb3_hjsafe/DubinsCar-v0", terminate_on_failure=False)
     critic = GroundTruthCritic(env, coarse_brs)
     obs, _ = env.reset(options={"state": [0.4 - 1.6, -1.2 + 0.3, 0.0]})  # 0.8 before the rim, heading at it
-    batch = obs[None]
-    q = np.array([critic.q_value(batch, [a])[0] for a in range(3)])
+    batch = critic.encode_batch(obs[None])  # the critic reads the env's state: the batch passes as it is
+    q = np.array([critic.latent_q_value(batch, [a])[0] for a in range(3)])
     # the hazard centre is below the car's line: turning right (action 0) heads into it, left (2) away from it
-    assert q[0] < q[1] < q[2] and critic.safe_action(batch)[0] == 2
-    assert critic.value(batch)[0] == pytest.approx(q.max())
+    assert q[0] < q[1] < q[2] and critic.latent_safe_action(batch)[0] == 2
+    assert critic.latent_value(batch)[0] == pytest.approx(q.max())
     env.unwrapped.state = np.array([-2.5, -2.5, 0.0])
-    assert critic.value(batch)[0] > 0.5
+    assert critic.latent_value(batch)[0] > 0.5
     with pytest.raises(ValueError, match="one environment"):
-        critic.value(np.stack([obs, obs]))
+        critic.latent_value(np.stack([obs, obs]))
     with pytest.raises(TypeError, match="discrete sb3_hjsafe Dubins env"):
         GroundTruthCritic(gym.make("sb3_hjsafe/DubinsCarContinuous-v0"), coarse_brs)

@@ -375,7 +375,7 @@ def test_bad_input_gets_a_clear_error(frozen_run):
     with pytest.raises(ValueError, match=r"trained on a frozen scratch_cnn .*not on backbone 'r3m'"):
         LatentWorldModel.load(frozen_run.model_path, backbone="r3m")
     other = make_backbone("scratch_cnn", size="tiny", image_size=IMAGE)
-    with pytest.raises(ValueError, match="the encoder given differs: sha256"):
+    with pytest.raises(ValueError, match=r"the encoder given differs \(world model vs given: sha256: "):
         model.check_backbone(other)
     with pytest.raises(ValueError, match="frozen backbone 'scratch_cnn', not WM-R"):
         make_backbone("wmr", size="tiny", weights=frozen_run.model_path)
