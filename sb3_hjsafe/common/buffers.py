@@ -119,15 +119,7 @@ class MarginStorage:
 
         return as_tensor(margins), as_tensor(next_margins)
 
-
-class MarginReplayBuffer(MarginStorage, ReplayBuffer):
-    """SB3's :class:`~stable_baselines3.common.buffers.ReplayBuffer` plus per-transition margins."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self._init_margins()
-
-    def add(  # type: ignore[override]
+    def add(
         self,
         obs: Any,
         next_obs: Any,
@@ -152,7 +144,15 @@ class MarginReplayBuffer(MarginStorage, ReplayBuffer):
         :param next_margins: ``h(s')``, one per environment.
         """
         self._store_margins(margins, next_margins)
-        super().add(obs, next_obs, action, reward, done, infos)
+        super().add(obs, next_obs, action, reward, done, infos)  # type: ignore[misc]  # SB3's buffer, next in the MRO
+
+
+class MarginReplayBuffer(MarginStorage, ReplayBuffer):
+    """SB3's :class:`~stable_baselines3.common.buffers.ReplayBuffer` plus per-transition margins."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._init_margins()
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> MarginReplayBufferSamples:  # type: ignore[override]
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
@@ -181,33 +181,6 @@ class MarginDictReplayBuffer(MarginStorage, DictReplayBuffer):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._init_margins()
-
-    def add(  # type: ignore[override]
-        self,
-        obs: Any,
-        next_obs: Any,
-        action: np.ndarray,
-        reward: np.ndarray,
-        done: np.ndarray,
-        infos: list[dict[str, Any]],
-        *,
-        margins: Any = None,
-        next_margins: Any = None,
-    ) -> None:
-        """SB3's ``add``, with the margins of the transitions.
-
-        :param obs: the observations ``s``.
-        :param next_obs: the next observations ``s'``.
-        :param action: the actions.
-        :param reward: the rewards.
-        :param done: the termination flags.
-        :param infos: the infos of the step.
-        :param margins: ``h(s)``, one per environment; ``None`` (with ``next_margins``): those handed over by
-            :meth:`stage_margins`, or none at all (``NaN``, refused when sampled).
-        :param next_margins: ``h(s')``, one per environment.
-        """
-        self._store_margins(margins, next_margins)
-        super().add(obs, next_obs, action, reward, done, infos)
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> MarginReplayBufferSamples:  # type: ignore[override]
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
