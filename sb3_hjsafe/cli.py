@@ -33,6 +33,20 @@ def _tau(text: str) -> float | str:
         raise argparse.ArgumentTypeError(f"tau must be a number or 'auto', got {text!r}") from None
 
 
+def _optional_key(text: str) -> str | None:
+    return None if text.lower() == "none" else text
+
+
+def _add_gym_packages(command: argparse.ArgumentParser) -> None:
+    command.add_argument(
+        "--gym-packages",
+        nargs="+",
+        default=[],
+        metavar="MODULE",
+        help="modules to import first, which register their environments (e.g. highway_env)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sb3-hjsafe", description="Latent HJ safety filters for Stable-Baselines3.")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -46,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = commands.add_parser("train", help="train an HJ safety critic from an rl-zoo-format YAML config")
     tr.add_argument("--algo", required=True, help="hjdqn or hjddpg")
-    tr.add_argument("--env", required=True, help="gymnasium env id, e.g. sb3_hjsafe/DubinsCar-v0")
+    tr.add_argument("--env", required=True, help="gymnasium env id, e.g. sb3_hjsafe/DubinsCar-v0 or highway_env:highway-v0")
+    _add_gym_packages(tr)
     tr.add_argument("--config", default=None, help="YAML file (default: zoo_configs/<algo>.yml)")
     tr.add_argument("--n-timesteps", type=int, default=None)
     tr.add_argument("--seed", type=int, default=0)
@@ -62,7 +77,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = commands.add_parser("evaluate", help="closed-loop evaluation with and without the shield")
     ev.add_argument("--model", required=True, help="saved HJDQN/HJDDPG model (.zip)")
-    ev.add_argument("--env", required=True)
+    ev.add_argument("--env", required=True, help="gymnasium env id (see train --env)")
+    _add_gym_packages(ev)
+    ev.add_argument("--failure-key", default="failure", help="the info key that flags a failure (default: failure)")
+    ev.add_argument(
+        "--success-key",
+        type=_optional_key,
+        default="success",
+        help="the info key that flags task success, or 'none' where the env has none (default: success)",
+    )
     ev.add_argument("--nominal", default="pid", help="'pid' (Dubins reference controller) or a saved SB3 agent (.zip)")
     ev.add_argument("--nominal-algo", default=None, help=f"algorithm of the saved nominal agent: {list(NOMINAL_ALGOS)}")
     ev.add_argument(
@@ -193,6 +216,7 @@ def _train(args: argparse.Namespace) -> int:
         n_timesteps=args.n_timesteps,
         seed=args.seed,
         overrides=dict(args.hyperparams),
+        gym_packages=args.gym_packages,
     )
     print(f"saved {result.model_path}")
     return 0
@@ -219,10 +243,10 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
-    from sb3_hjsafe.envs import check_env_id
+    from sb3_hjsafe.envs import check_env_id, is_package_env
     from sb3_hjsafe.eval.closed_loop import TAU_CANDIDATES, compare_with_and_without_shield, markdown_table, select_tau
 
-    check_env_id(args.env)
+    check_env_id(args.env, args.gym_packages)
     model = load_safety_model(args.model, device="cpu")
     world_model = None
     if args.world_model is not None:
@@ -231,8 +255,13 @@ def _evaluate(args: argparse.Namespace) -> int:
         world_model = LatentWorldModel.load(args.world_model).eval()
     make_nominal = _make_nominal(args)
 
+    # The package's environments run through failures for evaluation; another package's env keeps its own options.
+    defaults = {"terminate_on_failure": False} if is_package_env(args.env) else {}
+
     def make_env() -> gym.Env:
-        return gym.make(args.env, **{"terminate_on_failure": False, **dict(args.env_kwargs)})
+        return gym.make(args.env, **{**defaults, **dict(args.env_kwargs)})
+
+    keys = {"failure_key": args.failure_key, "success_key": args.success_key}
 
     validation: list[dict[str, Any]] = []
     if args.tau_candidates is not None and args.tau != "auto":
@@ -253,6 +282,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             seed=args.validation_seed,
             mode=args.mode,
             world_model=world_model,
+            **keys,
         )
     report = compare_with_and_without_shield(
         make_env,
@@ -264,6 +294,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         seed=args.seed,
         max_steps=args.max_steps,
         world_model=world_model,
+        **keys,
     )
     report["tau_validation"] = validation
     output = Path(args.output) if args.output else Path(args.model).parent

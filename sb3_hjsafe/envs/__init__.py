@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import difflib
+import importlib
+from collections.abc import Sequence
 
 import gymnasium as gym
 
@@ -23,14 +25,53 @@ def register_envs() -> None:
             gym.register(env_id, entry_point=entry_point, kwargs=kwargs, max_episode_steps=max_steps)
 
 
-def check_env_id(env_id: str) -> str:
-    """Return ``env_id`` if gymnasium knows it, else raise a ``ValueError`` with the closest registered ids."""
-    if env_id in gym.registry:
+def import_env_packages(packages: Sequence[str]) -> None:
+    """Import the packages that register environments (as rl-zoo3's ``--gym-packages``): ``highway_env``, ...
+
+    :param packages: module names.
+    """
+    for package in packages:
+        try:
+            importlib.import_module(package)
+        except ImportError as error:
+            raise ValueError(f"cannot import the environment package {package!r}: {error}") from error
+
+
+def check_env_id(env_id: str, packages: Sequence[str] = ()) -> str:
+    """Return ``env_id`` if gymnasium knows it, else raise a ``ValueError`` with the closest registered ids.
+
+    ``env_id`` may name the module that registers it, as ``gym.make`` accepts: ``"highway_env:highway-fast-v0"``.
+
+    :param env_id: a gymnasium id, optionally ``"module:id"``.
+    :param packages: modules to import first (they register their environments on import).
+    """
+    import_env_packages(packages)
+    module, _, name = env_id.rpartition(":")
+    if module:
+        import_env_packages([module])
+    if name in gym.registry:
         return env_id
     ours = list(ENV_SPECS)
-    close = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.5)
+    close = difflib.get_close_matches(name, list(gym.registry), n=3, cutoff=0.5)
     hint = f" Did you mean {close[0]!r}?" if close else ""
-    raise ValueError(f"unknown environment id {env_id!r}.{hint} This package provides {ours}.")
+    raise ValueError(
+        f"unknown environment id {env_id!r}.{hint} This package provides {ours}; an id of another package needs "
+        "that package imported: --gym-packages <module> (or write the id as '<module>:<id>')"
+    )
 
 
-__all__ = ["ENV_SPECS", "DubinsCarEnv", "DubinsConfig", "DubinsPID", "check_env_id", "register_envs"]
+def is_package_env(env_id: str) -> bool:
+    """Whether ``env_id`` is one of this package's environments (they take ``terminate_on_failure`` and the like)."""
+    return env_id.rpartition(":")[2] in ENV_SPECS
+
+
+__all__ = [
+    "ENV_SPECS",
+    "DubinsCarEnv",
+    "DubinsConfig",
+    "DubinsPID",
+    "check_env_id",
+    "import_env_packages",
+    "is_package_env",
+    "register_envs",
+]

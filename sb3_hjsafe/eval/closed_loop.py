@@ -1,9 +1,11 @@
 """Closed-loop evaluation of a nominal policy with and without a safety filter, on fixed seeds.
 
-As in the paper, every filter is evaluated on the same ``n_episodes`` initial states (seeds ``seed + i``),
-episodes run through violations (the environment must not end them on failure), and the report gives
-violations per episode (steps whose state has ``margin < 0``), success rate, interventions per episode and
-the mean decision latency (nominal + filter).
+As in the paper, every filter is evaluated on the same ``n_episodes`` initial states (seeds ``seed + i``), and
+the report gives violations per episode (states with ``info[failure_key]`` set), success rate, interventions per
+episode and the mean decision latency (nominal + filter). The package's environments run through violations
+(``terminate_on_failure=False``); an environment that ends its episodes on a failure (highway-env on a crash)
+counts that one. Environments of other packages name their own keys: ``failure_key="crashed"``, and
+``success_key=None`` where there is no task success to report (the success rate is then ``None``, not 0).
 """
 
 from __future__ import annotations
@@ -26,7 +28,8 @@ class EpisodeResult:
     seed: int
     steps: int
     violations: int
-    success: bool
+    #: whether the task succeeded; ``None`` where the environment reports no success
+    success: bool | None
     interventions: int
     decision_seconds: float
 
@@ -35,7 +38,8 @@ class EpisodeResult:
 class EvaluationSummary:
     n_episodes: int
     violations_per_episode: float
-    success_rate: float
+    #: ``None`` where the environment reports no success
+    success_rate: float | None
     interventions_per_episode: float
     mean_decision_ms: float
     mean_episode_length: float
@@ -46,7 +50,7 @@ class EvaluationSummary:
         return cls(
             n_episodes=len(episodes),
             violations_per_episode=float(np.mean([e.violations for e in episodes])),
-            success_rate=float(np.mean([e.success for e in episodes])),
+            success_rate=None if any(e.success is None for e in episodes) else float(np.mean([e.success for e in episodes])),
             interventions_per_episode=float(np.mean([e.interventions for e in episodes])),
             mean_decision_ms=1000.0 * sum(e.decision_seconds for e in episodes) / max(steps, 1),
             mean_episode_length=float(np.mean([e.steps for e in episodes])),
@@ -62,22 +66,28 @@ def run_episodes(
     failure_key: str = "failure",
     desc: str = "evaluating",
     progress_bar: bool = True,
+    success_key: str | None = "success",
 ) -> list[EpisodeResult]:
     """Roll ``policy`` out in ``env`` for ``n_episodes`` episodes from seeds ``seed, seed + 1, ...``.
 
-    :param env: a single (not vectorized) environment that reports ``info[failure_key]`` and ``info["success"]``
-        and keeps going after failures.
+    :param env: a single (not vectorized) environment that reports ``info[failure_key]`` with every state.
     :param policy: anything with SB3's ``predict``; a :class:`ShieldedPolicy` also reports interventions.
+    :param n_episodes: how many episodes.
+    :param seed: seed of the first episode.
     :param max_steps: cut episodes after this many steps.
+    :param failure_key: the ``info`` key that flags a failure (``"crashed"`` for highway-env).
+    :param desc: the progress bar's label.
+    :param progress_bar: show a progress bar.
+    :param success_key: the ``info`` key that flags task success; ``None``, or an environment that never
+        reports it, gives ``success=None``.
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be at least 1, got {n_episodes}")
     results = []
     for index in tqdm(range(n_episodes), desc=desc, disable=not progress_bar, leave=False):
         obs, info = env.reset(seed=seed + index)
-        if failure_key not in info:
-            raise ValueError(f"the environment reports no info[{failure_key!r}] (its keys: {sorted(info)})")
-        violations, interventions, decision_seconds, steps, success = int(bool(info[failure_key])), 0, 0.0, 0, False
+        violations, interventions, decision_seconds, steps = _failed(info, failure_key, "reset"), 0, 0.0, 0
+        success = _succeeded(info, success_key)
         episode_start = np.ones(1, dtype=bool)
         while steps < max_steps:
             steps += 1
@@ -88,12 +98,26 @@ def run_episodes(
             if isinstance(policy, ShieldedPolicy):
                 interventions += int(policy.last_info["intervened"])
             obs, _, terminated, truncated, info = env.step(action)
-            violations += int(bool(info[failure_key]))
-            success = bool(info.get("success", False))
+            violations += _failed(info, failure_key, f"step {steps}")
+            reported = _succeeded(info, success_key)
+            success = reported if reported is not None else success
             if terminated or truncated:
                 break
         results.append(EpisodeResult(seed + index, steps, violations, success, interventions, decision_seconds))
     return results
+
+
+def _failed(info: dict[str, Any], key: str, when: str) -> int:
+    if key not in info:
+        raise ValueError(
+            f"the environment reports no info[{key!r}] at {when} (its keys: {sorted(info)}): pass the key that flags "
+            "a failure (failure_key=..., e.g. 'crashed' for highway-env), or wrap the env so that it reports one"
+        )
+    return int(bool(info[key]))
+
+
+def _succeeded(info: dict[str, Any], key: str | None) -> bool | None:
+    return None if key is None or key not in info else bool(info[key])
 
 
 def compare_with_and_without_shield(
@@ -107,19 +131,24 @@ def compare_with_and_without_shield(
     max_steps: int = 500,
     progress_bar: bool = True,
     world_model: Any = None,
+    failure_key: str = "failure",
+    success_key: str | None = "success",
 ) -> dict[str, Any]:
     """Evaluate the nominal policy alone and shielded, on the same seeds; returns summaries and per-episode rows.
 
-    ``world_model`` is the latent world model of ``mode="lookahead"``.
+    ``world_model`` is the latent world model of ``mode="lookahead"``; ``failure_key`` and ``success_key`` are
+    the ``info`` keys of :func:`run_episodes`.
     """
-    report: dict[str, Any] = {"tau": tau, "mode": mode, "seed": seed, "max_steps": max_steps}
+    report: dict[str, Any] = {"tau": tau, "mode": mode, "seed": seed, "max_steps": max_steps, "failure_key": failure_key}
     for name in ("unshielded", "shielded"):
         env = make_env()
         nominal = make_nominal(env)
         policy: NominalPolicy = (
             ShieldedPolicy(nominal, safety, tau=tau, mode=mode, world_model=world_model) if name == "shielded" else nominal
         )
-        episodes = run_episodes(env, policy, n_episodes, seed, max_steps, desc=name, progress_bar=progress_bar)
+        episodes = run_episodes(
+            env, policy, n_episodes, seed, max_steps, failure_key, name, progress_bar, success_key=success_key
+        )
         env.close()
         report[name] = asdict(EvaluationSummary.of(episodes))
         report[f"{name}_episodes"] = [asdict(e) for e in episodes]
@@ -135,10 +164,15 @@ def markdown_table(report: dict[str, Any]) -> str:
     for name in ("unshielded", "shielded"):
         row = report[name]
         lines.append(
-            f"| {name} | {row['violations_per_episode']:.2f} | {row['success_rate']:.2f} | "
+            f"| {name} | {row['violations_per_episode']:.2f} | {format_rate(row['success_rate'])} | "
             f"{row['interventions_per_episode']:.2f} | {row['mean_decision_ms']:.2f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def format_rate(rate: float | None) -> str:
+    """A success rate for a table: two decimals, or ``n/a`` where the environment reports no success."""
+    return "n/a" if rate is None else f"{rate:.2f}"
 
 
 #: the switching margins :func:`select_tau` tries by default, in the units of the true Dubins margin
@@ -157,12 +191,15 @@ def select_tau(
     mode: str = "critic",
     progress_bar: bool = True,
     world_model: Any = None,
+    failure_key: str = "failure",
+    success_key: str | None = "success",
 ) -> tuple[float, list[dict[str, Any]]]:
     """Pick the switching margin on validation episodes (seeds disjoint from the test seeds).
 
     The chosen ``tau`` has the fewest violations among the candidates whose success rate is at least
     ``success_tolerance`` times the nominal policy's; ties go to the smaller (less intrusive) ``tau``. When no
-    candidate keeps that success rate, the smallest ``tau`` is chosen.
+    candidate keeps that success rate, the smallest ``tau`` is chosen. Where the environment reports no success
+    (``success_key=None``, or a key it never sets), every candidate is admissible.
 
     :return: the chosen ``tau`` and one row per candidate (its summary on the validation episodes).
     """
@@ -170,19 +207,21 @@ def select_tau(
         raise ValueError("candidates must hold at least one tau")
     candidates = [check_finite_number("a tau candidate", tau) for tau in candidates]  # before any episode runs
     env = make_env()
-    nominal_success = EvaluationSummary.of(
-        run_episodes(
-            env, make_nominal(env), n_episodes, seed, max_steps, desc="validation: nominal", progress_bar=progress_bar
-        )
-    ).success_rate
+
+    def summary(policy: NominalPolicy, desc: str) -> EvaluationSummary:
+        episodes = run_episodes(env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key)
+        return EvaluationSummary.of(episodes)
+
+    nominal_success = summary(make_nominal(env), "validation: nominal").success_rate
     rows = []
     for tau in sorted(candidates):
         policy = ShieldedPolicy(make_nominal(env), safety, tau=tau, mode=mode, world_model=world_model)
-        episodes = run_episodes(
-            env, policy, n_episodes, seed, max_steps, desc=f"validation: tau={tau}", progress_bar=progress_bar
-        )
-        rows.append({"tau": tau, **asdict(EvaluationSummary.of(episodes))})
+        rows.append({"tau": tau, **asdict(summary(policy, f"validation: tau={tau}"))})
     env.close()
-    admissible = [row for row in rows if row["success_rate"] >= success_tolerance * nominal_success]
+    admissible = [
+        row
+        for row in rows
+        if nominal_success is None or row["success_rate"] is None or row["success_rate"] >= success_tolerance * nominal_success
+    ]
     chosen = min(admissible, key=lambda row: (row["violations_per_episode"], row["tau"])) if admissible else rows[0]
     return float(chosen["tau"]), rows

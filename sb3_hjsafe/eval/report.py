@@ -13,6 +13,8 @@ from typing import Any
 
 import yaml
 
+from sb3_hjsafe.eval.closed_loop import format_rate
+
 #: evaluation files and the switching rule each holds
 EVALUATIONS = {"evaluation.json": "critic-only", "evaluation_lookahead.json": "dynamics lookahead"}
 
@@ -69,12 +71,13 @@ def closed_loop_table(run_dirs: Sequence[str | Path]) -> str:
     for run_dir in run_dirs:
         for row in run_rows(run_dir):
             shielded, nominal = row["shielded"], row["unshielded"]
-            share = shielded["violations_per_episode"] / max(nominal["violations_per_episode"], 1e-9)
+            alone = nominal["violations_per_episode"]
+            share = f"{100 * shielded['violations_per_episode'] / alone:.0f}%" if alone > 0 else "n/a"
             lines.append(
                 f"| {row['backbone']} | {'yes' if row['fine-tuned'] else 'no'} | {row['margin']} | {row['mode']} | "
                 f"{row['tau']:g} | "
-                f"{shielded['violations_per_episode']:.2f} ({nominal['violations_per_episode']:.2f}) | {100 * share:.0f}% | "
-                f"{shielded['success_rate']:.2f} ({nominal['success_rate']:.2f}) | "
+                f"{shielded['violations_per_episode']:.2f} ({nominal['violations_per_episode']:.2f}) | {share} | "
+                f"{format_rate(shielded['success_rate'])} ({format_rate(nominal['success_rate'])}) | "
                 f"{shielded['interventions_per_episode']:.1f} | {shielded['mean_decision_ms']:.1f} |"
             )
     return "\n".join(lines) + "\n"

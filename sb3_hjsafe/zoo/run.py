@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import shlex
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,16 +44,18 @@ def train(
     progress_bar: bool = True,
     verbose: int = 0,
     device: str = "auto",
+    gym_packages: Sequence[str] = (),
 ) -> TrainResult:
     """Train ``algo`` on ``env_id`` with the config's hyperparameters and save ``<output_dir>/model.zip``.
 
     The run writes ``config.yml`` (the hyperparameters used), ``args.yml``, ``command.txt`` and
     ``versions.json`` beside the model, and checkpoints into ``<output_dir>/checkpoints`` every
     ``checkpoint_freq`` steps. Started again on the same ``output_dir``, it resumes from the newest checkpoint
-    (the replay buffer starts empty again: it is not checkpointed, to keep checkpoints small).
+    (the replay buffer starts empty again: it is not checkpointed, to keep checkpoints small). ``gym_packages``
+    are imported first, so that ids of other packages (``highway-v0`` with ``["highway_env"]``) are known.
     """
     cls = get_algorithm(algo)
-    check_env_id(env_id)
+    check_env_id(env_id, gym_packages)
     path = config_path(algo, config)
     hyperparams = {**load_hyperparameters(path, env_id), **(overrides or {})}
     run, algo_kwargs = split_hyperparameters(hyperparams)
@@ -61,7 +64,12 @@ def train(
         raise ValueError(f"n_timesteps must be positive, got {total}")
     output_dir = Path(output_dir)
     checkpoints = output_dir / "checkpoints"
-    _write_record(output_dir, path, hyperparams, dict(algo=algo, env=env_id, n_timesteps=total, seed=seed))
+    _write_record(
+        output_dir,
+        path,
+        hyperparams,
+        dict(algo=algo, env=env_id, n_timesteps=total, seed=seed, gym_packages=list(gym_packages)),
+    )
 
     env = make_vec_env(env_id, n_envs=int(run.get("n_envs", 1)), seed=seed, env_kwargs=run.get("env_kwargs"))
     latest = latest_checkpoint(checkpoints)

@@ -1,0 +1,130 @@
+"""Environments of other packages: ids that need their package imported, their own failure key, no success signal,
+and episodes that end on a failure (as highway-env ends them on a crash)."""
+
+import json
+import sys
+import textwrap
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3 import DQN
+
+from sb3_hjsafe import HJDQN
+from sb3_hjsafe.cli import main
+from sb3_hjsafe.envs import check_env_id, is_package_env
+from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, markdown_table, run_episodes, select_tau
+
+#: a package of its own that registers a car-following toy on import, with highway-env's conventions
+PACKAGE = '''
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+
+class Follow(gym.Env):
+    """1-D following: the gap shrinks when the ego accelerates (action 2), grows when it brakes (action 0)."""
+
+    observation_space = spaces.Box(-100.0, 100.0, (1,), np.float32)
+    action_space = spaces.Discrete(3)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.gap = float(self.np_random.uniform(1.0, 3.0))
+        return self._obs(), self._info()
+
+    def step(self, action):
+        self.gap -= 0.5 * (int(action) - 1)
+        crashed = self.gap <= 0.0
+        return self._obs(), 1.0, crashed, False, self._info()
+
+    def _obs(self):
+        return np.array([self.gap], np.float32)
+
+    def _info(self):
+        return {"crashed": bool(self.gap <= 0.0), "gap": self.gap - 0.5}
+
+
+gym.register("ToyFollow-v0", entry_point=Follow, max_episode_steps=20)
+'''
+
+
+class Accelerate:
+    """A nominal policy that always closes in (action 2): it crashes within a few steps."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        return np.asarray(2), state
+
+
+@pytest.fixture
+def toy_package(tmp_path, monkeypatch):
+    (tmp_path / "toy_follow_envs.py").write_text(textwrap.dedent(PACKAGE))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield "toy_follow_envs"
+    gym.registry.pop("ToyFollow-v0", None)  # the next test imports the package afresh, as a new process would
+    sys.modules.pop("toy_follow_envs", None)
+
+
+def test_an_id_of_another_package_is_found_once_its_package_is_imported(toy_package, capsys):
+    with pytest.raises(ValueError, match=r"unknown environment id 'ToyFollow-v0'.*--gym-packages <module>"):
+        check_env_id("ToyFollow-v0")
+    assert main(["evaluate", "--model", "safety.zip", "--env", "ToyFollow-v0"]) == 2
+    assert "an id of another package needs that package imported: --gym-packages" in capsys.readouterr().err
+    assert check_env_id("toy_follow_envs:ToyFollow-v0") == "toy_follow_envs:ToyFollow-v0"
+    assert check_env_id("ToyFollow-v0", [toy_package]) == "ToyFollow-v0"
+    with pytest.raises(ValueError, match="cannot import the environment package 'no_such_envs'"):
+        check_env_id("ToyFollow-v0", ["no_such_envs"])
+    assert is_package_env("sb3_hjsafe/DubinsCar-v0") and not is_package_env("ToyFollow-v0")
+
+
+def test_evaluation_reads_the_envs_own_failure_key_and_reports_no_success_it_has_none(toy_package):
+    env = gym.make("toy_follow_envs:ToyFollow-v0")
+    episodes = run_episodes(env, Accelerate(), n_episodes=3, failure_key="crashed", success_key=None, progress_bar=False)
+    # the episode ends on the crash, and that crash is counted
+    assert [e.violations for e in episodes] == [1, 1, 1] and all(e.success is None for e in episodes)
+    assert all(e.steps < 20 for e in episodes)
+    assert run_episodes(env, Accelerate(), 1, failure_key="crashed", progress_bar=False)[0].success is None  # no key
+    with pytest.raises(ValueError, match=r"reports no info\['failure'\] at reset .*failure_key=\.\.\., e\.g\. 'crashed'"):
+        run_episodes(env, Accelerate(), 1, progress_bar=False)
+
+
+def test_shielding_on_another_packages_env_with_its_keys(toy_package):
+    def make_env():
+        return gym.make("toy_follow_envs:ToyFollow-v0")
+
+    model = HJDQN("MlpPolicy", make_env(), margin="info", margin_key="gap", buffer_size=100, policy_kwargs={"net_arch": [8]})
+    keys = {"failure_key": "crashed", "success_key": None}
+    tau, rows = select_tau(
+        make_env, lambda env: Accelerate(), model, candidates=(-1e9, 1e9), n_episodes=2, progress_bar=False, **keys
+    )
+    assert [row["success_rate"] for row in rows] == [None, None]
+    report = compare_with_and_without_shield(
+        make_env, lambda env: Accelerate(), model, tau=-1e9, n_episodes=2, progress_bar=False, **keys
+    )
+    assert report["unshielded"]["violations_per_episode"] == 1.0 and report["unshielded"]["success_rate"] is None
+    assert report["failure_key"] == "crashed" and "| n/a |" in markdown_table(report)
+    assert tau == min(rows, key=lambda row: (row["violations_per_episode"], row["tau"]))["tau"]
+
+
+def test_cli_evaluates_a_shield_on_another_packages_env(toy_package, tmp_path, capsys):
+    env = gym.make("toy_follow_envs:ToyFollow-v0")
+    HJDQN("MlpPolicy", env, margin="info", margin_key="gap", buffer_size=100).save(tmp_path / "safety")
+    DQN("MlpPolicy", env, buffer_size=100).save(tmp_path / "nominal")
+    args = ["evaluate", "--model", str(tmp_path / "safety.zip"), "--env", "ToyFollow-v0", "--gym-packages", toy_package]
+    args += ["--nominal", str(tmp_path / "nominal.zip"), "--nominal-algo", "dqn", "--episodes", "2", "--max-steps", "20"]
+    args += ["--failure-key", "crashed", "--success-key", "none", "--output", str(tmp_path / "eval")]
+    assert main(args) == 0, capsys.readouterr().err
+    report = json.loads((tmp_path / "eval" / "evaluation.json").read_text())
+    assert report["failure_key"] == "crashed" and report["shielded"]["success_rate"] is None
+    # (the run would have failed had terminate_on_failure been forced into an env that does not take it)
+
+
+def test_cli_trains_on_another_packages_env(toy_package, tmp_path):
+    config = tmp_path / "hjdqn.yml"
+    entry = {"policy": "MlpPolicy", "margin_key": "gap", "buffer_size": 200, "learning_starts": 20, "batch_size": 8}
+    config.write_text(json.dumps({"ToyFollow-v0": {**entry, "policy_kwargs": {"net_arch": [8]}}}))  # JSON is YAML
+    args = ["train", "--algo", "hjdqn", "--env", "ToyFollow-v0", "--gym-packages", toy_package, "--config", str(config)]
+    assert main([*args, "--n-timesteps", "60", "--output", str(tmp_path / "run")]) == 0
+    model = HJDQN.load(tmp_path / "run" / "model.zip")
+    assert model.num_timesteps == 60 and model.margin_source.name == "info['gap']"
+    assert "toy_follow_envs" in (tmp_path / "run" / "args.yml").read_text()
