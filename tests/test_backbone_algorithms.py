@@ -5,6 +5,7 @@ Tiny random-init backbones and 32 px images only: nothing is downloaded.
 
 import io
 import json
+import warnings
 import zipfile
 
 import gymnasium as gym
@@ -392,3 +393,12 @@ def test_unsupported_combinations_are_refused():
         make(HJDQN, "sb3_hjsafe/DubinsCar-v0", backbone=frozen_module, finetune=True)
     with pytest.raises(ValueError, match="apply to a backbone name"):
         make(HJDQN, "sb3_hjsafe/DubinsCar-v0", backbone=frozen_module, backbone_kwargs={"size": "tiny"})
+
+
+def test_a_frozen_backbone_with_random_weights_warns():
+    with pytest.warns(UserWarning, match=r"backbone='scratch_cnn' is frozen with random weights.*finetune=True"):
+        make(HJDQN, "sb3_hjsafe/DubinsCar-v0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # neither a fine-tuned one nor a module passed in warns
+        make(HJDQN, "sb3_hjsafe/DubinsCar-v0", finetune=True)
+        make(HJDQN, "sb3_hjsafe/DubinsCar-v0", backbone=make_backbone("scratch_cnn", **TINY["scratch_cnn"]))

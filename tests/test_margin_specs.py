@@ -3,6 +3,7 @@ training paths (``sb3-hjsafe train`` and the rl-zoo3 launcher)."""
 
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -107,3 +108,27 @@ def test_the_rl_zoo_launcher_resolves_a_classifier_margin_from_yaml(tmp_path, cl
     assert finished.returncode == 0, finished.stderr[-3000:]
     saved = list((tmp_path / "logs" / "hjdqn").glob("*/*.zip"))
     assert saved and isinstance(load_safety_model(saved[0]).margin_source, ClassifierMargin)
+
+
+@pytest.mark.parametrize("returned", [None, True, "half", np.zeros(2)])
+def test_a_margin_function_that_returns_no_number_is_named(returned):
+    def gap(observation, info):
+        return 1.0 if info["env"] == 0 else returned  # env 0 is fine, env 1 is not
+
+    with pytest.raises(TypeError, match=r"margin function gap returned .* for env 1: a margin function must return one"):
+        make_margin_source(gap).step_margins(np.zeros((2, 1)), np.zeros(2), [{"env": 0}, {"env": 1}])
+    assert make_margin_source(lambda obs, info: np.float16(0.5)).reset_margins(np.zeros((1, 1)), [{}]).tolist() == [0.5]
+
+
+def test_a_reward_that_is_never_negative_warns_once():
+    source = make_margin_source("reward")
+    rewards = np.full(10, 0.5)
+    with pytest.warns(UserWarning, match=r"none of the first 1000 rewards was negative"):
+        for _ in range(100):
+            source.step_margins(None, rewards, [{}] * 10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        source.step_margins(None, rewards, [{}] * 10)  # once is enough
+        signed = make_margin_source("reward")
+        for _ in range(200):
+            signed.step_margins(None, np.array([0.5, -0.1]), [{}, {}])  # a signed margin: no warning

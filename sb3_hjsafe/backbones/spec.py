@@ -24,6 +24,8 @@ from sb3_hjsafe.backbones.weights import state_sha256
 
 #: what makes two specs the same encoder, before comparing weights
 IDENTITY_FIELDS = ("name", "size", "image_size", "embed_dim", "n_tokens")
+#: what :attr:`BackboneSpec.weights` says of a module built without pretrained weights
+RANDOM_WEIGHTS = "random initialisation"
 #: ``make_backbone`` arguments that choose weights: a rebuilt module takes its weights from the saved file instead
 WEIGHT_ARGS = ("pretrained", "weights")
 
@@ -192,4 +194,4 @@ def _describe_weights(module: Backbone, kwargs: Mapping[str, Any]) -> str:
         return f"source {weights!r}" if isinstance(weights, str) and weights in names else f"file {str(weights)!r}"
     if pretrained:
         return f"source {module.cfg.sources[0].name!r}"
-    return "random initialisation"
+    return RANDOM_WEIGHTS

@@ -30,6 +30,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any, cast
@@ -111,7 +112,7 @@ class BackboneMixin(BackboneSaving):
             return
         from sb3_hjsafe.backbones import Backbone, make_backbone
         from sb3_hjsafe.backbones.encoding import LATENT_DTYPES
-        from sb3_hjsafe.backbones.spec import BackboneSpec
+        from sb3_hjsafe.backbones.spec import RANDOM_WEIGHTS, BackboneSpec
 
         if latent_dtype not in LATENT_DTYPES:
             raise ValueError(f"latent_dtype must be one of {LATENT_DTYPES}, got {latent_dtype!r}")
@@ -135,6 +136,14 @@ class BackboneMixin(BackboneSaving):
             module.eval()
         elif not any(p.requires_grad for p in module.parameters()):
             raise ValueError("finetune=True, but the backbone module passed in is frozen (requires_grad_(False))")
+        if not finetune and spec.weights == RANDOM_WEIGHTS:
+            warnings.warn(
+                f"backbone={spec.name!r} is frozen with random weights: its features never learn. Pass finetune=True "
+                "to train it with the critic (the paper's Scratch), or pretrained weights in backbone_kwargs "
+                "(pretrained=True, weights=...)",
+                UserWarning,
+                stacklevel=3,
+            )
         self.backbone = cast("Backbone", module)
         self.backbone_spec = spec
 

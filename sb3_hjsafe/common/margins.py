@@ -7,6 +7,7 @@ episode (``reset_margins``) and for the state each step returns (``step_margins`
 from __future__ import annotations
 
 import importlib
+import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol, runtime_checkable
@@ -82,15 +83,40 @@ class RewardMargin(MarginSource):
     """The reward of a step is the margin of the state it returns (``DubinsCarEnv(reward="margin")`` does so).
 
     The first state of an episode has no reward; it takes the margin of its successor (one time step away).
+    A reward that is never negative (highway-env's lie in ``[0, 1]``) marks no state as a failure, and the critic
+    then learns nothing about safety: after :data:`NEVER_NEGATIVE_STEPS` non-negative margins a warning says so.
     """
 
     name = "reward"
+
+    def __init__(self) -> None:
+        self.seen = 0
+        self.warned = False
 
     def reset_margins(self, observations: Any, infos: Sequence[dict[str, Any]]) -> np.ndarray:
         return np.full(len(infos), np.nan, dtype=np.float32)
 
     def step_margins(self, observations: Any, rewards: np.ndarray, infos: Sequence[dict[str, Any]]) -> np.ndarray:
-        return np.asarray(rewards, dtype=np.float32).reshape(-1)
+        margins = np.asarray(rewards, dtype=np.float32).reshape(-1)
+        if not self.warned:
+            if np.any(margins < 0):
+                self.warned = True  # a failure was seen: the rewards are margins, nothing to say
+            else:
+                self.seen += len(margins)
+                if self.seen >= NEVER_NEGATIVE_STEPS:
+                    self.warned = True
+                    warnings.warn(
+                        f"margin='reward': none of the first {self.seen} rewards was negative, so no state counts as "
+                        "a failure (h < 0) and the critic learns no unsafe set. If the reward is not a signed "
+                        "margin, pass margin='info' with the env's margin key, or a margin function",
+                        UserWarning,
+                        stacklevel=2,
+                    )
+        return margins
+
+
+#: how many non-negative reward margins :class:`RewardMargin` sees before it warns that no state is a failure
+NEVER_NEGATIVE_STEPS = 1_000
 
 
 class CallableMargin(MarginSource):
@@ -110,7 +136,18 @@ class CallableMargin(MarginSource):
                 return {key: value[index] for key, value in observations.items()}
             return observations[index]
 
-        return np.asarray([float(self.fn(one(i), info)) for i, info in enumerate(infos)], dtype=np.float32)
+        return np.asarray([self._checked(self.fn(one(i), info), i) for i, info in enumerate(infos)], dtype=np.float32)
+
+    def _checked(self, value: Any, index: int) -> float:
+        """``value`` as a float, or a ``TypeError`` naming this source and the env (``None``, a bool, an array)."""
+        try:
+            # np.asarray(None, float) is NaN, and a bool is no signed distance: both are refused here
+            number = None if value is None or isinstance(value, bool | np.bool_) else np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            number = None
+        if number is None or number.ndim != 0:
+            raise TypeError(f"{self.name} returned {value!r} for env {index}: a margin function must return one number")
+        return float(number)
 
     def reset_margins(self, observations: Any, infos: Sequence[dict[str, Any]]) -> np.ndarray:
         return self._apply(observations, infos)
