@@ -5,7 +5,7 @@ from gymnasium import spaces
 from helpers import SMALL_IMAGE, TINY_CNN
 from stable_baselines3 import DQN
 
-from sb3_hjsafe import DubinsPID, SafetyFilter, SafetyShieldWrapper, ShieldedPolicy
+from sb3_hjsafe import DubinsPID, SafetyFilter, SafetyShieldVecEnv, SafetyShieldWrapper, ShieldedPolicy
 
 
 class LineCritic:
@@ -157,3 +157,59 @@ def test_shielded_predict_returns_what_sb3_returns_for_one_observation(tmp_path)
     for tau in (-100.0, 100.0):  # keeping the nominal action, and switching to the safe one
         action, _ = ShieldedPolicy(nominal, LineCritic(), tau=tau).predict(obs, deterministic=True)
         assert isinstance(action, np.ndarray) and action.shape == np.shape(expected) and action.dtype == np.int64
+
+
+class ReadsState:
+    """A nominal policy on the car's state alone (as a kinematics agent reads no image): always asks for a left turn."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=False):
+        observation = np.asarray(observation)
+        assert observation.shape[-1] == 3 and observation.dtype == np.float32  # (x, y, theta), never the image
+        return np.full(observation.shape[:-1], 2, dtype=np.int64), state
+
+
+def test_an_agent_and_a_critic_that_read_different_observations():
+    env = gym.make("sb3_hjsafe/DubinsCar-v0", proprio=True, terminate_on_failure=False)
+    agent = ShieldedPolicy(ReadsState(), LineCritic(), tau=0.0, nominal_keys="proprio", critic_keys="image")
+    obs, _ = env.reset(options={"state": (-1.0, -2.5, 0.0)})
+    action, _ = agent.predict(obs)
+    assert action == 0 and agent.last_info["intervened"]  # the critic read the image: x < 0 is unsafe
+    obs, _ = env.reset(options={"state": (1.0, -2.5, 0.0)})
+    assert agent.predict(obs)[0] == 2 and not agent.last_info["intervened"]
+    shielded = SafetyShieldWrapper(env, LineCritic(), tau=0.0, critic_keys="image")
+    obs, _ = shielded.reset(options={"state": (-1.0, -2.5, 0.0)})
+    _, _, _, _, info = shielded.step(ReadsState().predict(obs["proprio"])[0])
+    assert info["shield"]["intervened"] and info["shield"]["nominal_action"] == 2
+    with pytest.raises(TypeError, match=r"the critic reads the keys \['image'\] of Dict observations, got a ndarray"):
+        SafetyFilter(LineCritic(), critic_keys="image").decide(image_at(0.0), 1)
+    with pytest.raises(ValueError, match=r"the nominal policy reads the keys \['kinematics'\], which the observation lacks"):
+        ShieldedPolicy(ReadsState(), LineCritic(), nominal_keys="kinematics", critic_keys="image").predict(obs)
+    with pytest.raises(ValueError, match="critic_keys='image' applies to a critic; the filter given reads None"):
+        ShieldedPolicy(ReadsState(), SafetyFilter(LineCritic()), critic_keys="image")
+
+
+def test_the_vec_env_face_filters_every_env_in_one_decision():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    venv = make_vec_env("sb3_hjsafe/DubinsCar-v0", n_envs=2, env_kwargs={"terminate_on_failure": False}, seed=0)
+    critic = LineCritic()
+    shielded = SafetyShieldVecEnv(venv, critic, tau=0.0)
+    with pytest.raises(RuntimeError, match="reset"):
+        shielded.step(np.array([2, 2]))
+    obs = shielded.reset()
+    expected, decision = SafetyFilter(LineCritic(), tau=0.0).decide(obs, np.array([2, 2]))
+    _, _, _, infos = shielded.step(np.array([2, 2]))
+    assert critic.encoded == 1  # both envs in one decision
+    assert [info["shield"]["intervened"] for info in infos] == decision["intervened"].tolist()
+    assert [info["shield"]["value"] for info in infos] == pytest.approx(decision["value"].tolist())
+    assert [info["shield"]["episode_interventions"] for info in infos] == decision["intervened"].astype(int).tolist()
+    assert all(info["shield"]["nominal_action"] == 2 for info in infos) and expected.shape == (2,)
+    always = SafetyShieldVecEnv(make_vec_env("sb3_hjsafe/DubinsCar-v0", n_envs=2, seed=0), LineCritic(), tau=100.0)
+    always.reset()
+    for step in range(1, 4):
+        _, _, dones, infos = always.step(np.array([2, 2]))
+        assert [info["shield"]["episode_interventions"] for info in infos] == [0 if d else step for d in dones]
+    with pytest.raises(TypeError, match="for an SB3 VecEnv use SafetyShieldVecEnv"):
+        SafetyShieldWrapper(venv, LineCritic())
+    with pytest.raises(TypeError, match="wraps an SB3 VecEnv, got TimeLimit"):
+        SafetyShieldVecEnv(gym.make("sb3_hjsafe/DubinsCar-v0"), LineCritic())

@@ -6,7 +6,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from importlib import metadata
 from pathlib import Path
@@ -140,6 +140,24 @@ def observation_batch(observation: Any, space: spaces.Space) -> tuple[Any, bool]
     if isinstance(observation, dict):
         return {key: np.asarray(value)[None] for key, value in observation.items()}, False
     return np.asarray(observation)[None], False
+
+
+def select_keys(observation: Any, keys: str | Sequence[str] | None, who: str) -> Any:
+    """The part of a Dict observation that one reader takes: one key's value, a dict of several, or all of it.
+
+    :param observation: an observation (or batch); a dict when ``keys`` is given.
+    :param keys: a key, a sequence of keys, or ``None`` for the whole observation.
+    :param who: the reader, for the error message (``"the critic"``, ``"the nominal policy"``).
+    """
+    if keys is None:
+        return observation
+    names = [keys] if isinstance(keys, str) else list(keys)
+    if not isinstance(observation, Mapping):
+        raise TypeError(f"{who} reads the keys {names} of Dict observations, got a {type(observation).__name__}")
+    missing = [key for key in names if key not in observation]
+    if missing:
+        raise ValueError(f"{who} reads the keys {missing}, which the observation lacks (its keys: {sorted(observation)})")
+    return observation[keys] if isinstance(keys, str) else {key: observation[key] for key in names}
 
 
 def package_versions() -> dict[str, str]:

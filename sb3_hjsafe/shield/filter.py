@@ -7,12 +7,13 @@ Both faces of the shield call :meth:`SafetyFilter.decide`: :class:`~sb3_hjsafe.w
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-from sb3_hjsafe.common.utils import check_finite_number, observation_batch
+from sb3_hjsafe.common.utils import check_finite_number, observation_batch, select_keys
 from sb3_hjsafe.shield.critic import SafetyCritic, check_safety_critic
 from sb3_hjsafe.shield.lookahead import Lookahead
 
@@ -71,8 +72,10 @@ class SafetyFilter:
         mode: str = "critic",
         world_model: Any | None = None,
         encoder_dtype: str = "float32",
+        critic_keys: str | Sequence[str] | None = None,
     ) -> None:
         self.safety_model = check_safety_critic(safety_model)
+        self.critic_keys = critic_keys
         if mode not in MODES:
             raise ValueError(f"unknown shield mode {mode!r}; valid modes: {list(MODES)}")
         if encoder_dtype not in ENCODER_DTYPES:
@@ -103,6 +106,7 @@ class SafetyFilter:
             observation, arrays for a batch).
         """
         critic = self.safety_model
+        observation = select_keys(observation, self.critic_keys, "the critic")
         batch, vectorized = observation_batch(observation, critic.observation_space)
         n = len(next(iter(batch.values()))) if isinstance(batch, dict) else len(batch)
         nominal = np.asarray(nominal_action)

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Protocol
 
 import numpy as np
 
+from sb3_hjsafe.common.utils import select_keys
 from sb3_hjsafe.shield.critic import SafetyCritic
 from sb3_hjsafe.shield.filter import SafetyFilter
 
@@ -22,11 +24,19 @@ class NominalPolicy(Protocol):
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]: ...
 
 
-def as_filter(safety: SafetyCritic | SafetyFilter, tau: float, mode: str, world_model: Any = None) -> SafetyFilter:
+def as_filter(
+    safety: SafetyCritic | SafetyFilter,
+    tau: float,
+    mode: str,
+    world_model: Any = None,
+    critic_keys: str | Sequence[str] | None = None,
+) -> SafetyFilter:
     """``safety`` if it already is a filter, else a filter around the critic with these settings."""
     if isinstance(safety, SafetyFilter):
+        if critic_keys is not None and critic_keys != safety.critic_keys:
+            raise ValueError(f"critic_keys={critic_keys!r} applies to a critic; the filter given reads {safety.critic_keys!r}")
         return safety
-    return SafetyFilter(safety, tau=tau, mode=mode, world_model=world_model)
+    return SafetyFilter(safety, tau=tau, mode=mode, world_model=world_model, critic_keys=critic_keys)
 
 
 class ShieldedPolicy:
@@ -40,11 +50,16 @@ class ShieldedPolicy:
     >>> agent = ShieldedPolicy(PPO.load("ppo_dubins"), HJDQN.load("safety"), tau=0.1)  # doctest: +SKIP
     >>> action, state = agent.predict(obs, deterministic=True)  # doctest: +SKIP
 
+    An agent and a critic that read different observations (a kinematics DQN, an image critic) take their own
+    keys of one Dict observation: ``ShieldedPolicy(dqn, critic, nominal_keys="kinematics", critic_keys="image")``.
+
     :param nominal: the agent to protect.
     :param safety: a trained safety critic (HJDQN / HJDDPG) or a ready :class:`SafetyFilter`.
     :param tau: switching margin (ignored when ``safety`` is already a filter).
     :param mode: switching rule (ignored when ``safety`` is already a filter).
     :param world_model: the world model of ``mode="lookahead"`` (ignored when ``safety`` is already a filter).
+    :param nominal_keys: the key (or keys) of Dict observations the nominal policy reads; ``None``: all of it.
+    :param critic_keys: the key (or keys) of Dict observations the critic reads (see :class:`SafetyFilter`).
     """
 
     def __init__(
@@ -54,11 +69,14 @@ class ShieldedPolicy:
         tau: float = 0.0,
         mode: str = "critic",
         world_model: Any = None,
+        nominal_keys: str | Sequence[str] | None = None,
+        critic_keys: str | Sequence[str] | None = None,
     ) -> None:
         if not callable(getattr(nominal, "predict", None)):
             raise TypeError(f"the nominal policy must have SB3's predict(observation, ...); got {type(nominal).__name__}")
         self.nominal = nominal
-        self.filter = as_filter(safety, tau, mode, world_model)
+        self.nominal_keys = nominal_keys
+        self.filter = as_filter(safety, tau, mode, world_model, critic_keys)
         self.last_info: dict[str, Any] = {}
         self.episode_interventions = np.zeros(0, dtype=np.int64)
 
@@ -69,7 +87,8 @@ class ShieldedPolicy:
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        nominal_action, state = self.nominal.predict(observation, state, episode_start, deterministic)
+        own = select_keys(observation, self.nominal_keys, "the nominal policy")
+        nominal_action, state = self.nominal.predict(own, state, episode_start, deterministic)
         action, self.last_info = self.filter.decide(observation, nominal_action, episode_start)
         intervened = np.atleast_1d(self.last_info["intervened"])
         if self.episode_interventions.shape != intervened.shape:

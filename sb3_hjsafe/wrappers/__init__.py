@@ -2,6 +2,6 @@
 (:class:`sb3_hjsafe.wrappers.latent.LatentVecEnv`, imported from its module: it loads the backbones)."""
 
 from sb3_hjsafe.shield.policy import ShieldedPolicy
-from sb3_hjsafe.wrappers.shield import SafetyShieldWrapper
+from sb3_hjsafe.wrappers.shield import SafetyShieldVecEnv, SafetyShieldWrapper
 
-__all__ = ["SafetyShieldWrapper", "ShieldedPolicy"]
+__all__ = ["SafetyShieldVecEnv", "SafetyShieldWrapper", "ShieldedPolicy"]

@@ -1,10 +1,18 @@
-"""The shield around an environment: every action the agent sends passes a safety filter first."""
+"""The shield around an environment: every action the agent sends passes a safety filter first.
+
+:class:`SafetyShieldWrapper` wraps one gymnasium environment; :class:`SafetyShieldVecEnv` wraps an SB3 VecEnv
+(one batched decision per step, for all its environments).
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 from sb3_hjsafe.shield.critic import SafetyCritic
 from sb3_hjsafe.shield.filter import SafetyFilter
@@ -33,6 +41,7 @@ class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     :param tau: switching margin (ignored when ``safety`` is already a filter).
     :param mode: switching rule (ignored when ``safety`` is already a filter).
     :param world_model: the world model of ``mode="lookahead"`` (ignored when ``safety`` is already a filter).
+    :param critic_keys: the key (or keys) of Dict observations the critic reads; ``None``: all of it.
     """
 
     def __init__(
@@ -42,10 +51,13 @@ class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         tau: float = 0.0,
         mode: str = "critic",
         world_model: Any = None,
+        critic_keys: str | Sequence[str] | None = None,
     ) -> None:
+        if isinstance(env, VecEnv):
+            raise TypeError("SafetyShieldWrapper wraps one gymnasium env; for an SB3 VecEnv use SafetyShieldVecEnv")
         gym.utils.RecordConstructorArgs.__init__(self, tau=tau, mode=mode)
         gym.ActionWrapper.__init__(self, env)
-        self.filter = as_filter(safety, tau, mode, world_model)
+        self.filter = as_filter(safety, tau, mode, world_model, critic_keys)
         self.episode_interventions = 0
         self._last_obs: Any = None
         self._decision: dict[str, Any] = {}
@@ -69,3 +81,65 @@ class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         self.episode_interventions += int(self._decision["intervened"])
         info["shield"] = {**self._decision, "episode_interventions": self.episode_interventions}
         return obs, reward, terminated, truncated, info
+
+
+class SafetyShieldVecEnv(VecEnvWrapper):
+    """Filter the actions an agent sends to every environment of an SB3 VecEnv, in one batched decision per step.
+
+    ``infos[i]["shield"]`` reports, for environment ``i``, what :class:`SafetyShieldWrapper` reports;
+    ``episode_interventions`` restarts when that environment's episode ends (the VecEnv resets it).
+
+    :param venv: the environments to protect.
+    :param safety: a trained safety critic (HJDQN / HJDDPG) or a ready :class:`SafetyFilter`.
+    :param tau: switching margin (ignored when ``safety`` is already a filter).
+    :param mode: switching rule (ignored when ``safety`` is already a filter).
+    :param world_model: the world model of ``mode="lookahead"`` (ignored when ``safety`` is already a filter).
+    :param critic_keys: the key (or keys) of Dict observations the critic reads; ``None``: all of it.
+    """
+
+    def __init__(
+        self,
+        venv: VecEnv,
+        safety: SafetyCritic | SafetyFilter,
+        tau: float = 0.0,
+        mode: str = "critic",
+        world_model: Any = None,
+        critic_keys: str | Sequence[str] | None = None,
+    ) -> None:
+        if not isinstance(venv, VecEnv):
+            raise TypeError(f"SafetyShieldVecEnv wraps an SB3 VecEnv, got {type(venv).__name__}: use SafetyShieldWrapper")
+        super().__init__(venv)
+        self.filter = as_filter(safety, tau, mode, world_model, critic_keys)
+        self.episode_interventions = np.zeros(self.num_envs, dtype=np.int64)
+        self._last_obs: Any = None
+        self._starts = np.ones(self.num_envs, dtype=bool)
+        self._decision: dict[str, Any] = {}
+
+    def reset(self) -> VecEnvObs:
+        self._last_obs = self.venv.reset()
+        self._starts[:] = True
+        self.episode_interventions[:] = 0
+        self.filter.reset()
+        return self._last_obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        if self._last_obs is None:
+            raise RuntimeError("call reset() before step() on a SafetyShieldVecEnv")
+        filtered, self._decision = self.filter.decide(self._last_obs, actions, self._starts)
+        self.venv.step_async(filtered)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        observations, rewards, dones, infos = self.venv.step_wait()
+        decision = self._decision
+        self.episode_interventions += decision["intervened"]
+        for i, info in enumerate(infos):
+            info["shield"] = {
+                "intervened": bool(decision["intervened"][i]),
+                "value": float(decision["value"][i]),
+                "nominal_action": decision["nominal_action"][i],
+                "episode_interventions": int(self.episode_interventions[i]),
+            }
+        self.episode_interventions[dones] = 0
+        self._starts = np.asarray(dones, dtype=bool).copy()  # SB3 has reset those: their next decision starts anew
+        self._last_obs = observations
+        return observations, rewards, dones, infos
