@@ -349,6 +349,8 @@ class ClassifierMargin(CallableMargin):
     :param batch_size: observations per classifier call.
     """
 
+    saved_with_model = True  # its weights, not code: the HJ model keeps them
+
     def __init__(self, classifier: FailureClassifier, batch_size: int = ENCODE_BATCH) -> None:
         if not isinstance(classifier, FailureClassifier):
             raise TypeError(f"ClassifierMargin needs a FailureClassifier, got {type(classifier).__name__}")

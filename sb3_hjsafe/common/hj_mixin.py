@@ -18,6 +18,7 @@ from collections.abc import Callable
 from copy import deepcopy
 from typing import Any, ClassVar, TypeVar
 
+import cloudpickle
 import numpy as np
 import torch as th
 from gymnasium import spaces
@@ -27,9 +28,17 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_hjsafe.common.buffers import MarginDictReplayBuffer, MarginReplayBuffer, MarginReplayBufferSamples, MarginStorage
-from sb3_hjsafe.common.margins import CallableMargin, MarginFn, MarginSource, check_finite_margins, make_margin_source
+from sb3_hjsafe.common.margins import (
+    CallableMargin,
+    MarginFn,
+    MarginSource,
+    UnsavedMargin,
+    check_finite_margins,
+    make_margin_source,
+)
 from sb3_hjsafe.common.reach_avoid import GammaSchedule, reach_avoid_target
 from sb3_hjsafe.common.torch_layers import resolve_class_names
+from sb3_hjsafe.common.utils import atomic_path
 
 SelfHJMixin = TypeVar("SelfHJMixin", bound="HJMixin")
 
@@ -66,6 +75,7 @@ class HJMixin:
         if not (isinstance(margin_scale, int | float) and math.isfinite(margin_scale) and margin_scale > 0):
             raise ValueError(f"margin_scale must be a positive finite number, got {margin_scale!r}")
         self.margin_source = make_margin_source(margin, margin_key)
+        self._record_margin()
         self.gamma_schedule = GammaSchedule.from_spec(gamma_schedule)
         self.ignore_done = bool(ignore_done)
         self.margin_scale = float(margin_scale)
@@ -100,7 +110,57 @@ class HJMixin:
             )
         if self.gamma_schedule is not None:
             self.gamma = self.gamma_schedule(0)
+        if not isinstance(self.margin_source, MarginSource):  # load(custom_objects={"margin_source": None})
+            self.margin_source = UnsavedMargin(self.margin_description)
         self.margin_source.bind(self)  # a failure classifier checks it was trained on this model's backbone
+
+    # ------------------------------------------------------------------ the margin, saved or not
+    def _record_margin(self) -> None:
+        #: what the margin source was, in words; saved whether or not the source itself is
+        self.margin_description = self.margin_source.name
+        self.margin_saved = self.margin_source.saved_with_model
+
+    def set_margin(self, margin: str | MarginFn | MarginSource | Any, margin_key: str = "margin") -> None:
+        """Give the model a margin source, e.g. after loading one trained with a margin function (never saved).
+
+        :param margin: any margin :func:`~sb3_hjsafe.common.margins.make_margin_source` takes.
+        :param margin_key: the ``info`` key read by ``margin="info"``.
+        """
+        source = make_margin_source(margin, margin_key)
+        source.bind(self)
+        self.margin_source = source
+        self._record_margin()
+        self._current_margins = None  # the next learn() reads the current states' margins from the new source
+
+    def _excluded_save_params(self) -> list[str]:
+        excluded = super()._excluded_save_params()  # type: ignore[misc]
+        # A margin function is the caller's code: pickling it would tie the saved model to that code (or fail on
+        # what it closes over); the model saves what it was, and load() asks for it again.
+        return excluded if self.margin_source.saved_with_model else [*excluded, "margin_source"]
+
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        """SB3's ``save``; a margin function is left out (see :meth:`set_margin`), and nothing half-written is left.
+
+        :param path: where to save (path or file-like; ``.zip`` is added to a path without a suffix, as SB3 does).
+        :param exclude: names of parameters to leave out, in addition to the defaults.
+        :param include: names of parameters to keep, even if excluded by default (``"margin_source"`` keeps a
+            margin function, which must then pickle).
+        """
+        if self.margin_source.saved_with_model or "margin_source" in (include or []):
+            try:
+                cloudpickle.dumps(self.margin_source)
+            except Exception as error:
+                raise ValueError(
+                    f"the {self.margin_source.name} cannot be saved with the model ({type(error).__name__}: {error}); "
+                    "leave margin_source out of include= (load(path, margin=...) takes it back)"
+                ) from error
+        if not isinstance(path, str | pathlib.Path):
+            super().save(path, exclude, include)  # type: ignore[misc]
+            return
+        final = pathlib.Path(path)
+        final = final if final.suffix else final.with_suffix(".zip")
+        with atomic_path(final) as tmp:
+            super().save(tmp, exclude, include)  # type: ignore[misc]
 
     @classmethod
     def load(
@@ -126,13 +186,23 @@ class HJMixin:
         :param print_system_info: print the system info saved with the model and the current one.
         :param force_reset: reset ``env`` before training (``False`` continues from the saved last observation and
             its margin).
-        :param kwargs: attributes to set on the loaded model.
+        :param kwargs: attributes to set on the loaded model; ``margin`` (and ``margin_key``) give it a margin
+            source (:meth:`set_margin`), as a model trained with a margin function needs to train on.
         """
         if kwargs.get("policy_kwargs") is not None:
             kwargs["policy_kwargs"] = {**cls._policy_kwargs_defaults, **(resolve_class_names(kwargs["policy_kwargs"]) or {})}
-        return super().load(  # type: ignore[misc]
+        margin = kwargs.pop("margin", None)
+        margin_key = kwargs.pop("margin_key", "margin")
+        model = super().load(  # type: ignore[misc]
             path, env, device, custom_objects, print_system_info, force_reset, **kwargs
         )
+        if margin is not None:
+            model.set_margin(margin, margin_key)
+        elif not model.margin_saved:  # the constructor's default source is not the one the model was trained with
+            model.margin_source = UnsavedMargin(model.margin_description)
+        else:
+            model._record_margin()  # the saved source itself
+        return model
 
     def load_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True) -> None:
         """SB3's ``load_replay_buffer``, refusing a buffer that keeps no margins (the current buffer then stays).

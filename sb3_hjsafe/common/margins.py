@@ -36,6 +36,9 @@ class MarginSource(ABC):
 
     #: a short description used in error messages
     name: str = "margin source"
+    #: whether it is saved inside the HJ model: a declarative source (an info key, the reward, a classifier's
+    #: weights) is; a function is code of the caller's, which a saved model must not depend on
+    saved_with_model: bool = True
 
     @abstractmethod
     def reset_margins(self, observations: Any, infos: Sequence[dict[str, Any]]) -> np.ndarray:
@@ -126,6 +129,8 @@ class CallableMargin(MarginSource):
     and with a frozen backbone they arrive encoded, as latents.
     """
 
+    saved_with_model = False
+
     def __init__(self, fn: MarginFn) -> None:
         self.fn = fn
         self.name = f"margin function {getattr(fn, '__name__', type(fn).__name__)}"
@@ -154,6 +159,30 @@ class CallableMargin(MarginSource):
 
     def step_margins(self, observations: Any, rewards: np.ndarray, infos: Sequence[dict[str, Any]]) -> np.ndarray:
         return self._apply(observations, infos)
+
+
+class UnsavedMargin(MarginSource):
+    """Stands in, in a loaded model, for a margin function that was not saved with it: using it says what to do.
+
+    :param name: the description of the margin the model was trained with.
+    """
+
+    saved_with_model = False
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def _refuse(self) -> np.ndarray:
+        raise ValueError(
+            f"this model was trained with a {self.name}, which is code of its own and not saved with the model: "
+            "pass it again to train on, as load(path, env, margin=fn) or model.set_margin(fn)"
+        )
+
+    def reset_margins(self, observations: Any, infos: Sequence[dict[str, Any]]) -> np.ndarray:
+        return self._refuse()
+
+    def step_margins(self, observations: Any, rewards: np.ndarray, infos: Sequence[dict[str, Any]]) -> np.ndarray:
+        return self._refuse()
 
 
 def make_margin_source(spec: Any, key: str = "margin") -> MarginSource:
