@@ -402,3 +402,24 @@ def test_a_frozen_backbone_with_random_weights_warns():
         warnings.simplefilter("error")  # neither a fine-tuned one nor a module passed in warns
         make(HJDQN, "sb3_hjsafe/DubinsCar-v0", finetune=True)
         make(HJDQN, "sb3_hjsafe/DubinsCar-v0", backbone=make_backbone("scratch_cnn", **TINY["scratch_cnn"]))
+
+
+#: a small replay buffer and early training, for the runs of a few dozen steps
+SMALL = {"buffer_size": 200, "learning_starts": 16, "batch_size": 8, "policy_kwargs": {"net_arch": [16]}}
+
+
+def test_grayscale_frames_from_a_gymnasium_wrapper_train_and_stacked_ones_are_refused_with_the_fix():
+    def grey(**kwargs):
+        return gym.wrappers.GrayscaleObservation(gym.make("sb3_hjsafe/DubinsCar-v0", **{**ENV, **kwargs}), keep_dim=True)
+
+    model = HJDQN("CnnPolicy", grey(), backbone="scratch_cnn", backbone_kwargs=TINY["scratch_cnn"], finetune=True, **SMALL)
+    model.learn(40)
+    assert model.replay_buffer.observations.shape[-3:] == (1, IMAGE, IMAGE)
+    frozen = HJDQN("CnnPolicy", grey(), backbone="scratch_cnn", backbone_kwargs=TINY["scratch_cnn"], **SMALL)
+    obs, _ = grey().reset(seed=0)
+    assert frozen.encode_observation(obs).shape == (1, 16)  # (H, W, 1) from the env, encoded as grey RGB
+    stacked = gym.wrappers.FrameStackObservation(
+        gym.wrappers.GrayscaleObservation(gym.make("sb3_hjsafe/DubinsCar-v0", **ENV)), 4
+    )
+    with pytest.raises(ValueError, match=r"got \(4, 32, 32\): a stack of frames is not one image.*stack their latents"):
+        HJDQN("CnnPolicy", stacked, backbone="scratch_cnn", backbone_kwargs=TINY["scratch_cnn"], finetune=True, **SMALL)

@@ -135,7 +135,7 @@ def test_wrong_images_get_clear_errors():
         backbone(images().long())
     with pytest.raises(ValueError, match=r"channels last"):
         backbone(images().permute(0, 2, 3, 1))
-    with pytest.raises(ValueError, match=r"shape \(B, 3, H, W\), got \(3, 32, 32\)"):
+    with pytest.raises(ValueError, match=r"RGB \(B, 3, H, W\) or grayscale \(B, 1, H, W\) images, got \(3, 32, 32\)"):
         backbone(images(1)[0])
     with pytest.raises(ValueError, match="already divided by 255"):
         backbone(images().float() / 255)
@@ -557,3 +557,17 @@ def test_sb3_normalize_images_is_undone(normalize_images):
     for online, target in zip(q_net.parameters(), model.policy.q_net_target.parameters(), strict=True):
         assert torch.equal(online, target)
     model.predict(TinyImageEnv().observation_space.sample())
+
+
+def test_grayscale_frames_are_grey_rgb_and_other_shapes_keep_their_aspect_ratio():
+    torch.manual_seed(0)
+    backbone = make_backbone("scratch_cnn", size="tiny", image_size=32).eval()
+    grey = torch.randint(0, 256, (2, 1, 32, 32), dtype=torch.uint8)
+    with torch.no_grad():
+        torch.testing.assert_close(backbone(grey), backbone(grey.expand(-1, 3, -1, -1)))
+        wide = torch.randint(0, 256, (1, 3, 16, 32), dtype=torch.uint8)  # 16 x 32: letterboxed, not squashed
+        letterboxed = torch.zeros(1, 3, 32, 32, dtype=torch.uint8)
+        letterboxed[:, :, 8:24] = wide
+        torch.testing.assert_close(backbone(wide), backbone(letterboxed))
+    with pytest.raises(ValueError, match=r"got \(1, 4, 32, 32\): a stack of frames is not one image"):
+        backbone(torch.zeros(1, 4, 32, 32, dtype=torch.uint8))

@@ -12,6 +12,12 @@ from torch import nn
 
 from sb3_hjsafe.backbones.registry import BackboneCfg
 
+#: what to do with a stack of frames, which no backbone encodes as one image
+STACKED_HINT = (
+    ": a stack of frames is not one image. Encode each frame (RGB or grayscale) and stack their latents, or keep "
+    "the last frame"
+)
+
 
 def check_image_size(cfg: BackboneCfg, image_size: object) -> int:
     """Validate the side of the square image a backbone runs on.
@@ -89,9 +95,11 @@ class Backbone(nn.Module, abc.ABC):
                 f"{self.cfg.name} expects uint8 images, or float images with pixel values in [0, 255]; got {images.dtype}"
             )
         shape = tuple(images.shape)
-        if images.ndim != 4 or shape[1] != 3:
-            hint = " (channels last: permute to (B, 3, H, W))" if images.ndim == 4 and shape[-1] == 3 else ""
-            raise ValueError(f"{self.cfg.name} expects images of shape (B, 3, H, W), got {shape}{hint}")
+        if images.ndim != 4 or shape[1] not in (1, 3):
+            hint = " (channels last: permute to (B, 3, H, W))" if images.ndim == 4 and shape[-1] in (1, 3) else ""
+            if images.ndim == 4 and shape[1] not in (1, 3) and shape[-1] not in (1, 3):
+                hint = STACKED_HINT
+            raise ValueError(f"{self.cfg.name} expects RGB (B, 3, H, W) or grayscale (B, 1, H, W) images, got {shape}{hint}")
         if not self.resize and shape[-2:] != (self.image_size, self.image_size):
             raise ValueError(
                 f"{self.cfg.name} was built with resize=False for {self.image_size}x{self.image_size} images, "
@@ -111,11 +119,21 @@ class Backbone(nn.Module, abc.ABC):
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
         """Apply the official preprocessing: resize, value range, mean/std.
 
-        :param images: raw images ``(B, 3, H, W)``, uint8 or float in [0, 255].
+        Grayscale images become three equal channels; a frame that is not square is padded with black to a
+        square (its aspect ratio kept) before the resize.
+
+        :param images: raw images ``(B, 3, H, W)`` or ``(B, 1, H, W)``, uint8 or float in [0, 255].
         :return: the network input, in the dtype of the module's buffers.
         """
         self.check_images(images)
         x = images.to(self.pixel_mean.dtype)
+        if x.shape[1] == 1:  # grayscale: the network was trained on RGB, where grey is three equal channels
+            x = x.expand(-1, 3, -1, -1)
+        height, width = x.shape[-2:]
+        if height != width:  # letterbox: keep the aspect ratio (a squashed frame changes every shape in it)
+            side = max(height, width)
+            top, left = (side - height) // 2, (side - width) // 2
+            x = F.pad(x, (left, side - width - left, top, side - height - top), value=0.0)
         if x.shape[-2:] != (self.image_size, self.image_size):
             mode = self.cfg.interpolation
             x = F.interpolate(x, size=(self.image_size, self.image_size), mode=mode, antialias=True, align_corners=False)

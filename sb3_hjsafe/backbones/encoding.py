@@ -21,7 +21,7 @@ import torch
 from gymnasium import spaces
 from numpy.typing import DTypeLike
 
-from sb3_hjsafe.backbones.base import Backbone
+from sb3_hjsafe.backbones.base import STACKED_HINT, Backbone
 from sb3_hjsafe.common.utils import observation_batch
 
 #: what ``latent_dtype`` accepts: ``"auto"`` picks float16 where :func:`float16_error` allows it
@@ -33,7 +33,7 @@ ENCODE_BATCH = 256
 
 
 def image_space_of(space: spaces.Space, image_key: str = "image") -> spaces.Box:
-    """The channel-first uint8 image space inside an observation space (a Box, or a Dict holding ``image_key``).
+    """The channel-first uint8 image space (RGB or grayscale) inside an observation space (a Box, or a Dict).
 
     :param space: the observation space, as SB3 sees it (after ``VecTransposeImage``).
     :param image_key: key of the image in Dict spaces.
@@ -42,9 +42,13 @@ def image_space_of(space: spaces.Space, image_key: str = "image") -> spaces.Box:
     if isinstance(space, spaces.Dict) and image is None:
         raise ValueError(f"Dict observations need the image under {image_key!r}, got keys {sorted(space.spaces)}")
     if not (isinstance(image, spaces.Box) and image.dtype == np.uint8):
-        raise TypeError(f"a backbone needs uint8 image observations, Box(0, 255, (3, H, W), uint8), got {image}")
-    if len(image.shape) != 3 or image.shape[0] != 3:
-        raise ValueError(f"a backbone needs RGB images of shape (3, H, W) (or (H, W, 3) from the env), got {image.shape}")
+        raise TypeError(f"a backbone needs uint8 images, observations Box(0, 255, (3, H, W), uint8), got {image}")
+    if len(image.shape) != 3 or image.shape[0] not in (1, 3):
+        hint = STACKED_HINT if len(image.shape) == 3 and image.shape[-1] not in (1, 3) else ""
+        raise ValueError(
+            f"a backbone needs RGB (3, H, W) or grayscale (1, H, W) images (channels last from the env), "
+            f"got {image.shape}{hint}"
+        )
     return image
 
 
@@ -93,15 +97,15 @@ def float16_error(backbone: Backbone, image_shape: tuple[int, ...], seed: int = 
     The probes are uniform noise, flat grey levels and smooth gradients, so that no environment needs resetting.
 
     :param backbone: a frozen registry backbone.
-    :param image_shape: the raw image shape ``(3, H, W)``.
+    :param image_shape: the raw image shape ``(C, H, W)`` (RGB or grayscale).
     :param seed: seed of the noise images.
     :return: ``max_abs_error``, ``std`` and ``max_abs`` of the latents, and ``relative_error`` (max error / std).
     """
-    _, height, width = image_shape
+    channels, height, width = image_shape
     noise = np.random.default_rng(seed).integers(0, 256, (4, *image_shape), dtype=np.uint8)
     grey = np.stack([np.full(image_shape, level, dtype=np.uint8) for level in (0, 85, 170, 255)])
-    columns = np.linspace(0, 255, width, dtype=np.float32)[None, None, :] * np.ones((3, height, 1), np.float32)
-    rows = np.linspace(0, 255, height, dtype=np.float32)[None, :, None] * np.ones((3, 1, width), np.float32)
+    columns = np.linspace(0, 255, width, dtype=np.float32)[None, None, :] * np.ones((channels, height, 1), np.float32)
+    rows = np.linspace(0, 255, height, dtype=np.float32)[None, :, None] * np.ones((channels, 1, width), np.float32)
     gradients = np.stack([columns, 255 - columns, rows, 255 - rows]).astype(np.uint8)
     latents = encode_images(backbone, np.concatenate([noise, grey, gradients]), np.float32).astype(np.float64)
     with np.errstate(over="ignore"):

@@ -15,6 +15,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from sb3_hjsafe.backbones.base import Backbone
+from sb3_hjsafe.backbones.encoding import image_space_of
 from sb3_hjsafe.backbones.registry import make_backbone
 from sb3_hjsafe.common.utils import polyak_update_unshared  # noqa: F401  (part of this module's API)
 
@@ -38,12 +39,7 @@ def _split_space(space: spaces.Space, image_key: str, proprio_key: str) -> tuple
         image, proprio = space, None
     else:
         raise TypeError(f"BackboneExtractor needs a Box image space or a Dict of image + proprio, got {space}")
-    if not isinstance(image, spaces.Box) or image.dtype != "uint8":
-        raise TypeError(f"BackboneExtractor needs uint8 images, Box(0, 255, (3, H, W), uint8), got {image}")
-    if len(image.shape) != 3 or image.shape[0] != 3:
-        hint = " (channels last: SB3's VecTransposeImage gives (3, H, W))" if image.shape[-1:] == (3,) else ""
-        raise ValueError(f"BackboneExtractor needs RGB images of shape (3, H, W), got {image.shape}{hint}")
-    return image, proprio
+    return image_space_of(image), proprio
 
 
 class BackboneExtractor(BaseFeaturesExtractor):
