@@ -132,3 +132,15 @@ def test_a_reward_that_is_never_negative_warns_once():
         signed = make_margin_source("reward")
         for _ in range(200):
             signed.step_margins(None, np.array([0.5, -0.1]), [{}, {}])  # a signed margin: no warning
+
+
+def test_a_margin_function_of_three_arguments_gets_the_env_index():
+    seen = []
+
+    def per_env(observation, info, env_index):
+        seen.append(env_index)
+        return float(env_index) - 0.5
+
+    assert make_margin_source(per_env).step_margins(np.zeros((3, 1)), np.zeros(3), [{}] * 3).tolist() == [-0.5, 0.5, 1.5]
+    assert seen == [0, 1, 2]
+    assert make_margin_source(lambda *args: len(args)).reset_margins(np.zeros((1, 1)), [{}]).tolist() == [2.0]

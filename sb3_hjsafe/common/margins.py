@@ -7,6 +7,7 @@ episode (``reset_margins``) and for the state each step returns (``step_margins`
 from __future__ import annotations
 
 import importlib
+import inspect
 import warnings
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
@@ -126,14 +127,21 @@ class CallableMargin(MarginSource):
     """``fn(observation, info) -> float`` for the observation of one environment and the info returned with it.
 
     The observation is the one SB3 stores: image observations arrive channel-first (SB3's ``VecTransposeImage``),
-    and with a frozen backbone they arrive encoded, as latents.
+    under ``VecNormalize`` the original one, and with a frozen backbone encoded, as latents. When an episode ends,
+    ``fn`` gets its terminal observation and the info of that last step (SB3 has already reset the env, so read
+    the state from them, not from the env). A function of three arguments, ``fn(observation, info, env_index)``,
+    also gets the index of the environment in the VecEnv. A margin that needs the simulator's own state is best
+    computed inside the env, by a wrapper that writes ``info["margin"]`` (then ``margin="info"``, which is saved).
     """
 
     saved_with_model = False
+    #: whether ``fn`` takes the env index as a third argument
+    takes_index = False
 
     def __init__(self, fn: MarginFn) -> None:
         self.fn = fn
         self.name = f"margin function {getattr(fn, '__name__', type(fn).__name__)}"
+        self.takes_index = _positional_arity(fn) >= 3
 
     def _apply(self, observations: Any, infos: Sequence[dict[str, Any]]) -> np.ndarray:
         def one(index: int) -> Any:
@@ -141,7 +149,9 @@ class CallableMargin(MarginSource):
                 return {key: value[index] for key, value in observations.items()}
             return observations[index]
 
-        return np.asarray([self._checked(self.fn(one(i), info), i) for i, info in enumerate(infos)], dtype=np.float32)
+        fn: Callable[..., Any] = self.fn
+        values = [fn(one(i), info, i) if self.takes_index else fn(one(i), info) for i, info in enumerate(infos)]
+        return np.asarray([self._checked(value, i) for i, value in enumerate(values)], dtype=np.float32)
 
     def _checked(self, value: Any, index: int) -> float:
         """``value`` as a float, or a ``TypeError`` naming this source and the env (``None``, a bool, an array)."""
@@ -159,6 +169,18 @@ class CallableMargin(MarginSource):
 
     def step_margins(self, observations: Any, rewards: np.ndarray, infos: Sequence[dict[str, Any]]) -> np.ndarray:
         return self._apply(observations, infos)
+
+
+def _positional_arity(fn: Callable[..., Any]) -> int:
+    """How many positional arguments ``fn`` takes (2, as documented, for ``fn(*args)`` or where it cannot be told)."""
+    try:
+        parameters = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):  # some builtins and extension callables have no signature
+        return 2
+    kinds = [p.kind for p in parameters]
+    if inspect.Parameter.VAR_POSITIONAL in kinds:
+        return 2  # fn(*args): called as documented, with the observation and the info
+    return sum(kind in (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD) for kind in kinds)
 
 
 class UnsavedMargin(MarginSource):
