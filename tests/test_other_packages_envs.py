@@ -2,6 +2,7 @@
 and episodes that end on a failure (as highway-env ends them on a crash)."""
 
 import json
+import subprocess
 import sys
 import textwrap
 
@@ -12,6 +13,7 @@ from stable_baselines3 import DQN
 
 from sb3_hjsafe import HJDQN
 from sb3_hjsafe.cli import main
+from sb3_hjsafe.common.margins import make_margin_source
 from sb3_hjsafe.envs import check_env_id, is_package_env
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, markdown_table, run_episodes, select_tau
 
@@ -43,6 +45,11 @@ class Follow(gym.Env):
 
     def _info(self):
         return {"crashed": bool(self.gap <= 0.0), "gap": self.gap - 0.5}
+
+
+def front_gap(observation, info):
+    """A margin function of the package's own, named in configs as 'toy_follow_envs:front_gap'."""
+    return float(observation[0]) - 0.5
 
 
 gym.register("ToyFollow-v0", entry_point=Follow, max_episode_steps=20)
@@ -128,3 +135,25 @@ def test_cli_trains_on_another_packages_env(toy_package, tmp_path):
     model = HJDQN.load(tmp_path / "run" / "model.zip")
     assert model.num_timesteps == 60 and model.margin_source.name == "info['gap']"
     assert "toy_follow_envs" in (tmp_path / "run" / "args.yml").read_text()
+
+
+def test_a_margin_function_named_in_a_config_is_saved_by_name(toy_package, tmp_path):
+    config = tmp_path / "hjdqn.yml"
+    entry = {"policy": "MlpPolicy", "margin": "toy_follow_envs:front_gap", "buffer_size": 200, "learning_starts": 20}
+    config.write_text(json.dumps({"ToyFollow-v0": {**entry, "batch_size": 8, "policy_kwargs": {"net_arch": [8]}}}))
+    args = ["train", "--algo", "hjdqn", "--env", "ToyFollow-v0", "--gym-packages", toy_package, "--config", str(config)]
+    assert main([*args, "--n-timesteps", "40", "--output", str(tmp_path / "run")]) == 0
+    model = HJDQN.load(tmp_path / "run" / "model.zip")
+    assert model.margin_saved and model.margin_source.name == "margin function toy_follow_envs:front_gap"
+    margins = model.margin_source.step_margins(np.array([[2.0], [0.25]]), np.zeros(2), [{}, {}])
+    assert margins.tolist() == [1.5, -0.25]
+    # a process without the package loads it too (to predict); only reading a margin imports the function
+    code = (
+        f"from sb3_hjsafe import HJDQN; m = HJDQN.load({str(tmp_path / 'run' / 'model.zip')!r}); print(m.margin_source.name)"
+    )
+    shown = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert shown.stdout.strip() == "margin function toy_follow_envs:front_gap"
+    with pytest.raises(ValueError, match="cannot import the margin function toy_follow_envs:rear_gap"):
+        make_margin_source("toy_follow_envs:rear_gap").reset_margins(np.zeros((1, 1)), [{}])
+    with pytest.raises(ValueError, match="a margin function is named 'module:function', got ':gap'"):
+        make_margin_source(":gap")

@@ -171,6 +171,45 @@ class CallableMargin(MarginSource):
         return self._apply(observations, infos)
 
 
+class NamedMargin(CallableMargin):
+    """A margin function named ``"module:function"`` (as configs and the command line give it): saved by name.
+
+    The model keeps the reference, not the code: it loads anywhere, and the function is imported when the model
+    next reads a margin.
+
+    :param reference: ``"package.module:function"``.
+    """
+
+    saved_with_model = True
+
+    def __init__(self, reference: str) -> None:
+        module, _, function = reference.partition(":")
+        if not (module and function) or ":" in function:
+            raise ValueError(f"a margin function is named 'module:function', got {reference!r}")
+        self.reference = reference
+        self.name = f"margin function {reference}"
+        self._fn: MarginFn | None = None
+
+    @property
+    def fn(self) -> MarginFn:  # type: ignore[override]
+        if self._fn is None:
+            module, _, function = self.reference.partition(":")
+            try:
+                found = getattr(importlib.import_module(module), function)
+            except (ImportError, AttributeError) as error:
+                raise ValueError(f"cannot import the {self.name}: {error}") from error
+            if not callable(found):
+                raise TypeError(f"{self.reference} is a {type(found).__name__}, not a margin function")
+            self._fn, self.takes_index = found, _positional_arity(found) >= 3
+        return self._fn
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"reference": self.reference}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(state["reference"])  # type: ignore[misc]
+
+
 def _positional_arity(fn: Callable[..., Any]) -> int:
     """How many positional arguments ``fn`` takes (2, as documented, for ``fn(*args)`` or where it cannot be told)."""
     try:
@@ -210,7 +249,8 @@ class UnsavedMargin(MarginSource):
 def make_margin_source(spec: Any, key: str = "margin") -> MarginSource:
     """The one resolver of margin specs, for the Python API and for configs alike.
 
-    :param spec: ``"info"`` (``info[key]``), ``"reward"``, a callable ``fn(obs, info) -> float``, a
+    :param spec: ``"info"`` (``info[key]``), ``"reward"``, ``"module:function"`` (a margin function by name, as
+        configs give one), a callable ``fn(obs, info) -> float``, a
         :class:`MarginSource`, an object offering one (:class:`ProvidesMargin`, such as a trained
         :class:`~sb3_hjsafe.classifier.FailureClassifier`: its ``h(z)``), or a config's mapping
         ``{classifier: PATH}`` (a saved classifier; kinds in :data:`MARGIN_FILES`).
@@ -229,6 +269,8 @@ def make_margin_source(spec: Any, key: str = "margin") -> MarginSource:
             return InfoMargin(key)
         if spec == "reward":
             return RewardMargin()
+        if ":" in spec:
+            return NamedMargin(spec)
         raise ValueError(f"unknown margin source {spec!r}; valid: {VALID_SPECS}")
     if callable(spec):
         return CallableMargin(spec)
@@ -236,7 +278,9 @@ def make_margin_source(spec: Any, key: str = "margin") -> MarginSource:
 
 
 #: the margin specs :func:`make_margin_source` takes, in words
-VALID_SPECS = "'info', 'reward', a callable, a MarginSource, a FailureClassifier, or {classifier: PATH}"
+VALID_SPECS = (
+    "'info', 'reward', 'module:function', a callable, a MarginSource, a FailureClassifier, or {classifier: PATH}"
+)
 
 
 def load_margin_file(spec: Mapping[str, Any]) -> ProvidesMargin:
