@@ -314,7 +314,7 @@ def test_images_the_backbone_cannot_take_are_refused():
         model.predict(obs.astype(np.float32))
     with pytest.raises(ValueError, match=r"observation has shape \(4, 16, 16, 3\)"):
         model.value(obs[:, :16, :16])
-    with pytest.raises(TypeError, match="uint8 image observations"):
+    with pytest.raises(TypeError, match="needs uint8 images"):
         HJDQN("MlpPolicy", "CartPole-v1", backbone="scratch_cnn", backbone_kwargs=TINY["scratch_cnn"], buffer_size=10)
 
 

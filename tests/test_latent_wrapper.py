@@ -110,7 +110,7 @@ def test_wrapper_refuses_bad_arguments():
         LatentVecEnv(gym.make(ENV_ID), frozen())
     with pytest.raises(ValueError, match="'float16' or 'float32'"):
         LatentVecEnv(venv, frozen(), dtype="bfloat16")
-    with pytest.raises(TypeError, match="uint8 image observations"):
+    with pytest.raises(TypeError, match="needs uint8 images"):
         latent_space_of(spaces.Box(0, 1, (3, IMAGE, IMAGE), np.float32), frozen(), "float16")
     with pytest.raises(ValueError, match=r"image under 'image', got keys \['rgb'\]"):
         latent_space_of(spaces.Dict({"rgb": spaces.Box(0, 255, (3, 8, 8), np.uint8)}), frozen(), "float16")
