@@ -46,10 +46,10 @@ def test_margins_of_hand_placed_vehicles():
 def test_every_scenario_reports_margin_and_failure(env_id):
     env = HighwayMargin(gym.make(env_id))
     check_env(env, skip_render_check=True)
-    obs, info = env.reset(seed=1)
+    _, info = env.reset(seed=1)
     assert np.isfinite(info["margin"]) and info["failure"] == (info["margin"] < 0) and "crashed" in info
     for _ in range(5):
-        obs, _, terminated, truncated, info = env.step(env.action_space.sample())
+        _, _, terminated, truncated, info = env.step(env.action_space.sample())
         assert np.isfinite(info["margin"]) and info["failure"] == (info["margin"] < 0)
         if terminated or truncated:
             break
@@ -67,9 +67,9 @@ def test_seeded_episodes_repeat_and_bad_settings_are_named():
     assert margins(3) == margins(3)
     with pytest.raises(ValueError, match="min_gap must be a non-negative number"):
         HighwayMargin(gym.make("highway-fast-v0"), min_gap=-1)
-    with pytest.raises(ValueError, match="horizon must be larger than min_gap=2.0, got 1.0"):
+    with pytest.raises(ValueError, match=r"horizon must be larger than min_gap=2\.0, got 1\.0"):
         HighwayMargin(gym.make("highway-fast-v0"), horizon=1.0)
-    with pytest.raises(TypeError, match="needs a highway-env environment .* got CartPoleEnv"):
+    with pytest.raises(TypeError, match=r"needs a highway-env environment .* got CartPoleEnv"):
         HighwayMargin(gym.make("CartPole-v1"))
 
 
