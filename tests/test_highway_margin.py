@@ -95,3 +95,27 @@ def test_an_hj_model_trains_on_the_margin_with_each_observation_type(observation
     assert n >= 20 and np.all(np.isfinite(model.replay_buffer.margins[:n]))
     episodes = run_episodes(env, model, n_episodes=1, max_steps=10, success_key=None, progress_bar=False)
     assert episodes[0].success is None and episodes[0].steps >= 1
+
+
+def test_a_kinematics_dqn_trained_on_highway_is_shielded_by_an_image_critic():
+    from stable_baselines3 import DQN
+
+    from sb3_hjsafe import ShieldedPolicy
+
+    def frames(render_only):  # highway-env's own RGB frames (150 x 600), beside its kinematics or alone
+        env = HighwayMargin(gym.make("highway-fast-v0", render_mode="rgb_array"))
+        return gym.wrappers.AddRenderObservation(env, render_only=render_only, render_key="image", obs_key="kinematics")
+
+    dqn = DQN("MlpPolicy", HighwayMargin(gym.make("highway-fast-v0")), buffer_size=100, learning_starts=10)
+    dqn.learn(20)  # the agent someone trained, on kinematics, knowing nothing of this package
+    backbone = {"size": "tiny", "image_size": 64}
+    critic = HJDQN("CnnPolicy", frames(True), backbone="scratch_cnn", backbone_kwargs=backbone, finetune=True, buffer_size=50)
+    critic.learn(12)  # 150 x 600 frames, letterboxed to a square, then resized
+    env = frames(False)
+    agent = ShieldedPolicy(dqn, critic, tau=1e9, nominal_keys="kinematics", critic_keys="image")  # always switches
+    obs, _ = env.reset(seed=0)
+    action, _ = agent.predict(obs, deterministic=True)
+    assert agent.last_info["intervened"] and int(action) == int(critic.safe_action(obs["image"][None])[0])
+    assert agent.last_info["nominal_action"] == dqn.predict(obs["kinematics"], deterministic=True)[0]
+    episodes = run_episodes(env, agent, n_episodes=1, max_steps=5, success_key=None, progress_bar=False)
+    assert episodes[0].interventions == episodes[0].steps
