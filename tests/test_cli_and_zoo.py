@@ -4,23 +4,12 @@ import sys
 
 import pytest
 import yaml
-from helpers import SMALL_IMAGE
+from helpers import SMALL_IMAGE, TINY_HJDQN, cli_overrides
 
 from sb3_hjsafe.cli import main
 from sb3_hjsafe.common.algorithms import get_algorithm, load_safety_model
 from sb3_hjsafe.zoo.config import load_hyperparameters
 from sb3_hjsafe.zoo.run import latest_checkpoint, train
-
-#: overrides of the Dubins entry of zoo_configs/hjdqn.yml (its scratch_cnn encoder at the tiny size)
-TINY = {
-    "buffer_size": 500,
-    "learning_starts": 50,
-    "batch_size": 16,
-    "n_envs": 1,
-    "backbone_kwargs": {"size": "tiny"},
-    "policy_kwargs": {"net_arch": [16]},
-    "env_kwargs": {"image_size": SMALL_IMAGE},
-}
 
 
 def test_unknown_algorithm_gets_a_suggestion():
@@ -35,7 +24,7 @@ def test_cli_reports_bad_env_id_with_suggestion(capsys):
 
 def test_cli_train_evaluate_brs(tmp_path, capsys):
     run = tmp_path / "run"
-    overrides = [f"{key}={json.dumps(value)}" for key, value in TINY.items()]
+    overrides = cli_overrides(TINY_HJDQN)
     assert (
         main(
             [
@@ -113,13 +102,25 @@ def test_cli_train_evaluate_brs(tmp_path, capsys):
 
 def test_training_resumes_from_the_newest_checkpoint(tmp_path):
     first = train(
-        "hjdqn", "sb3_hjsafe/DubinsCar-v0", tmp_path, n_timesteps=100, overrides=TINY, checkpoint_freq=40, progress_bar=False
+        "hjdqn",
+        "sb3_hjsafe/DubinsCar-v0",
+        tmp_path,
+        n_timesteps=100,
+        overrides=TINY_HJDQN,
+        checkpoint_freq=40,
+        progress_bar=False,
     )
     assert first.resumed_from is None
     newest = latest_checkpoint(tmp_path / "checkpoints")
     assert newest is not None and newest.name == "checkpoint_80_steps.zip"
     again = train(
-        "hjdqn", "sb3_hjsafe/DubinsCar-v0", tmp_path, n_timesteps=160, overrides=TINY, checkpoint_freq=40, progress_bar=False
+        "hjdqn",
+        "sb3_hjsafe/DubinsCar-v0",
+        tmp_path,
+        n_timesteps=160,
+        overrides=TINY_HJDQN,
+        checkpoint_freq=40,
+        progress_bar=False,
     )
     assert again.resumed_from == tmp_path / "checkpoints" / "checkpoint_80_steps.zip"
     assert load_safety_model(again.model_path).num_timesteps == 160
@@ -150,7 +151,7 @@ def test_loading_a_truncated_model_is_a_clear_error(tmp_path):
 
 def test_rl_zoo_launcher_trains_hjdqn(tmp_path):
     config = tmp_path / "hjdqn.yml"
-    entry = {"n_timesteps": 100, "policy": "CnnPolicy", "backbone": "scratch_cnn", "finetune": True, **TINY}
+    entry = {"n_timesteps": 100, "policy": "CnnPolicy", "backbone": "scratch_cnn", "finetune": True, **TINY_HJDQN}
     config.write_text(yaml.safe_dump({"sb3_hjsafe/DubinsCar-v0": entry}))
     command = [
         sys.executable,

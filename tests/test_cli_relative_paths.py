@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from helpers import SMALL_IMAGE
+from helpers import SMALL_IMAGE, TINY_HJDQN, cli_overrides
 
 from sb3_hjsafe.cli import main
 from sb3_hjsafe.common.algorithms import load_safety_model
@@ -24,16 +24,6 @@ DATASET = "datasets/dubins"  # the README's own relative path
 #: episodes that start anywhere, failure set included, so that the classifier sees failure frames
 COLLECT = ["--episodes", "6", "--max-episode-steps", "20", "--env-kwargs", f"image_size={SIDE}", "init_box=3.0"]
 COLLECT += ["init_in_failure=true"]
-#: overrides of the Dubins entry of zoo_configs/hjdqn.yml (its scratch_cnn encoder at the tiny size)
-TINY_HJ = {
-    "buffer_size": 500,
-    "learning_starts": 50,
-    "batch_size": 16,
-    "n_envs": 1,
-    "backbone_kwargs": {"size": "tiny"},
-    "policy_kwargs": {"net_arch": [16]},
-    "env_kwargs": {"image_size": SMALL_IMAGE},
-}
 #: a world model small enough to train in seconds
 TINY_WM = {
     "backbone_size": "tiny",
@@ -112,7 +102,7 @@ def test_train_wm_train_classifier_and_probe_report_read_and_write_relative_path
 
 
 def test_train_evaluate_report_and_brs_read_and_write_relative_paths(cwd, capsys):
-    overrides = [f"{key}={json.dumps(value)}" for key, value in TINY_HJ.items()]
+    overrides = cli_overrides(TINY_HJDQN)
     # no --output: the default runs/<algo>/<env> is relative to the working folder
     assert main(["train", "--algo", "hjdqn", "--env", ENV_ID, "--n-timesteps", "60", "--hyperparams", *overrides]) == 0
     run = Path("runs/hjdqn/sb3_hjsafe_DubinsCar-v0")
@@ -122,7 +112,7 @@ def test_train_evaluate_report_and_brs_read_and_write_relative_paths(cwd, capsys
     shipped = yaml.safe_load((cwd / run / "config.yml").read_text())
     Path("configs/hjdqn.yml").write_text(yaml.safe_dump({ENV_ID: {**shipped, "n_timesteps": 60}}))
     assert main(["train", "--algo", "hjdqn", "--env", ENV_ID, "--config", "configs/hjdqn.yml", "--output", "runs/own"]) == 0
-    assert yaml.safe_load((cwd / "runs/own/config.yml").read_text())["buffer_size"] == TINY_HJ["buffer_size"]
+    assert yaml.safe_load((cwd / "runs/own/config.yml").read_text())["buffer_size"] == TINY_HJDQN["buffer_size"]
 
     model = str(run / "model.zip")
     small = ["--env", ENV_ID, "--episodes", "1", "--max-steps", "10", "--env-kwargs", f"image_size={SMALL_IMAGE}"]

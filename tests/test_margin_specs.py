@@ -61,7 +61,7 @@ def classifier_file(tmp_path):
 def test_an_object_offering_a_margin_source_is_one():
     assert isinstance(make_margin_source(OffersAMargin()), ConstantMargin)
     assert isinstance(make_margin_source("info", key="gap"), InfoMargin)
-    with pytest.raises(ValueError, match=r"unknown margin source 'distance'; valid: 'info', 'reward', a callable"):
+    with pytest.raises(ValueError, match=r"unknown margin source 'distance'; valid: 'info', 'reward', 'module:function'"):
         make_margin_source("distance")
     with pytest.raises(TypeError, match=r"margin must be 'info', 'reward'.*got int"):
         make_margin_source(3)

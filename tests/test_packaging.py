@@ -6,7 +6,6 @@ folder and this environment's site-packages: ``-S`` skips the ``.pth`` files, so
 checkout is not on the path, and the run happens in an empty folder.
 """
 
-import json
 import os
 import shutil
 import subprocess
@@ -16,20 +15,11 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from helpers import TINY_HJDQN, cli_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 #: what a wheel is built from
 SOURCES = ("setup.py", "pyproject.toml", "README.md", "MANIFEST.in", "LICENSE", "sb3_hjsafe", "zoo_configs")
-#: overrides of the Dubins entry of the shipped hjdqn.yml that make the run tiny
-TINY = {
-    "buffer_size": 500,
-    "learning_starts": 50,
-    "batch_size": 16,
-    "n_envs": 1,
-    "backbone_kwargs": {"size": "tiny"},
-    "policy_kwargs": {"net_arch": [16]},
-    "env_kwargs": {"image_size": 40},
-}
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +53,7 @@ def test_installed_wheel_trains_with_the_default_config(wheel, tmp_path):
     subprocess.run([*install, str(wheel)], check=True, capture_output=True, timeout=120)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    overrides = [f"{key}={json.dumps(value)}" for key, value in TINY.items()]
+    overrides = cli_overrides(TINY_HJDQN)
     argv = ["train", "--algo", "hjdqn", "--env", "sb3_hjsafe/DubinsCar-v0", "--n-timesteps", "120"]
     argv += ["--output", "run", "--hyperparams", *overrides]
     script = (
