@@ -27,10 +27,10 @@ class HighwayMargin(gym.Wrapper, gym.utils.RecordConstructorArgs):
     touches it is not. A crash from any side (``vehicle.crashed``) makes the margin at most ``-min_gap``.
     ``info["failure"]`` is ``margin < 0``; highway-env's own ``info["crashed"]`` stays as it is.
 
-    >>> import gymnasium as gym, highway_env  # doctest: +SKIP
-    >>> env = HighwayMargin(gym.make("highway-fast-v0"))  # doctest: +SKIP
-    >>> obs, info = env.reset(seed=0)  # doctest: +SKIP
-    >>> info["margin"] > 0, info["failure"]  # doctest: +SKIP
+    >>> import gymnasium as gym, highway_env
+    >>> env = HighwayMargin(gym.make("highway-fast-v0"))
+    >>> obs, info = env.reset(seed=0)
+    >>> bool(info["margin"] > 0), info["failure"]
     (True, False)
 
     :param env: a highway-env environment (its ``unwrapped`` has ``road`` and ``vehicle``).
@@ -68,8 +68,8 @@ class HighwayMargin(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return min(margin, -self.min_gap) if ego.crashed else margin
 
     def _with_safety(self, info: dict[str, Any]) -> dict[str, Any]:
-        margin = self.margin()
-        return {**info, "margin": margin, "failure": margin < 0}
+        margin = float(self.margin())
+        return {**info, "margin": margin, "failure": bool(margin < 0)}
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
