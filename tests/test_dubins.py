@@ -9,9 +9,9 @@ from stable_baselines3.common.env_checker import check_env
 from sb3_hjsafe.envs import ENV_SPECS, DubinsCarEnv, check_env_id
 
 
-@pytest.mark.parametrize("env_id", sorted(ENV_SPECS))
+@pytest.mark.parametrize("env_id", sorted(env_id for env_id in ENV_SPECS if "Dubins" in env_id))
 @pytest.mark.parametrize("proprio", [False, True])
-def test_check_env_on_every_registered_env(env_id, proprio):
+def test_check_env_on_every_registered_dubins_env(env_id, proprio):  # HighwayFollow: test_highway_follow.py
     env = gym.make(env_id, proprio=proprio)
     check_env(env.unwrapped)
     gym_check_env(env.unwrapped, skip_render_check=True)

@@ -15,6 +15,9 @@ from sb3_hjsafe.envs.nominal import DubinsPID
 ENV_SPECS: dict[str, tuple[str, dict, int]] = {
     "sb3_hjsafe/DubinsCar-v0": ("sb3_hjsafe.envs.dubins:DubinsCarEnv", {"continuous": False}, 500),
     "sb3_hjsafe/DubinsCarContinuous-v0": ("sb3_hjsafe.envs.dubins:DubinsCarEnv", {"continuous": True}, 500),
+    # highway-env (the [highway] extra) is imported when one of these is made, not on registration
+    "sb3_hjsafe/HighwayFollow-v0": ("sb3_hjsafe.envs.highway_follow:HighwayFollowEnv", {"continuous": False}, 200),
+    "sb3_hjsafe/HighwayFollowContinuous-v0": ("sb3_hjsafe.envs.highway_follow:HighwayFollowEnv", {"continuous": True}, 200),
 }
 
 

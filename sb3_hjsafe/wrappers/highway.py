@@ -56,16 +56,8 @@ class HighwayMargin(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def margin(self) -> float:
         """The margin of the current state (see the class docstring)."""
-        road, ego = self.env.unwrapped.road, self.env.unwrapped.vehicle  # type: ignore[attr-defined]
-        front, _ = road.neighbour_vehicles(ego, ego.lane_index)
-        if front is None:
-            gap, closing = self.horizon, 0.0
-        else:
-            gap = ego.lane_distance_to(front) - (ego.LENGTH + front.LENGTH) / 2
-            gap = self.horizon if math.isnan(gap) else min(gap, self.horizon)
-            closing = max(float(ego.speed) - float(front.speed), 0.0)
-        margin = gap - (self.min_gap + self.time_headway * closing)
-        return min(margin, -self.min_gap) if ego.crashed else margin
+        unwrapped = self.env.unwrapped
+        return lane_gap_margin(unwrapped.road, unwrapped.vehicle, self.min_gap, self.time_headway, self.horizon)  # type: ignore[attr-defined]
 
     def _with_safety(self, info: dict[str, Any]) -> dict[str, Any]:
         margin = float(self.margin())
@@ -78,3 +70,24 @@ class HighwayMargin(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         return obs, reward, terminated, truncated, self._with_safety(info)
+
+
+def lane_gap_margin(road: Any, ego: Any, min_gap: float, time_headway: float, horizon: float) -> float:
+    """The gap to the vehicle ahead in ``ego``'s lane, bumper to bumper, minus a closing-speed safe distance.
+
+    :param road: a highway-env ``Road``.
+    :param ego: the vehicle whose margin it is.
+    :param min_gap: the gap, in metres, below which the ego is unsafe even at equal speeds.
+    :param time_headway: seconds of closing speed added to the safe distance.
+    :param horizon: the gap reported when no vehicle is ahead (and the largest one reported).
+    :return: the margin; at most ``-min_gap`` once the ego has crashed.
+    """
+    front, _ = road.neighbour_vehicles(ego, ego.lane_index)
+    if front is None:
+        gap, closing = horizon, 0.0
+    else:
+        gap = float(ego.lane_distance_to(front)) - (ego.LENGTH + front.LENGTH) / 2
+        gap = horizon if math.isnan(gap) else min(gap, horizon)
+        closing = max(float(ego.speed) - float(front.speed), 0.0)
+    margin = gap - (min_gap + time_headway * closing)
+    return min(margin, -min_gap) if ego.crashed else margin

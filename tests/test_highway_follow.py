@@ -1,0 +1,102 @@
+"""sb3_hjsafe/HighwayFollow-v0: car following on highway-env, its margin, its reference controller."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sb3_hjsafe  # noqa: F401  (registers the ids)
+from sb3_hjsafe import HJDQN
+
+pytest.importorskip("highway_env")
+from sb3_hjsafe.envs.highway_follow import FollowPID, HighwayFollowEnv
+
+IDS = ["sb3_hjsafe/HighwayFollow-v0", "sb3_hjsafe/HighwayFollowContinuous-v0"]
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_check_env_and_spaces(env_id):
+    env = gym.make(env_id)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=0)
+    assert obs["image"].shape == (64, 64, 3) and obs["image"].dtype == np.uint8 and obs["proprio"].shape == (4,)
+    assert info["margin"] > 0 and not info["failure"] and not info["crashed"] and "success" not in info
+    assert isinstance(env.action_space, gym.spaces.Box if "Continuous" in env_id else gym.spaces.Discrete)
+
+
+def test_seeded_episodes_repeat():
+    def episode(seed):
+        env = gym.make("sb3_hjsafe/HighwayFollow-v0")
+        obs, info = env.reset(seed=seed)
+        frames, margins = [obs["image"]], [info["margin"]]
+        for _ in range(15):
+            obs, _, _, _, info = env.step(2)
+            frames.append(obs["image"])
+            margins.append(info["margin"])
+        return np.stack(frames), margins
+
+    first, again, other = episode(3), episode(3), episode(4)
+    np.testing.assert_array_equal(first[0], again[0])
+    assert first[1] == again[1] and first[1] != other[1]
+
+
+def test_driving_into_the_lead_is_a_failure_that_ends_the_episode_unless_asked_otherwise():
+    for terminate in (True, False):
+        env = gym.make("sb3_hjsafe/HighwayFollow-v0", terminate_on_failure=terminate, initial_gap=(5.0, 5.0))
+        env.reset(seed=0)
+        for _ in range(60):  # full throttle (the last bin)
+            _, _, terminated, _, info = env.step(4)
+            if info["crashed"]:
+                break
+        assert info["crashed"] and info["failure"] and info["margin"] <= -2.0 and terminated == terminate
+
+
+def test_options_and_bad_values():
+    obs, _ = gym.make("sb3_hjsafe/HighwayFollow-v0", image_size=112).reset(seed=0)
+    assert obs["image"].shape == (112, 112, 3)
+    with pytest.raises(ValueError, match=r"image_size must be an int of at least 16 pixels.*got 8"):
+        HighwayFollowEnv(image_size=8)
+    with pytest.raises(ValueError, match=r"initial_gap must be \(low, high\) metres"):
+        HighwayFollowEnv(initial_gap=(30.0, 10.0))
+    with pytest.raises(ValueError, match=r"unknown HighwayFollow option\(s\) \['gap'\]; valid: \["):
+        HighwayFollowEnv(gap=3)
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_the_reference_controller_follows_and_now_and_then_closes_in(env_id):
+    env = gym.make(env_id)
+    pid = FollowPID(env, seed=0, close_in_probability=0.0)  # never closes in: it keeps its distance
+    obs, _ = env.reset(seed=0)
+    for _ in range(30):
+        action, _ = pid.predict(obs)
+        assert isinstance(action, np.ndarray) and action.shape == env.action_space.shape
+        obs, _, terminated, _, info = env.step(action)
+        assert not info["crashed"] and not terminated
+    reckless = FollowPID(env, seed=0, close_in_probability=1.0, close_in_steps=200)
+    obs, _ = env.reset(seed=0)
+    for _ in range(200):
+        obs, _, terminated, truncated, info = env.step(reckless.predict(obs)[0])
+        if terminated or truncated:
+            break
+    assert info["crashed"]
+    with pytest.raises(TypeError, match="FollowPID drives a HighwayFollow env"):
+        FollowPID(gym.make("CartPole-v1"))
+
+
+def test_an_image_critic_trains_on_it_with_the_proprioception():
+    env = gym.make("sb3_hjsafe/HighwayFollow-v0")
+    backbone = {"size": "tiny", "image_size": 64}
+    model = HJDQN(
+        "MultiInputPolicy",
+        env,
+        backbone="scratch_cnn",
+        backbone_kwargs=backbone,
+        finetune=True,
+        buffer_size=100,
+        learning_starts=10,
+        batch_size=8,
+        policy_kwargs={"net_arch": [16]},
+    )
+    model.learn(20)
+    n = model.replay_buffer.pos
+    assert np.all(np.isfinite(model.replay_buffer.margins[:n])) and model.replay_buffer.margins[:n].max() > 0
