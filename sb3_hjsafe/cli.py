@@ -86,7 +86,11 @@ def build_parser() -> argparse.ArgumentParser:
         default="success",
         help="the info key that flags task success, or 'none' where the env has none (default: success)",
     )
-    ev.add_argument("--nominal", default="pid", help="'pid' (Dubins reference controller) or a saved SB3 agent (.zip)")
+    ev.add_argument(
+        "--nominal",
+        default="pid",
+        help="'pid' (the env's reference controller: Dubins, HighwayFollow) or a saved SB3 agent (.zip)",
+    )
     ev.add_argument("--nominal-algo", default=None, help=f"algorithm of the saved nominal agent: {list(NOMINAL_ALGOS)}")
     ev.add_argument(
         "--tau", type=_tau, default=0.0, help="switching margin, or 'auto': chosen on validation episodes (--validation-seed)"
@@ -225,7 +229,11 @@ def _train(args: argparse.Namespace) -> int:
 def _make_nominal(args: argparse.Namespace) -> Any:
     from sb3_hjsafe.envs import DubinsPID
 
-    if args.nominal == "pid":
+    if args.nominal == "pid":  # the package's reference controller of that environment
+        if "HighwayFollow" in args.env:
+            from sb3_hjsafe.envs.highway_follow import FollowPID
+
+            return FollowPID
         return DubinsPID
     import stable_baselines3
 

@@ -100,3 +100,19 @@ def test_an_image_critic_trains_on_it_with_the_proprioception():
     model.learn(20)
     n = model.replay_buffer.pos
     assert np.all(np.isfinite(model.replay_buffer.margins[:n])) and model.replay_buffer.margins[:n].max() > 0
+
+
+def test_cli_evaluates_a_filter_around_the_reference_controller(tmp_path):
+    import json
+
+    from sb3_hjsafe.cli import main
+
+    env = gym.make("sb3_hjsafe/HighwayFollow-v0")
+    backbone = {"size": "tiny", "image_size": 64}
+    HJDQN("MultiInputPolicy", env, backbone="scratch_cnn", backbone_kwargs=backbone, finetune=True, buffer_size=10).save(
+        tmp_path / "safety"
+    )
+    args = ["evaluate", "--model", str(tmp_path / "safety.zip"), "--env", "sb3_hjsafe/HighwayFollow-v0", "--episodes", "1"]
+    assert main([*args, "--max-steps", "10", "--success-key", "none", "--tau=-1e9", "--output", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "evaluation.json").read_text())
+    assert report["shielded"]["interventions_per_episode"] == 0 and report["unshielded"]["mean_episode_length"] == 10

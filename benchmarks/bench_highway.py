@@ -1,0 +1,99 @@
+"""HighwayFollow speed and its reference controller: steps per second with frames, and the PID on fixed seeds.
+
+Speed: ``sb3_hjsafe/HighwayFollow-v0`` at 64 and 112 px (a highway-env frame rendered each step) beside
+highway-env's ``highway-fast-v0`` with kinematics, interleaved rounds on one core. The PID: ``FollowPID`` on 50
+fixed seeds, collisions per episode and distance travelled. Results in ``results/highway.json``.
+
+    python -m benchmarks.bench_highway
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+import sb3_hjsafe  # noqa: F401  (registers the ids)
+from benchmarks.common import interleaved, save, timed
+
+STEPS = 200
+N_EPISODES = 50
+TEST_SEED = 10_000
+
+
+def steps_per_second(env_id: str, **kwargs: Any) -> float:
+    env = gym.make(env_id, **kwargs)
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).integers(0, env.action_space.n, STEPS)
+
+    def run() -> None:
+        for action in actions:
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+
+    return timed(run)
+
+
+def pid_on_fixed_seeds(n_episodes: int) -> dict[str, Any]:
+    """The reference controller alone: collisions and distance travelled per episode (seeds from TEST_SEED)."""
+    from sb3_hjsafe.envs.highway_follow import FollowPID
+
+    env = gym.make("sb3_hjsafe/HighwayFollow-v0")
+    pid = FollowPID(env, seed=0)
+    rows = []
+    for index in range(n_episodes):
+        obs, info = env.reset(seed=TEST_SEED + index)
+        start, steps, crashed = float(obs["proprio"][0]), 0, False
+        done = False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(pid.predict(obs, episode_start=np.array([steps == 0]))[0])
+            steps += 1
+            crashed |= bool(info["crashed"])
+            done = terminated or truncated
+        rows.append(
+            {"seed": TEST_SEED + index, "steps": steps, "crashed": crashed, "distance": float(obs["proprio"][0]) - start}
+        )
+    return {
+        "n_episodes": n_episodes,
+        "collision_rate": float(np.mean([r["crashed"] for r in rows])),
+        "mean_distance_m": float(np.mean([r["distance"] for r in rows])),
+        "mean_steps": float(np.mean([r["steps"] for r in rows])),
+        "episodes": rows,
+    }
+
+
+def cpu_flags() -> list[str]:
+    """The CPU extensions that decide which precisions run fast here (recorded beside every number)."""
+    try:
+        text = open("/proc/cpuinfo").read()
+    except OSError:
+        return []
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
+    return sorted(flag for flag in flags if flag in ("avx2", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16"))
+
+
+def main(rounds: int = 3, n_episodes: int = N_EPISODES) -> dict[str, Any]:
+    th.set_num_threads(1)
+    variants = {
+        "HighwayFollow-v0 64px": lambda: steps_per_second("sb3_hjsafe/HighwayFollow-v0"),
+        "HighwayFollow-v0 112px": lambda: steps_per_second("sb3_hjsafe/HighwayFollow-v0", image_size=112),
+        "highway-fast-v0 kinematics": lambda: steps_per_second("highway-fast-v0"),
+    }
+    timings = interleaved(variants, rounds=rounds)
+    speed = {name: {"steps_per_second": STEPS / t["median"], "slowest_round": STEPS / t["max"]} for name, t in timings.items()}
+    result = {"speed": speed, "pid": pid_on_fixed_seeds(n_episodes), "cpu_flags": cpu_flags()}
+    save("highway", {"steps_per_round": STEPS, "single_core": True, **result})
+    return result
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=N_EPISODES)
+    args = parser.parse_args()
+    out = main(args.rounds, args.episodes)
+    print({k: v for k, v in out.items() if k != "pid"}, {k: v for k, v in out["pid"].items() if k != "episodes"})
