@@ -10,6 +10,7 @@ fixed seeds, collisions per episode and distance travelled. Results in ``results
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -18,7 +19,9 @@ import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.common import interleaved, save, timed
+from sb3_hjsafe.common.utils import atomic_path
 
+FIGURES = Path(__file__).resolve().parents[1] / "docs" / "figures"
 STEPS = 200
 N_EPISODES = 50
 TEST_SEED = 10_000
@@ -66,6 +69,28 @@ def pid_on_fixed_seeds(n_episodes: int) -> dict[str, Any]:
     }
 
 
+def observation_figure(path: Path) -> Path:
+    """One state of HighwayFollow-v0 as the critic sees it, at 64, 112 and 224 px (the same 40 m of road)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(9, 3.3))
+    for ax, size in zip(axes, (64, 112, 224), strict=True):
+        env = gym.make("sb3_hjsafe/HighwayFollow-v0", image_size=size, initial_gap=(12.0, 12.0))
+        obs, info = env.reset(seed=0)
+        ax.imshow(obs["image"], interpolation="nearest")
+        ax.set_title(f"{size} px, margin {info['margin']:.1f} m", fontsize=9)
+        ax.axis("off")
+    fig.suptitle("sb3_hjsafe/HighwayFollow-v0: the ego (left) behind the lead; proprio (x, y, v, heading) beside")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+    return path
+
+
 def cpu_flags() -> list[str]:
     """The CPU extensions that decide which precisions run fast here (recorded beside every number)."""
     try:
@@ -87,6 +112,7 @@ def main(rounds: int = 3, n_episodes: int = N_EPISODES) -> dict[str, Any]:
     speed = {name: {"steps_per_second": STEPS / t["median"], "slowest_round": STEPS / t["max"]} for name, t in timings.items()}
     result = {"speed": speed, "pid": pid_on_fixed_seeds(n_episodes), "cpu_flags": cpu_flags()}
     save("highway", {"steps_per_round": STEPS, "single_core": True, **result})
+    observation_figure(FIGURES / "highway_follow_observation.png")
     return result
 
 
