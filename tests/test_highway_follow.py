@@ -116,3 +116,10 @@ def test_cli_evaluates_a_filter_around_the_reference_controller(tmp_path):
     assert main([*args, "--max-steps", "10", "--success-key", "none", "--tau=-1e9", "--output", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "evaluation.json").read_text())
     assert report["shielded"]["interventions_per_episode"] == 0 and report["unshielded"]["mean_episode_length"] == 10
+
+
+def test_frames_alone_without_proprioception():
+    env = gym.make("sb3_hjsafe/HighwayFollow-v0", proprio=False)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (64, 64, 3) and env.observation_space == gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
+    check_env(env.unwrapped, skip_render_check=True)

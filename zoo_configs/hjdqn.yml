@@ -34,6 +34,31 @@ sb3_hjsafe/DubinsCar-v0:
   exploration_fraction: 0.2
   exploration_final_eps: 0.1
 
+# Car following on highway-env: a critic on the frames alone (one frame shows the gap, not the lead's speed).
+sb3_hjsafe/HighwayFollow-v0:
+  n_timesteps: 20000
+  policy: CnnPolicy
+  backbone: scratch_cnn
+  finetune: true
+  backbone_lr: 0.0005
+  policy_kwargs:
+    net_arch: [256, 256]
+    activation_fn: LeakyReLU
+  n_envs: 2
+  env_kwargs:
+    proprio: false
+    initial_gap: [3.0, 40.0]
+  gamma: 0.95
+  learning_rate: 0.0005
+  buffer_size: 50000
+  learning_starts: 1000
+  batch_size: 64
+  train_freq: 1
+  gradient_steps: 1
+  target_update_interval: 1000
+  exploration_fraction: 0.3
+  exploration_final_eps: 0.1
+
 default:
   n_timesteps: 100000
   policy: CnnPolicy

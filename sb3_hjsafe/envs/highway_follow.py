@@ -2,7 +2,8 @@
 
 The ego drives behind a lead vehicle on a one-lane road; the lead changes its target speed at random (it brakes
 and speeds up), and the ego must keep its distance. Observations are ego-centred RGB frames from highway-env's own
-renderer, square (no distortion), with the proprioception ``(x, y, v, heading)`` beside them. ``info["margin"]`` is
+renderer, square (no distortion), with the proprioception ``(x, y, v, heading)`` beside them in a Dict
+(``proprio=False``: the frames alone). ``info["margin"]`` is
 the bumper-to-bumper gap to the lead minus a closing-speed safe distance
 (:func:`~sb3_hjsafe.wrappers.highway.lane_gap_margin`), ``info["failure"]`` is ``margin < 0`` and
 ``info["crashed"]`` is highway-env's own collision flag; a collision ends the episode unless
@@ -68,6 +69,7 @@ class HighwayFollowEnv(AbstractEnv):
                 "observation": {"type": "Kinematics"},  # replaced by the frames and proprioception below
                 "action": {"type": "DiscreteAction", "longitudinal": True, "lateral": False, "actions_per_axis": 5},
                 "image_size": 64,
+                "proprio": True,
                 "continuous": False,
                 "lanes_count": 1,
                 "initial_speed": 20.0,
@@ -89,19 +91,18 @@ class HighwayFollowEnv(AbstractEnv):
     def define_spaces(self) -> None:
         super().define_spaces()
         size = int(self.config["image_size"])
-        self.observation_space = spaces.Dict(
-            {
-                "image": spaces.Box(0, 255, (size, size, 3), dtype=np.uint8),
-                "proprio": spaces.Box(-np.inf, np.inf, (4,), dtype=np.float32),
-            }
-        )
+        image = spaces.Box(0, 255, (size, size, 3), dtype=np.uint8)
+        proprio = spaces.Box(-np.inf, np.inf, (4,), dtype=np.float32)
+        space: spaces.Space = spaces.Dict({"image": image, "proprio": proprio}) if self.config["proprio"] else image
+        self.observation_space = space
 
-    def _observe(self) -> dict[str, np.ndarray]:
-        frame = np.asarray(super().render(), dtype=np.uint8)
+    def _observe(self) -> Any:
+        frame = np.ascontiguousarray(np.asarray(super().render(), dtype=np.uint8))
+        if not self.config["proprio"]:
+            return frame
         ego = self.vehicle
-        heading = float(ego.heading)
-        proprio = np.array([ego.position[0], ego.position[1], ego.speed, heading], dtype=np.float32)
-        return {"image": np.ascontiguousarray(frame), "proprio": proprio}
+        proprio = np.array([ego.position[0], ego.position[1], ego.speed, ego.heading], dtype=np.float32)
+        return {"image": frame, "proprio": proprio}
 
     # ------------------------------------------------------------------ the scene
     def _reset(self) -> None:
@@ -158,6 +159,7 @@ class HighwayFollowEnv(AbstractEnv):
 #: the options of the car-following task (the rest of the config is highway-env's)
 FOLLOW_OPTIONS = (
     "image_size",
+    "proprio",
     "continuous",
     "initial_speed",
     "initial_gap",
