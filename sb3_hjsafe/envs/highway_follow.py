@@ -48,7 +48,7 @@ class HighwayFollowEnv(AbstractEnv):
     :param config: highway-env config overrides; the keys of :meth:`default_config` (``image_size``,
         ``continuous``, ``initial_gap``, ``lead_change_probability``, ``min_gap``, ``time_headway``,
         ``terminate_on_failure``, ``duration`` ...).
-    :param render_mode: ``"rgb_array"`` (default: frames are the observation) or ``"human"``.
+    :param render_mode: ``"rgb_array"`` (the default, and the only mode: the frames are the observation).
     :param kwargs: config keys as keyword arguments (``gym.make(..., image_size=112)``).
     """
 
@@ -56,9 +56,11 @@ class HighwayFollowEnv(AbstractEnv):
         unknown = sorted(set(kwargs) - set(self.default_config()))
         if unknown:
             raise ValueError(f"unknown HighwayFollow option(s) {unknown}; valid: {sorted(FOLLOW_OPTIONS)}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"HighwayFollow renders its observations as rgb_array frames; got render_mode={render_mode!r}")
         config = {**(config or {}), **kwargs}
         _check_follow_config(config)
-        super().__init__({**config, **_derived(config)}, render_mode=render_mode or "rgb_array")
+        super().__init__({**config, **_derived(config)}, render_mode="rgb_array")
 
     @classmethod
     def default_config(cls) -> dict:
