@@ -175,9 +175,6 @@ class LatentEncoder:
         self.image_space = image_space_of(raw_space, image_key)
         self.latent_dtype = np.dtype(latent_dtype)
         self.latent_space = latent_space_of(raw_space, backbone, latent_dtype, image_key)
-        self.tokens_space: spaces.Box = (
-            self.latent_space[image_key] if isinstance(self.latent_space, spaces.Dict) else self.latent_space  # type: ignore[assignment]
-        )
 
     @classmethod
     def resolved(

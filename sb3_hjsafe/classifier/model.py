@@ -364,10 +364,6 @@ class ClassifierMargin(CallableMargin):
 
     def _set_name(self) -> None:
         self.name = f"failure classifier h(z) on a {self.spec.describe()}"
-        self.fn = self._margin_of_one
-
-    def _margin_of_one(self, observation: Any, info: dict[str, Any]) -> float:
-        return float(self._apply(_batch_of_one(observation), [info])[0])
 
     def _apply(self, observations: Any, infos: Sequence[dict[str, Any]]) -> np.ndarray:
         inputs = select_inputs(observations, self.options)
@@ -469,9 +465,3 @@ class ClassifierMargin(CallableMargin):
             self.head.load_state_dict(load(state["head"]), strict=True)
             self.head.eval()
         self._set_name()
-
-
-def _batch_of_one(observation: Any) -> Any:
-    if isinstance(observation, Mapping):
-        return {key: np.asarray(value)[None] for key, value in observation.items()}
-    return np.asarray(observation)[None]

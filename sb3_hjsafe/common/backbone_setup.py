@@ -194,7 +194,7 @@ class BackboneMixin(BackboneSaving):
             yield
             return
         from sb3_hjsafe.backbones import BackboneExtractor, LatentExtractor
-        from sb3_hjsafe.backbones.encoding import LatentEncoder, image_space_of, resolve_latent_dtype
+        from sb3_hjsafe.backbones.encoding import LatentEncoder, image_space_of
         from sb3_hjsafe.backbones.spec import BackboneSpec
 
         spec = self.backbone_spec = BackboneSpec.from_dict(self.backbone_spec)  # a loaded model's data holds a dict
@@ -218,11 +218,13 @@ class BackboneMixin(BackboneSaving):
             injected = {"features_extractor_class": BackboneExtractor, "normalize_images": normalize}
             policy_space = raw_space
         else:
-            if spec.latent_dtype is None:
-                dtype, error = resolve_latent_dtype(self.latent_dtype, backbone, image_space.shape)
-                spec = self.backbone_spec = spec.replace(latent_dtype=dtype, float16_error=error)
-            self.latent_dtype = str(spec.latent_dtype)
-            self.latent_encoder = LatentEncoder(backbone, raw_space, self.latent_dtype, image_key, proprio_key)
+            if spec.latent_dtype is None:  # a new model measures the dtype; a loaded one keeps the saved one
+                encoder, error = LatentEncoder.resolved(backbone, raw_space, self.latent_dtype, image_key, proprio_key)
+                spec = self.backbone_spec = spec.replace(latent_dtype=str(encoder.latent_dtype), float16_error=error)
+            else:
+                encoder = LatentEncoder(backbone, raw_space, str(spec.latent_dtype), image_key, proprio_key)
+            self.latent_encoder = encoder
+            self.latent_dtype = str(encoder.latent_dtype)
             extractor, injected = options, {"features_extractor_class": LatentExtractor}
             policy_space = self.latent_encoder.latent_space
             if self.env is not None:

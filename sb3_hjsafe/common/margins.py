@@ -278,9 +278,7 @@ def make_margin_source(spec: Any, key: str = "margin") -> MarginSource:
 
 
 #: the margin specs :func:`make_margin_source` takes, in words
-VALID_SPECS = (
-    "'info', 'reward', 'module:function', a callable, a MarginSource, a FailureClassifier, or {classifier: PATH}"
-)
+VALID_SPECS = "'info', 'reward', 'module:function', a callable, a MarginSource, a FailureClassifier, or {classifier: PATH}"
 
 
 def load_margin_file(spec: Mapping[str, Any]) -> ProvidesMargin:
