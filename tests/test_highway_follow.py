@@ -123,3 +123,31 @@ def test_frames_alone_without_proprioception():
     obs, _ = env.reset(seed=0)
     assert obs.shape == (64, 64, 3) and env.observation_space == gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
     check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_frame_history_shows_the_closing_speed_in_the_channels():
+    env = gym.make("sb3_hjsafe/HighwayFollow-v0", frame_history=3, history_stride=2, proprio=False)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (64, 64, 3) and obs.dtype == np.uint8
+    assert np.array_equal(obs[..., 0], obs[..., 1]) and np.array_equal(obs[..., 0], obs[..., 2])  # no past yet
+    greys = [obs[..., 0]]
+    for _ in range(6):  # full throttle: the lead comes closer in the ego-centred frame
+        obs, *_ = env.step(4)
+        greys.append(obs[..., 0])
+    # channel 0 is now, channel 1 two steps ago, channel 2 four steps ago
+    np.testing.assert_array_equal(obs[..., 1], greys[-3])
+    np.testing.assert_array_equal(obs[..., 2], greys[-5])
+    assert not np.array_equal(obs[..., 0], obs[..., 2])
+    rgb = env.render()
+    luma = rgb.astype(np.float32) @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
+    np.testing.assert_array_equal(obs[..., 0], np.rint(luma).astype(np.uint8))  # the rendered frame, in grey
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=1)
+    assert np.array_equal(obs[..., 0], obs[..., 2])  # a new episode starts without the last one's past
+
+
+def test_frame_history_bad_values():
+    with pytest.raises(ValueError, match=r"frame_history must be one of \(1, 3\).*got 2"):
+        HighwayFollowEnv(frame_history=2)
+    with pytest.raises(ValueError, match=r"history_stride must be an int of at least 1 step, got 0"):
+        HighwayFollowEnv(frame_history=3, history_stride=0)

@@ -34,10 +34,11 @@ sb3_hjsafe/DubinsCar-v0:
   exploration_fraction: 0.2
   exploration_final_eps: 0.1
 
-# Car following on highway-env: a critic on the frames alone (one frame shows the gap, not the lead's speed).
+# Car following on highway-env: a critic on a short history of frames (the greyscale frames of now, 0.6 s and
+# 1.2 s ago in the three channels: one frame shows the gap, not how fast it closes) and the ego's proprioception.
 sb3_hjsafe/HighwayFollow-v0:
   n_timesteps: 20000
-  policy: CnnPolicy
+  policy: MultiInputPolicy
   backbone: scratch_cnn
   finetune: true
   backbone_lr: 0.0005
@@ -46,8 +47,9 @@ sb3_hjsafe/HighwayFollow-v0:
     activation_fn: LeakyReLU
   n_envs: 2
   env_kwargs:
-    proprio: false
-    initial_gap: [3.0, 40.0]
+    frame_history: 3
+    history_stride: 3
+    initial_gap: [3.0, 45.0]
   gamma: 0.95
   learning_rate: 0.0005
   buffer_size: 50000

@@ -3,7 +3,11 @@
 The ego drives behind a lead vehicle on a one-lane road; the lead changes its target speed at random (it brakes
 and speeds up), and the ego must keep its distance. Observations are ego-centred RGB frames from highway-env's own
 renderer, square (no distortion), with the proprioception ``(x, y, v, heading)`` beside them in a Dict
-(``proprio=False``: the frames alone). ``info["margin"]`` is
+(``proprio=False``: the frames alone). One frame shows the gap but not how fast it closes, so ``frame_history=3``
+replaces the colour frame by a short history: the greyscale frames of now, ``history_stride`` and
+``2 * history_stride`` steps ago in the image's three channels (every image backbone takes it, as it takes an RGB
+frame; the ego is fixed in the frame, so the lead's shift between the channels is the closing speed and the
+lane markings' shift the ego's speed). ``info["margin"]`` is
 the bumper-to-bumper gap to the lead minus a closing-speed safe distance
 (:func:`~sb3_hjsafe.wrappers.highway.lane_gap_margin`), ``info["failure"]`` is ``margin < 0`` and
 ``info["crashed"]`` is highway-env's own collision flag; a collision ends the episode unless
@@ -13,6 +17,7 @@ the bumper-to-bumper gap to the lead minus a closing-speed safe distance
 
 from __future__ import annotations
 
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -28,6 +33,12 @@ from sb3_hjsafe.wrappers.highway import lane_gap_margin
 ACCELERATION_RANGE = (-6.0, 3.0)
 #: the speeds the lead picks its targets from, m/s
 LEAD_SPEEDS = (10.0, 30.0)
+#: metres of road across the frame: the PID's following gap and a braking distance from 30 m/s both lie in view
+FRAME_METRES = 60.0
+#: what ``frame_history`` accepts: one RGB frame, or three greyscale frames in the image's channels
+FRAME_HISTORIES = (1, 3)
+#: ITU-R BT.601 luma weights: an RGB frame to its greyscale
+LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
 class RandomSpeedLead(IDMVehicle):
@@ -46,8 +57,8 @@ class HighwayFollowEnv(AbstractEnv):
     """Follow a lead vehicle that brakes and speeds up at random; frames and proprioception in, a margin in ``info``.
 
     :param config: highway-env config overrides; the keys of :meth:`default_config` (``image_size``,
-        ``continuous``, ``initial_gap``, ``lead_change_probability``, ``min_gap``, ``time_headway``,
-        ``terminate_on_failure``, ``duration`` ...).
+        ``frame_history``, ``history_stride``, ``continuous``, ``initial_gap``, ``lead_change_probability``,
+        ``min_gap``, ``time_headway``, ``terminate_on_failure``, ``duration`` ...).
     :param render_mode: ``"rgb_array"`` (the default, and the only mode: the frames are the observation).
     :param kwargs: config keys as keyword arguments (``gym.make(..., image_size=112)``).
     """
@@ -60,6 +71,7 @@ class HighwayFollowEnv(AbstractEnv):
             raise ValueError(f"HighwayFollow renders its observations as rgb_array frames; got render_mode={render_mode!r}")
         config = {**(config or {}), **kwargs}
         _check_follow_config(config)
+        self._greys: deque[np.ndarray] = deque()
         super().__init__({**config, **_derived(config)}, render_mode="rgb_array")
 
     @classmethod
@@ -71,6 +83,8 @@ class HighwayFollowEnv(AbstractEnv):
                 "observation": {"type": "Kinematics"},  # replaced by the frames and proprioception below
                 "action": {"type": "DiscreteAction", "longitudinal": True, "lateral": False, "actions_per_axis": 5},
                 "image_size": 64,
+                "frame_history": 1,
+                "history_stride": 2,  # steps between the frames of the history
                 "proprio": True,
                 "continuous": False,
                 "lanes_count": 1,
@@ -84,7 +98,7 @@ class HighwayFollowEnv(AbstractEnv):
                 "duration": 40,  # [s]
                 "policy_frequency": 5,  # [Hz]
                 "simulation_frequency": 15,  # [Hz]
-                "centering_position": [0.3, 0.5],
+                "centering_position": [0.15, 0.5],  # the ego near the left edge: 51 m of road ahead in view
             },
         )
         return config
@@ -99,12 +113,24 @@ class HighwayFollowEnv(AbstractEnv):
         self.observation_space = space
 
     def _observe(self) -> Any:
-        frame = np.ascontiguousarray(np.asarray(super().render(), dtype=np.uint8))
+        frame = self._image()
         if not self.config["proprio"]:
             return frame
         ego = self.vehicle
         proprio = np.array([ego.position[0], ego.position[1], ego.speed, ego.heading], dtype=np.float32)
         return {"image": frame, "proprio": proprio}
+
+    def _image(self) -> np.ndarray:
+        """The observed image: the rendered RGB frame, or the greyscale history (newest frame in channel 0)."""
+        frame = np.asarray(super().render(), dtype=np.uint8)
+        if int(self.config["frame_history"]) == 1:
+            return np.ascontiguousarray(frame)
+        grey = np.rint(frame.astype(np.float32) @ LUMA).astype(np.uint8)
+        if not self._greys:  # the first frame of an episode: the scene has no past, it stood still
+            self._greys.extend([grey] * self._greys.maxlen)  # type: ignore[operator]
+        self._greys.append(grey)
+        stride = int(self.config["history_stride"])
+        return np.ascontiguousarray(np.stack([self._greys[-1], self._greys[-1 - stride], self._greys[0]], axis=-1))
 
     # ------------------------------------------------------------------ the scene
     def _reset(self) -> None:
@@ -139,7 +165,11 @@ class HighwayFollowEnv(AbstractEnv):
         }
 
     def _reward(self, action: Any) -> float:
-        """Progress: the ego's speed over the road's speed limit, 0 once crashed (the margin, not this, is safety)."""
+        """Progress: the ego's speed over the road's speed limit, 0 once crashed (the margin, not this, is safety).
+
+        Below the limit (35 m/s) a step's reward is the metres it drove over 7 (35 m/s times 0.2 s), so the return
+        measures the distance travelled.
+        """
         return 0.0 if self.vehicle.crashed else float(np.clip(self.vehicle.speed / 35.0, 0.0, 1.0))
 
     def _is_terminated(self) -> bool:
@@ -150,6 +180,7 @@ class HighwayFollowEnv(AbstractEnv):
 
     # ------------------------------------------------------------------ gymnasium interface
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict]:
+        self._greys = deque(maxlen=2 * int(self.config["history_stride"]) + 1)
         _, info = super().reset(seed=seed, options=options)
         return self._observe(), info
 
@@ -161,6 +192,8 @@ class HighwayFollowEnv(AbstractEnv):
 #: the options of the car-following task (the rest of the config is highway-env's)
 FOLLOW_OPTIONS = (
     "image_size",
+    "frame_history",
+    "history_stride",
     "proprio",
     "continuous",
     "initial_speed",
@@ -178,6 +211,14 @@ def _check_follow_config(config: dict[str, Any]) -> None:
     size = config.get("image_size", 64)
     if isinstance(size, bool) or not isinstance(size, int) or size < 16:
         raise ValueError(f"image_size must be an int of at least 16 pixels (64, 112 and 224 are usual), got {size!r}")
+    history = config.get("frame_history", 1)
+    if isinstance(history, bool) or history not in FRAME_HISTORIES:
+        raise ValueError(
+            f"frame_history must be one of {FRAME_HISTORIES} (1: the RGB frame; 3: three greyscale frames), got {history!r}"
+        )
+    stride = config.get("history_stride", 2)
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"history_stride must be an int of at least 1 step, got {stride!r}")
     gap = config.get("initial_gap", (20.0, 40.0))
     if not (isinstance(gap, tuple | list) and len(gap) == 2 and 0 < float(gap[0]) <= float(gap[1])):
         raise ValueError(f"initial_gap must be (low, high) metres with 0 < low <= high, got {gap!r}")
@@ -200,8 +241,8 @@ def _derived(config: dict[str, Any]) -> dict[str, Any]:
             "acceleration_range": ACCELERATION_RANGE,
         }
     )
-    # 40 m of road across the frame whatever its size: the same scene at 64, 112 or 224 px
-    return {"screen_width": size, "screen_height": size, "scaling": size / 40.0, "action": action}
+    # FRAME_METRES of road across the frame whatever its size: the same scene at 64, 112 or 224 px
+    return {"screen_width": size, "screen_height": size, "scaling": size / FRAME_METRES, "action": action}
 
 
 class FollowPID:
