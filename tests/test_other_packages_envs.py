@@ -15,7 +15,13 @@ from sb3_hjsafe import HJDQN
 from sb3_hjsafe.cli import main
 from sb3_hjsafe.common.margins import make_margin_source
 from sb3_hjsafe.envs import check_env_id, is_package_env
-from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, markdown_table, run_episodes, select_tau
+from sb3_hjsafe.eval.closed_loop import (
+    EvaluationSummary,
+    compare_with_and_without_shield,
+    markdown_table,
+    run_episodes,
+    select_tau,
+)
 
 #: a package of its own that registers a car-following toy on import, with highway-env's conventions
 PACKAGE = '''
@@ -25,7 +31,10 @@ from gymnasium import spaces
 
 
 class Follow(gym.Env):
-    """1-D following: the gap shrinks when the ego accelerates (action 2), grows when it brakes (action 0)."""
+    """1-D following: the gap shrinks when the ego accelerates (action 2), grows when it brakes (action 0).
+
+    The reward is the ego's progress, as highway-env's is its speed: 1 accelerating, 0.5 holding, 0 braking.
+    """
 
     observation_space = spaces.Box(-100.0, 100.0, (1,), np.float32)
     action_space = spaces.Discrete(3)
@@ -38,7 +47,7 @@ class Follow(gym.Env):
     def step(self, action):
         self.gap -= 0.5 * (int(action) - 1)
         crashed = self.gap <= 0.0
-        return self._obs(), 1.0, crashed, False, self._info()
+        return self._obs(), 0.5 * int(action), crashed, False, self._info()
 
     def _obs(self):
         return np.array([self.gap], np.float32)
@@ -110,7 +119,41 @@ def test_shielding_on_another_packages_env_with_its_keys(toy_package):
     )
     assert report["unshielded"]["violations_per_episode"] == 1.0 and report["unshielded"]["success_rate"] is None
     assert report["failure_key"] == "crashed" and "| n/a |" in markdown_table(report)
-    assert tau == min(rows, key=lambda row: (row["violations_per_episode"], row["tau"]))["tau"]
+    assert tau in (-1e9, 1e9)
+
+
+class BrakeCritic:
+    """A hand-made critic of the toy's gap: Q(s, a) = gap - 0.5 (a - 1); its safe action brakes (0)."""
+
+    observation_space = gym.spaces.Box(-100.0, 100.0, (1,), np.float32)
+    action_space = gym.spaces.Discrete(3)
+    latent_encoder = backbone_spec = None
+
+    def encode_batch(self, batch):
+        return batch
+
+    def latent_q_value(self, obs, actions):
+        return obs[:, 0] - 0.5 * (np.asarray(actions, dtype=float).reshape(-1) - 1)
+
+    def latent_value(self, obs):
+        return obs[:, 0] + 0.5
+
+    def latent_safe_action(self, obs):
+        return np.zeros(len(obs), dtype=np.int64)
+
+
+def test_select_tau_keeps_the_return_where_the_env_reports_no_success(toy_package):
+    def make_env():
+        return gym.make("toy_follow_envs:ToyFollow-v0")
+
+    keys = {"failure_key": "crashed", "success_key": None, "n_episodes": 3, "progress_bar": False}
+    nominal = EvaluationSummary.of(run_episodes(make_env(), Accelerate(), desc="", **keys))
+    # tau = 1e9 always brakes: no crash, and no progress either; -1e9 never intervenes
+    tau, rows = select_tau(make_env, lambda env: Accelerate(), BrakeCritic(), candidates=(-1e9, 1e9), **keys)
+    by_tau = {row["tau"]: row for row in rows}
+    assert by_tau[1e9]["violations_per_episode"] == 0 and by_tau[1e9]["mean_return"] == 0.0
+    assert by_tau[-1e9]["violations_per_episode"] == 1 and by_tau[-1e9]["mean_return"] == nominal.mean_return > 0
+    assert tau == -1e9  # the one candidate that keeps 90% of the nominal's return
 
 
 def test_cli_evaluates_a_shield_on_another_packages_env(toy_package, tmp_path, capsys):

@@ -1,8 +1,9 @@
 """Closed-loop evaluation of a nominal policy with and without a safety filter, on fixed seeds.
 
 As in the paper, every filter is evaluated on the same ``n_episodes`` initial states (seeds ``seed + i``), and
-the report gives violations per episode (states with ``info[failure_key]`` set), success rate, interventions per
-episode and the mean decision latency (nominal + filter). The package's environments run through violations
+the report gives violations per episode (states with ``info[failure_key]`` set), success rate, the return (sum of
+the environment's rewards: what a task without a success signal is measured by), interventions per episode and the
+mean decision latency (nominal + filter). The package's environments run through violations
 (``terminate_on_failure=False``); an environment that ends its episodes on a failure (highway-env on a crash)
 counts that one. Environments of other packages name their own keys: ``failure_key="crashed"``, and
 ``success_key=None`` where there is no task success to report (the success rate is then ``None``, not 0).
@@ -32,6 +33,8 @@ class EpisodeResult:
     success: bool | None
     interventions: int
     decision_seconds: float
+    #: the sum of the environment's rewards over the episode
+    episode_return: float = 0.0
 
 
 @dataclass
@@ -43,6 +46,7 @@ class EvaluationSummary:
     interventions_per_episode: float
     mean_decision_ms: float
     mean_episode_length: float
+    mean_return: float = 0.0
 
     @classmethod
     def of(cls, episodes: list[EpisodeResult]) -> EvaluationSummary:
@@ -54,6 +58,7 @@ class EvaluationSummary:
             interventions_per_episode=float(np.mean([e.interventions for e in episodes])),
             mean_decision_ms=1000.0 * sum(e.decision_seconds for e in episodes) / max(steps, 1),
             mean_episode_length=float(np.mean([e.steps for e in episodes])),
+            mean_return=float(np.mean([e.episode_return for e in episodes])),
         )
 
 
@@ -87,6 +92,7 @@ def run_episodes(
     for index in tqdm(range(n_episodes), desc=desc, disable=not progress_bar, leave=False):
         obs, info = env.reset(seed=seed + index)
         violations, interventions, decision_seconds, steps = _failed(info, failure_key, "reset"), 0, 0.0, 0
+        episode_return = 0.0
         success = _succeeded(info, success_key)
         episode_start = np.ones(1, dtype=bool)
         while steps < max_steps:
@@ -97,13 +103,16 @@ def run_episodes(
             episode_start = np.zeros(1, dtype=bool)
             if isinstance(policy, ShieldedPolicy):
                 interventions += int(policy.last_info["intervened"])
-            obs, _, terminated, truncated, info = env.step(action)
+            obs, reward, terminated, truncated, info = env.step(action)
+            episode_return += float(reward)
             violations += _failed(info, failure_key, f"step {steps}")
             reported = _succeeded(info, success_key)
             success = reported if reported is not None else success
             if terminated or truncated:
                 break
-        results.append(EpisodeResult(seed + index, steps, violations, success, interventions, decision_seconds))
+        results.append(
+            EpisodeResult(seed + index, steps, violations, success, interventions, decision_seconds, episode_return)
+        )
     return results
 
 
@@ -158,14 +167,14 @@ def compare_with_and_without_shield(
 def markdown_table(report: dict[str, Any]) -> str:
     """The with/without-shield comparison as a markdown table."""
     lines = [
-        "| filter | violations / episode | success rate | interventions / episode | decision latency (ms) |",
-        "|---|---:|---:|---:|---:|",
+        "| filter | violations / episode | success rate | return | interventions / episode | decision latency (ms) |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     for name in ("unshielded", "shielded"):
         row = report[name]
         lines.append(
             f"| {name} | {row['violations_per_episode']:.2f} | {format_rate(row['success_rate'])} | "
-            f"{row['interventions_per_episode']:.2f} | {row['mean_decision_ms']:.2f} |"
+            f"{row['mean_return']:.1f} | {row['interventions_per_episode']:.2f} | {row['mean_decision_ms']:.2f} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -197,9 +206,11 @@ def select_tau(
     """Pick the switching margin on validation episodes (seeds disjoint from the test seeds).
 
     The chosen ``tau`` has the fewest violations among the candidates whose success rate is at least
-    ``success_tolerance`` times the nominal policy's; ties go to the smaller (less intrusive) ``tau``. When no
-    candidate keeps that success rate, the smallest ``tau`` is chosen. Where the environment reports no success
-    (``success_key=None``, or a key it never sets), every candidate is admissible.
+    ``success_tolerance`` times the nominal policy's; ties go to the smaller (less intrusive) ``tau``. Where the
+    environment reports no success (``success_key=None``, or a key it never sets), the candidates must keep that
+    share of the nominal policy's mean return instead (its progress: a shield that stops the car is not safe, it
+    is useless), which assumes the return is positive. When no candidate is admissible, the smallest ``tau`` is
+    chosen.
 
     :return: the chosen ``tau`` and one row per candidate (its summary on the validation episodes).
     """
@@ -212,16 +223,18 @@ def select_tau(
         episodes = run_episodes(env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key)
         return EvaluationSummary.of(episodes)
 
-    nominal_success = summary(make_nominal(env), "validation: nominal").success_rate
+    nominal = summary(make_nominal(env), "validation: nominal")
     rows = []
     for tau in sorted(candidates):
         policy = ShieldedPolicy(make_nominal(env), safety, tau=tau, mode=mode, world_model=world_model)
         rows.append({"tau": tau, **asdict(summary(policy, f"validation: tau={tau}"))})
     env.close()
-    admissible = [
-        row
-        for row in rows
-        if nominal_success is None or row["success_rate"] is None or row["success_rate"] >= success_tolerance * nominal_success
-    ]
+
+    def keeps_performance(row: dict[str, Any]) -> bool:
+        if nominal.success_rate is not None and row["success_rate"] is not None:
+            return bool(row["success_rate"] >= success_tolerance * nominal.success_rate)
+        return bool(row["mean_return"] >= success_tolerance * nominal.mean_return)
+
+    admissible = [row for row in rows if keeps_performance(row)]
     chosen = min(admissible, key=lambda row: (row["violations_per_episode"], row["tau"])) if admissible else rows[0]
     return float(chosen["tau"]), rows
