@@ -14,7 +14,12 @@ from typing import Any
 import yaml
 
 #: SB3 algorithms a nominal agent may have been trained with.
-NOMINAL_ALGOS = ("a2c", "ddpg", "dqn", "ppo", "sac", "td3")
+#: the algorithms a saved nominal agent may come from: Stable-Baselines3's and sb3-contrib's (installed with rl-zoo3)
+NOMINAL_ALGOS = {
+    **{name: ("stable_baselines3", name.upper()) for name in ("a2c", "ddpg", "dqn", "ppo", "sac", "td3")},
+    **{name: ("sb3_contrib", name.upper()) for name in ("ars", "qrdqn", "tqc", "trpo")},
+    "recurrentppo": ("sb3_contrib", "RecurrentPPO"),
+}
 
 
 def _key_value(text: str) -> tuple[str, Any]:
@@ -235,14 +240,19 @@ def _make_nominal(args: argparse.Namespace) -> Any:
 
             return FollowPID
         return DubinsPID
-    import stable_baselines3
+    import importlib
 
-    name = (args.nominal_algo or "").lower()
+    name = (args.nominal_algo or "").lower().replace("-", "").replace("_", "")
     if name not in NOMINAL_ALGOS:
-        close = difflib.get_close_matches(name, NOMINAL_ALGOS, n=1)
+        close = difflib.get_close_matches(name, list(NOMINAL_ALGOS), n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
         raise ValueError(f"--nominal-algo {args.nominal_algo!r} is not one of {list(NOMINAL_ALGOS)}.{hint}")
-    agent = getattr(stable_baselines3, name.upper()).load(args.nominal, device="cpu")
+    module_name, class_name = NOMINAL_ALGOS[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as error:
+        raise ValueError(f"--nominal-algo {name} needs {module_name}: pip install sb3-contrib") from error
+    agent = getattr(module, class_name).load(args.nominal, device="cpu")
     return lambda env: agent
 
 

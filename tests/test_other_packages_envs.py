@@ -156,17 +156,29 @@ def test_select_tau_keeps_the_return_where_the_env_reports_no_success(toy_packag
     assert tau == -1e9  # the one candidate that keeps 90% of the nominal's return
 
 
-def test_cli_evaluates_a_shield_on_another_packages_env(toy_package, tmp_path, capsys):
+@pytest.mark.parametrize("algo", ["dqn", "qrdqn"])
+def test_cli_evaluates_a_shield_on_another_packages_env(toy_package, tmp_path, capsys, algo):
+    from sb3_contrib import QRDQN
+
     env = gym.make("toy_follow_envs:ToyFollow-v0")
     HJDQN("MlpPolicy", env, margin="info", margin_key="gap", buffer_size=100).save(tmp_path / "safety")
-    DQN("MlpPolicy", env, buffer_size=100).save(tmp_path / "nominal")
+    nominal = {"dqn": DQN, "qrdqn": QRDQN}[algo]("MlpPolicy", env, buffer_size=100)  # SB3's own, or sb3-contrib's
+    nominal.save(tmp_path / "nominal")
     args = ["evaluate", "--model", str(tmp_path / "safety.zip"), "--env", "ToyFollow-v0", "--gym-packages", toy_package]
-    args += ["--nominal", str(tmp_path / "nominal.zip"), "--nominal-algo", "dqn", "--episodes", "2", "--max-steps", "20"]
+    args += ["--nominal", str(tmp_path / "nominal.zip"), "--nominal-algo", algo, "--episodes", "2", "--max-steps", "20"]
     args += ["--failure-key", "crashed", "--success-key", "none", "--output", str(tmp_path / "eval")]
     assert main(args) == 0, capsys.readouterr().err
     report = json.loads((tmp_path / "eval" / "evaluation.json").read_text())
     assert report["failure_key"] == "crashed" and report["shielded"]["success_rate"] is None
     # (the run would have failed had terminate_on_failure been forced into an env that does not take it)
+
+
+def test_cli_names_the_nominal_algorithms_it_knows(toy_package, tmp_path, capsys):
+    HJDQN("MlpPolicy", gym.make("toy_follow_envs:ToyFollow-v0"), margin="info", margin_key="gap").save(tmp_path / "safety")
+    args = ["evaluate", "--model", str(tmp_path / "safety.zip"), "--env", "ToyFollow-v0", "--gym-packages", toy_package]
+    assert main([*args, "--nominal", str(tmp_path / "agent.zip"), "--nominal-algo", "qrdq"]) == 2
+    err = capsys.readouterr().err
+    assert "--nominal-algo 'qrdq' is not one of" in err and "Did you mean 'qrdqn'?" in err and "'recurrentppo'" in err
 
 
 def test_cli_trains_on_another_packages_env(toy_package, tmp_path):
