@@ -17,7 +17,6 @@ the bumper-to-bumper gap to the lead minus a closing-speed safe distance
 
 from __future__ import annotations
 
-from collections import deque
 from typing import Any
 
 import numpy as np
@@ -28,6 +27,7 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
 from sb3_hjsafe.wrappers.highway import lane_gap_margin
+from sb3_hjsafe.wrappers.history import GreyHistory
 
 #: the ego's accelerations of the discrete variant, m/s^2 (DiscreteAction bins over this range)
 ACCELERATION_RANGE = (-6.0, 3.0)
@@ -37,8 +37,6 @@ LEAD_SPEEDS = (10.0, 30.0)
 FRAME_METRES = 60.0
 #: what ``frame_history`` accepts: one RGB frame, or three greyscale frames in the image's channels
 FRAME_HISTORIES = (1, 3)
-#: ITU-R BT.601 luma weights: an RGB frame to its greyscale
-LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
 class RandomSpeedLead(IDMVehicle):
@@ -71,7 +69,7 @@ class HighwayFollowEnv(AbstractEnv):
             raise ValueError(f"HighwayFollow renders its observations as rgb_array frames; got render_mode={render_mode!r}")
         config = {**(config or {}), **kwargs}
         _check_follow_config(config)
-        self._greys: deque[np.ndarray] = deque()
+        self._history = GreyHistory(config.get("history_stride", 2))  # (checks the stride)
         super().__init__({**config, **_derived(config)}, render_mode="rgb_array")
 
     @classmethod
@@ -125,12 +123,7 @@ class HighwayFollowEnv(AbstractEnv):
         frame = np.asarray(super().render(), dtype=np.uint8)
         if int(self.config["frame_history"]) == 1:
             return np.ascontiguousarray(frame)
-        grey = np.rint(frame.astype(np.float32) @ LUMA).astype(np.uint8)
-        if not self._greys:  # the first frame of an episode: the scene has no past, it stood still
-            self._greys.extend([grey] * self._greys.maxlen)  # type: ignore[operator]
-        self._greys.append(grey)
-        stride = int(self.config["history_stride"])
-        return np.ascontiguousarray(np.stack([self._greys[-1], self._greys[-1 - stride], self._greys[0]], axis=-1))
+        return self._history.push(frame)
 
     # ------------------------------------------------------------------ the scene
     def _reset(self) -> None:
@@ -180,7 +173,7 @@ class HighwayFollowEnv(AbstractEnv):
 
     # ------------------------------------------------------------------ gymnasium interface
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict]:
-        self._greys = deque(maxlen=2 * int(self.config["history_stride"]) + 1)
+        self._history.reset()
         _, info = super().reset(seed=seed, options=options)
         return self._observe(), info
 
@@ -216,9 +209,6 @@ def _check_follow_config(config: dict[str, Any]) -> None:
         raise ValueError(
             f"frame_history must be one of {FRAME_HISTORIES} (1: the RGB frame; 3: three greyscale frames), got {history!r}"
         )
-    stride = config.get("history_stride", 2)
-    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-        raise ValueError(f"history_stride must be an int of at least 1 step, got {stride!r}")
     gap = config.get("initial_gap", (20.0, 40.0))
     if not (isinstance(gap, tuple | list) and len(gap) == 2 and 0 < float(gap[0]) <= float(gap[1])):
         raise ValueError(f"initial_gap must be (low, high) metres with 0 < low <= high, got {gap!r}")
