@@ -140,6 +140,37 @@ def test_config_files_are_read_safely(tmp_path):
     assert load_hyperparameters(schedule, "x")["learning_rate"](1.0) == pytest.approx(1e-3)
 
 
+def test_env_wrappers_of_a_config_wrap_every_training_env_in_order(tmp_path):
+    import gymnasium as gym
+
+    from sb3_hjsafe.wrappers import GreyscaleHistory
+    from sb3_hjsafe.zoo.config import env_wrapper
+
+    spec = [
+        {"sb3_hjsafe.wrappers.GreyscaleHistory": {"stride": 2}},
+        {"gymnasium.wrappers.TimeLimit": {"max_episode_steps": 7}},
+    ]
+    wrapped = env_wrapper(spec)(gym.make("sb3_hjsafe/DubinsCar-v0", image_size=SMALL_IMAGE))
+    assert isinstance(wrapped, gym.wrappers.TimeLimit) and isinstance(wrapped.env, GreyscaleHistory)
+    assert wrapped.env.history.stride == 2 and wrapped.spec.max_episode_steps == 7
+    assert env_wrapper(None) is None
+    with pytest.raises(ValueError, match=r"env_wrapper 'sb3_hjsafe.wrappers.NoSuchWrapper' is not a wrapper: write module"):
+        env_wrapper("sb3_hjsafe.wrappers.NoSuchWrapper")
+    result = train(
+        "hjdqn",
+        "sb3_hjsafe/DubinsCar-v0",
+        tmp_path,
+        n_timesteps=60,
+        overrides={**TINY_HJDQN, "env_wrapper": spec},
+        progress_bar=False,
+    )
+    assert yaml.safe_load((tmp_path / "config.yml").read_text())["env_wrapper"] == spec
+    assert load_safety_model(result.model_path).num_timesteps >= 60
+    with pytest.raises(ValueError, match="is not a wrapper"):
+        train("hjdqn", "sb3_hjsafe/DubinsCar-v0", tmp_path / "bad", overrides={"env_wrapper": "no_module.Wrapper"})
+    assert not (tmp_path / "bad").exists()  # refused before the run folder is written
+
+
 def test_loading_a_truncated_model_is_a_clear_error(tmp_path):
     broken = tmp_path / "broken.zip"
     broken.write_bytes(b"PK\x03\x04 not really a zip")

@@ -6,7 +6,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from sb3_hjsafe import HJDQN
-from sb3_hjsafe.eval.closed_loop import run_episodes
+from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, run_episodes
 from sb3_hjsafe.wrappers.highway import HighwayMargin
 
 highway_env = pytest.importorskip("highway_env")
@@ -119,3 +119,13 @@ def test_a_kinematics_dqn_trained_on_highway_is_shielded_by_an_image_critic():
     assert agent.last_info["nominal_action"] == dqn.predict(obs["kinematics"], deterministic=True)[0]
     episodes = run_episodes(env, agent, n_episodes=1, max_steps=5, success_key=None, progress_bar=False)
     assert episodes[0].interventions == episodes[0].steps
+    # the evaluation gives the agent alone its own key too, so the two rows compare the same agent
+    keys = {"nominal_keys": "kinematics", "critic_keys": "image", "failure_key": "crashed", "success_key": None}
+    report = compare_with_and_without_shield(
+        lambda: frames(False), lambda env: dqn, critic, tau=1e9, n_episodes=1, max_steps=3, progress_bar=False, **keys
+    )
+    assert report["unshielded"]["interventions_per_episode"] == 0
+    assert report["shielded"]["interventions_per_episode"] == report["shielded"]["mean_episode_length"]
+    with pytest.raises(TypeError, match=r"the nominal policy reads the keys \['kinematics'\] of Dict observations"):
+        kinematics_only = lambda: HighwayMargin(gym.make("highway-fast-v0"))  # noqa: E731
+        compare_with_and_without_shield(kinematics_only, lambda env: dqn, critic, n_episodes=1, progress_bar=False, **keys)

@@ -21,7 +21,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from sb3_hjsafe.common.utils import check_finite_number
-from sb3_hjsafe.shield import NominalPolicy, ShieldedPolicy
+from sb3_hjsafe.shield import KeyedPolicy, NominalPolicy, ShieldedPolicy
 
 
 @dataclass
@@ -142,18 +142,23 @@ def compare_with_and_without_shield(
     world_model: Any = None,
     failure_key: str = "failure",
     success_key: str | None = "success",
+    nominal_keys: str | Sequence[str] | None = None,
+    critic_keys: str | Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Evaluate the nominal policy alone and shielded, on the same seeds; returns summaries and per-episode rows.
 
     ``world_model`` is the latent world model of ``mode="lookahead"``; ``failure_key`` and ``success_key`` are
-    the ``info`` keys of :func:`run_episodes`.
+    the ``info`` keys of :func:`run_episodes`; ``nominal_keys`` / ``critic_keys`` the parts of Dict observations
+    the nominal policy and the critic read (a kinematics agent, an image critic).
     """
     report: dict[str, Any] = {"tau": tau, "mode": mode, "seed": seed, "max_steps": max_steps, "failure_key": failure_key}
     for name in ("unshielded", "shielded"):
         env = make_env()
         nominal = make_nominal(env)
         policy: NominalPolicy = (
-            ShieldedPolicy(nominal, safety, tau=tau, mode=mode, world_model=world_model) if name == "shielded" else nominal
+            ShieldedPolicy(nominal, safety, tau, mode, world_model, nominal_keys=nominal_keys, critic_keys=critic_keys)
+            if name == "shielded"
+            else _alone(nominal, nominal_keys)
         )
         episodes = run_episodes(
             env, policy, n_episodes, seed, max_steps, failure_key, name, progress_bar, success_key=success_key
@@ -162,6 +167,11 @@ def compare_with_and_without_shield(
         report[name] = asdict(EvaluationSummary.of(episodes))
         report[f"{name}_episodes"] = [asdict(e) for e in episodes]
     return report
+
+
+def _alone(nominal: NominalPolicy, keys: str | Sequence[str] | None) -> NominalPolicy:
+    """The nominal policy without the shield, reading its own keys of the observation as it does shielded."""
+    return nominal if keys is None else KeyedPolicy(nominal, keys)
 
 
 def markdown_table(report: dict[str, Any]) -> str:
@@ -202,6 +212,8 @@ def select_tau(
     world_model: Any = None,
     failure_key: str = "failure",
     success_key: str | None = "success",
+    nominal_keys: str | Sequence[str] | None = None,
+    critic_keys: str | Sequence[str] | None = None,
 ) -> tuple[float, list[dict[str, Any]]]:
     """Pick the switching margin on validation episodes (seeds disjoint from the test seeds).
 
@@ -210,7 +222,7 @@ def select_tau(
     environment reports no success (``success_key=None``, or a key it never sets), the candidates must keep that
     share of the nominal policy's mean return instead (its progress: a shield that stops the car is not safe, it
     is useless), which assumes the return is positive. When no candidate is admissible, the smallest ``tau`` is
-    chosen.
+    chosen. ``nominal_keys`` / ``critic_keys`` are the parts of Dict observations each reads (:class:`ShieldedPolicy`).
 
     :return: the chosen ``tau`` and one row per candidate (its summary on the validation episodes).
     """
@@ -223,10 +235,12 @@ def select_tau(
         episodes = run_episodes(env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key)
         return EvaluationSummary.of(episodes)
 
-    nominal = summary(make_nominal(env), "validation: nominal")
+    nominal = summary(_alone(make_nominal(env), nominal_keys), "validation: nominal")
     rows = []
     for tau in sorted(candidates):
-        policy = ShieldedPolicy(make_nominal(env), safety, tau=tau, mode=mode, world_model=world_model)
+        policy = ShieldedPolicy(
+            make_nominal(env), safety, tau, mode, world_model, nominal_keys=nominal_keys, critic_keys=critic_keys
+        )
         rows.append({"tau": tau, **asdict(summary(policy, f"validation: tau={tau}"))})
     env.close()
 

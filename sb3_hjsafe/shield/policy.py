@@ -39,6 +39,32 @@ def as_filter(
     return SafetyFilter(safety, tau=tau, mode=mode, world_model=world_model, critic_keys=critic_keys)
 
 
+class KeyedPolicy:
+    """A policy that reads only some keys of a Dict observation: the nominal agent alone, beside its shielded self.
+
+    :class:`ShieldedPolicy` hands its nominal policy ``nominal_keys`` of each observation; evaluating that agent
+    without the shield, in the same environment, needs the same selection.
+
+    :param policy: anything with SB3's ``predict``.
+    :param keys: the key (or keys) of Dict observations it reads.
+    """
+
+    def __init__(self, policy: NominalPolicy, keys: str | Sequence[str]) -> None:
+        if not callable(getattr(policy, "predict", None)):
+            raise TypeError(f"the policy must have SB3's predict(observation, ...); got {type(policy).__name__}")
+        self.policy, self.keys = policy, keys
+
+    def predict(
+        self,
+        observation: Any,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        own = select_keys(observation, self.keys, "the nominal policy")
+        return self.policy.predict(own, state, episode_start, deterministic)
+
+
 class ShieldedPolicy:
     """Any SB3 agent (or controller with SB3's ``predict``) whose actions pass through a safety filter.
 

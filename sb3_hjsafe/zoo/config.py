@@ -1,7 +1,9 @@
 """rl-baselines3-zoo-format hyperparameter files: ``<algo>.yml`` keyed by env id, with an optional ``default``.
 
 Files are read with ``yaml.safe_load`` and nothing in them is evaluated: ``policy_kwargs`` and ``env_kwargs``
-are mappings, schedules are written ``lin_<start>`` (linear decay to 0, as in the zoo).
+are mappings, schedules are written ``lin_<start>`` (linear decay to 0, as in the zoo). ``env_wrapper`` names
+gymnasium wrappers as the zoo does (``module.Class``, or a list of them, each optionally ``{module.Class: kwargs}``),
+applied in order to every training env.
 
 The shipped files live in the repository's top-level ``zoo_configs/`` folder, which the wheel installs as the
 package data ``sb3_hjsafe/zoo_configs/``; :func:`config_dir` finds either.
@@ -10,15 +12,17 @@ package data ``sb3_hjsafe/zoo_configs/``; :func:`config_dir` finds either.
 from __future__ import annotations
 
 import difflib
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import yaml
 from stable_baselines3.common.utils import LinearSchedule
 
 #: Keys the zoo reads itself; the rest go to the algorithm's constructor.
-RUN_KEYS = ("n_timesteps", "policy", "n_envs", "env_kwargs", "noise_type", "noise_std")
+RUN_KEYS = ("n_timesteps", "policy", "n_envs", "env_kwargs", "env_wrapper", "noise_type", "noise_std")
 
 
 def config_dir() -> Path:
@@ -97,6 +101,26 @@ def _schedule(value: Any) -> Any:
             raise ValueError(f"bad schedule {value!r}; write lin_<number>, e.g. lin_1e-3") from error
         return LinearSchedule(start, 0.0, 1.0)
     return value
+
+
+def env_wrapper(spec: Any) -> Callable[[gym.Env], gym.Env] | None:
+    """The function that wraps each env as the config's ``env_wrapper`` says (rl-zoo3's own reading of it).
+
+    :param spec: ``None``, ``"module.Class"``, ``{"module.Class": kwargs}`` or a list of these.
+    """
+    if spec is None:
+        return None
+    try:
+        from rl_zoo3.utils import get_wrapper_class
+    except ImportError as error:
+        raise ImportError("env_wrapper is read by rl-zoo3: pip install 'sb3-hjsafe[zoo]'") from error
+    try:
+        return get_wrapper_class({"env_wrapper": spec})
+    except (ImportError, AttributeError, AssertionError, ValueError) as error:
+        raise ValueError(
+            f"env_wrapper {spec!r} is not a wrapper: write module.Class (importable), or a list of module.Class / "
+            f"{{module.Class: {{kwargs}}}} entries ({error})"
+        ) from error
 
 
 def split_hyperparameters(hyperparams: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:

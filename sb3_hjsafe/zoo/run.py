@@ -20,7 +20,7 @@ from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, Ornst
 from sb3_hjsafe.common.algorithms import get_algorithm
 from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic, write_text_atomic
 from sb3_hjsafe.envs import check_env_id
-from sb3_hjsafe.zoo.config import config_path, load_hyperparameters, split_hyperparameters
+from sb3_hjsafe.zoo.config import config_path, env_wrapper, load_hyperparameters, split_hyperparameters
 
 CHECKPOINT_PREFIX = "checkpoint"
 
@@ -62,6 +62,7 @@ def train(
     total = int(n_timesteps if n_timesteps is not None else run.get("n_timesteps", 100_000))
     if total < 1:
         raise ValueError(f"n_timesteps must be positive, got {total}")
+    wrapper = env_wrapper(run.get("env_wrapper"))  # a bad one is refused before the run folder is written
     output_dir = Path(output_dir)
     checkpoints = output_dir / "checkpoints"
     _write_record(
@@ -71,7 +72,13 @@ def train(
         dict(algo=algo, env=env_id, n_timesteps=total, seed=seed, gym_packages=list(gym_packages)),
     )
 
-    env = make_vec_env(env_id, n_envs=int(run.get("n_envs", 1)), seed=seed, env_kwargs=run.get("env_kwargs"))
+    env = make_vec_env(
+        env_id,
+        n_envs=int(run.get("n_envs", 1)),
+        seed=seed,
+        env_kwargs=run.get("env_kwargs"),
+        wrapper_class=wrapper,
+    )
     latest = latest_checkpoint(checkpoints)
     if latest is not None:
         model = cls.load(latest, env=env, device=device)
