@@ -151,3 +151,17 @@ def test_frame_history_bad_values():
         HighwayFollowEnv(frame_history=2)
     with pytest.raises(ValueError, match=r"history_stride must be an int of at least 1 step, got 0"):
         HighwayFollowEnv(frame_history=3, history_stride=0)
+
+
+def test_braking_stops_the_ego_it_never_drives_backwards():
+    env = gym.make("sb3_hjsafe/HighwayFollow-v0")
+    obs, _ = env.reset(seed=0)
+    start = obs["proprio"][0]
+    for _ in range(40):  # full brake for 8 s, from 20 m/s
+        obs, *_ = env.step(0)
+    ego = env.unwrapped.vehicle
+    assert ego.speed == 0.0 and obs["proprio"][2] == 0.0
+    assert obs["proprio"][0] > start  # where it stopped, ahead of the start: it drove forward only
+    position = obs["proprio"][0]
+    obs, *_ = env.step(0)
+    assert obs["proprio"][0] == position

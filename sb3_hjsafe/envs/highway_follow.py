@@ -25,6 +25,7 @@ from highway_env import utils
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
 
 from sb3_hjsafe.wrappers.highway import lane_gap_margin
 from sb3_hjsafe.wrappers.history import GreyHistory
@@ -49,6 +50,14 @@ class RandomSpeedLead(IDMVehicle):
         if self.rng.random() < self.change_probability:
             self.target_speed = float(self.rng.uniform(*LEAD_SPEEDS))
         super().act(action)
+
+
+class ForwardVehicle(Vehicle):
+    """The ego: a vehicle that brakes to a stop and stays there, where highway-env's would drive backwards."""
+
+    def step(self, dt: float) -> None:
+        super().step(dt)  # moves at the speed it had, then applies the acceleration
+        self.speed = max(self.speed, 0.0)
 
 
 class HighwayFollowEnv(AbstractEnv):
@@ -132,7 +141,7 @@ class HighwayFollowEnv(AbstractEnv):
         )
         lane = self.road.network.get_lane(("0", "1", 0))
         speed = float(self.config["initial_speed"])
-        ego = self.action_type.vehicle_class(self.road, lane.position(50.0, 0), lane.heading_at(50.0), speed)
+        ego = ForwardVehicle(self.road, lane.position(50.0, 0), lane.heading_at(50.0), speed)
         gap = float(self.np_random.uniform(*self.config["initial_gap"]))
         lead = RandomSpeedLead(self.road, lane.position(50.0 + gap + ego.LENGTH, 0), lane.heading_at(50.0), speed)
         lead.rng = self.np_random
