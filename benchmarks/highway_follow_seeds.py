@@ -1,0 +1,207 @@
+"""HighwayFollow filters over training seeds: tau on validation seeds, then PID vs shielded PID on 50 test seeds.
+
+Each run folder is one ``sb3-hjsafe train --algo hjdqn --env sb3_hjsafe/HighwayFollow-v0 --seed S`` output. For
+each, tau is chosen on 20 validation episodes (seeds 20000-20019) among :data:`TAU_CANDIDATES` (metres, the
+margin's unit) as the one with the fewest collisions that keeps 90% of the PID's return (the return is the
+distance travelled, see ``HighwayFollowEnv._reward``); then ``FollowPID`` alone and shielded drive the 50 test
+seeds 10000-10049, with collisions (highway-env's ``crashed``) ending the episode. The summary gives each seed's
+share of the PID's collisions kept and of its distance, and their mean and spread over the seeds; a figure shows
+one test episode with the shield's interventions marked. Results: ``results/highway_follow_seeds.json``.
+
+    python -m benchmarks.highway_follow_seeds runs/highway_follow/seed0 runs/highway_follow/seed1 runs/highway_follow/seed2
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+import yaml
+
+import sb3_hjsafe  # noqa: F401  (registers the ids)
+from benchmarks.bench_highway import FIGURES, TEST_SEED, cpu_flags
+from benchmarks.common import save
+from sb3_hjsafe.common.algorithms import load_safety_model
+from sb3_hjsafe.common.utils import atomic_path
+from sb3_hjsafe.envs.highway_follow import ACCELERATION_RANGE, FollowPID
+from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, select_tau
+from sb3_hjsafe.shield import ShieldedPolicy
+
+ENV_ID = "sb3_hjsafe/HighwayFollow-v0"
+#: the switching margins tried, in metres of margin
+TAU_CANDIDATES = (0.0, 1.0, 2.0, 4.0, 6.0, 8.0)
+VALIDATION_SEED = 20_000
+N_VALIDATION = 20
+N_EPISODES = 50
+MAX_STEPS = 200
+#: the env options that decide what the critic sees (taken from the run's config); the training distribution
+#: (``initial_gap``) is not: evaluation runs the task's own
+OBSERVATION_OPTIONS = ("image_size", "frame_history", "history_stride", "proprio", "continuous")
+KEYS = {"failure_key": "crashed", "success_key": None}
+
+
+def observation_options(run: Path) -> dict[str, Any]:
+    """The observation options the run's model was trained with, from its ``config.yml``."""
+    config = yaml.safe_load((run / "config.yml").read_text())
+    env_kwargs = config.get("env_kwargs") or {}
+    return {key: env_kwargs[key] for key in OBSERVATION_OPTIONS if key in env_kwargs}
+
+
+def evaluate_run(run: Path, n_episodes: int, n_validation: int = N_VALIDATION) -> dict[str, Any]:
+    """Tau on the validation seeds, then the test comparison, for one trained run folder."""
+    model = load_safety_model(run / "model.zip", device="cpu")
+    options = observation_options(run)
+
+    def make_env() -> gym.Env:
+        return gym.make(ENV_ID, **options)
+
+    tau, validation = select_tau(
+        make_env,
+        FollowPID,
+        model,
+        candidates=TAU_CANDIDATES,
+        n_episodes=n_validation,
+        seed=VALIDATION_SEED,
+        max_steps=MAX_STEPS,
+        **KEYS,
+    )
+    report = compare_with_and_without_shield(
+        make_env, FollowPID, model, tau=tau, n_episodes=n_episodes, seed=TEST_SEED, max_steps=MAX_STEPS, **KEYS
+    )
+    pid, shielded = report["unshielded"], report["shielded"]
+    return {
+        "run": str(run),
+        "options": options,
+        "tau": tau,
+        "tau_validation": validation,
+        "pid": pid,
+        "shielded": shielded,
+        "collisions_kept": shielded["violations_per_episode"] / max(pid["violations_per_episode"], 1e-9),
+        "distance_kept": shielded["mean_return"] / pid["mean_return"],
+        "episodes": {"pid": report["unshielded_episodes"], "shielded": report["shielded_episodes"]},
+    }
+
+
+def spread(values: list[float]) -> dict[str, float]:
+    return {"mean": statistics.fmean(values), "sd": statistics.stdev(values) if len(values) > 1 else float("nan")}
+
+
+def episode_trace(run: Path, tau: float, seed: int) -> dict[str, list[Any]]:
+    """One test episode driven by the PID alone and shielded: gap, value, interventions, frames."""
+    model = load_safety_model(run / "model.zip", device="cpu")
+    traces: dict[str, Any] = {}
+    for name in ("pid", "shielded"):
+        env = gym.make(ENV_ID, **observation_options(run))
+        pid = FollowPID(env)
+        policy = ShieldedPolicy(pid, model, tau=tau) if name == "shielded" else None
+        obs, info = env.reset(seed=seed)
+        rows: dict[str, list[Any]] = {"gap": [], "value": [], "intervened": [], "acceleration": [], "frames": []}
+        start = np.ones(1, dtype=bool)
+        for _ in range(MAX_STEPS):
+            if policy is None:
+                action, _ = pid.predict(obs, episode_start=start)
+                value, intervened = float(model.value(obs)[0]), False
+            else:
+                action, _ = policy.predict(obs, episode_start=start)
+                value, intervened = policy.last_info["value"], policy.last_info["intervened"]
+            start = np.zeros(1, dtype=bool)
+            rows["gap"].append(info["margin"])
+            rows["value"].append(value)
+            rows["intervened"].append(bool(intervened))
+            low, high = ACCELERATION_RANGE
+            rows["acceleration"].append(low + (high - low) * int(action) / (env.action_space.n - 1))
+            rows["frames"].append(env.render())
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                rows["crashed"] = info["crashed"]
+                break
+        traces[name] = rows
+    return traces
+
+
+def figure_episode(run: Path, tau: float, seeds: list[int], tries: int = 10) -> tuple[int, dict[str, Any]]:
+    """The first of ``seeds`` (episodes the PID crashed in) whose fresh draw crashes alone and not shielded.
+
+    The PID's noise runs on across the evaluation's episodes, so a fresh draw of a seed differs from its test
+    episode; the figure's episode is chosen among fresh draws.
+    """
+    seed, traces = TEST_SEED, {}
+    for seed in (seeds or [TEST_SEED])[:tries]:
+        traces = episode_trace(run, tau, seed)
+        if traces["pid"].get("crashed") and not traces["shielded"].get("crashed"):
+            break
+    return seed, traces
+
+
+def episode_figure(path: Path, traces: dict[str, Any], tau: float, seed: int) -> Path:
+    """The margin and the critic's value over one episode, PID alone and shielded, interventions in red."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(11, 6.5), constrained_layout=True)
+    grid = fig.add_gridspec(3, 4, height_ratios=[1.2, 1.2, 1.0])
+    margin_axes, value_axes = fig.add_subplot(grid[0, :]), fig.add_subplot(grid[1, :])
+    for name, style in (("pid", "--"), ("shielded", "-")):
+        rows = traces[name]
+        t = np.arange(len(rows["gap"])) * 0.2
+        label = f"{'FollowPID alone' if name == 'pid' else 'FollowPID + shield'}{' (crashed)' if rows.get('crashed') else ''}"
+        margin_axes.plot(t, rows["gap"], style, color="black" if name == "pid" else "tab:blue", label=label)
+        value_axes.plot(t, rows["value"], style, color="black" if name == "pid" else "tab:blue", label=label)
+        if name == "shielded":
+            hit = np.asarray(rows["intervened"])
+            for axes, key in ((margin_axes, "gap"), (value_axes, "value")):
+                axes.scatter(t[hit], np.asarray(rows[key])[hit], color="tab:red", s=14, zorder=3, label="intervention")
+    margin_axes.axhline(0.0, color="grey", lw=0.8)
+    margin_axes.set_ylabel("margin h (m)")
+    margin_axes.set_title(f"HighwayFollow test seed {seed}: the shield brakes where the PID closes in (tau = {tau:g} m)")
+    margin_axes.legend(loc="upper right", fontsize=8)
+    value_axes.axhline(tau, color="tab:red", lw=0.8, ls=":", label="tau")
+    value_axes.set_ylabel("critic value V(s)")
+    value_axes.set_xlabel("time (s)")
+    rows = traces["shielded"]
+    hits = [i for i, hit in enumerate(rows["intervened"]) if hit] or [0]
+    # a second before the first intervention, the first one, the middle one, the last frame
+    picks = [max(hits[0] - 5, 0), hits[0], hits[len(hits) // 2], len(rows["frames"]) - 1]
+    for column, index in enumerate(picks):
+        axes = fig.add_subplot(grid[2, column])
+        axes.imshow(rows["frames"][index])
+        intervenes = rows["intervened"][index]
+        title = f"t = {index * 0.2:.1f} s{' (intervenes)' if intervenes else ''}"
+        axes.set_title(title, color="tab:red" if intervenes else "black", fontsize=9)
+        axes.set_xticks([])
+        axes.set_yticks([])
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def main(runs: list[Path], n_episodes: int = N_EPISODES, n_validation: int = N_VALIDATION) -> dict[str, Any]:
+    th.set_num_threads(1)
+    results = [evaluate_run(run, n_episodes, n_validation) for run in runs]
+    summary = {key: spread([r[key] for r in results]) for key in ("collisions_kept", "distance_kept")}
+    summary["pid_collisions_per_episode"] = spread([r["pid"]["violations_per_episode"] for r in results])
+    summary["shielded_collisions_per_episode"] = spread([r["shielded"]["violations_per_episode"] for r in results])
+    summary["interventions_per_episode"] = spread([r["shielded"]["interventions_per_episode"] for r in results])
+    save("highway_follow_seeds", {"cpu_flags": cpu_flags(), "summary": summary, "runs": results})
+    first = results[0]
+    seed, traces = figure_episode(runs[0], first["tau"], [e["seed"] for e in first["episodes"]["pid"] if e["violations"]])
+    episode_figure(FIGURES / "highway_follow_episode.png", traces, first["tau"], seed)
+    return summary
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders of sb3-hjsafe train (model.zip, config.yml)")
+    parser.add_argument("--episodes", type=int, default=N_EPISODES, help="test episodes per run")
+    parser.add_argument("--validation-episodes", type=int, default=N_VALIDATION, help="episodes that choose tau")
+    args = parser.parse_args()
+    for key, value in main(args.runs, args.episodes, args.validation_episodes).items():
+        print(key, value)
