@@ -57,7 +57,8 @@ class ForwardVehicle(Vehicle):
 
     def step(self, dt: float) -> None:
         super().step(dt)  # moves at the speed it had, then applies the acceleration
-        self.speed = max(self.speed, 0.0)  # type: ignore[has-type]  (highway-env does not annotate it)
+        # (highway-env does not annotate its speed)
+        self.speed = max(self.speed, 0.0)  # type: ignore[has-type]
 
 
 class HighwayFollowEnv(AbstractEnv):
