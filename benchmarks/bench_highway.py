@@ -70,20 +70,27 @@ def pid_on_fixed_seeds(n_episodes: int) -> dict[str, Any]:
 
 
 def observation_figure(path: Path) -> Path:
-    """One state of HighwayFollow-v0 as the critic sees it, at 64, 112 and 224 px (the same 40 m of road)."""
+    """One state of HighwayFollow-v0 as the critic sees it: RGB at 64, 112 and 224 px, and the frame history."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(9, 3.3))
-    for ax, size in zip(axes, (64, 112, 224), strict=True):
-        env = gym.make("sb3_hjsafe/HighwayFollow-v0", image_size=size, initial_gap=(12.0, 12.0))
+    fig, axes = plt.subplots(1, 4, figsize=(12, 3.8))
+    for ax, size in zip(axes[:3], (64, 112, 224), strict=True):
+        env = gym.make("sb3_hjsafe/HighwayFollow-v0", image_size=size, initial_gap=(15.0, 15.0))
         obs, info = env.reset(seed=0)
         ax.imshow(obs["image"], interpolation="nearest")
         ax.set_title(f"{size} px, margin {info['margin']:.1f} m", fontsize=9)
         ax.axis("off")
-    fig.suptitle("sb3_hjsafe/HighwayFollow-v0: the ego (left) behind the lead; proprio (x, y, v, heading) beside")
+    env = gym.make("sb3_hjsafe/HighwayFollow-v0", frame_history=3, history_stride=3, initial_gap=(25.0, 25.0))
+    obs, info = env.reset(seed=0)
+    for _ in range(10):  # full throttle: the lead comes closer between the frames
+        obs, *_, info = env.step(4)
+    axes[3].imshow(obs["image"], interpolation="nearest")
+    axes[3].set_title(f"history: R now, G 0.6 s, B 1.2 s ago\n(closing in), margin {info['margin']:.1f} m", fontsize=9)
+    axes[3].axis("off")
+    fig.suptitle("sb3_hjsafe/HighwayFollow-v0: the ego (left) behind the lead, 60 m of road in view")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100, format="png")
@@ -106,6 +113,7 @@ def main(rounds: int = 3, n_episodes: int = N_EPISODES) -> dict[str, Any]:
     variants = {
         "HighwayFollow-v0 64px": lambda: steps_per_second("sb3_hjsafe/HighwayFollow-v0"),
         "HighwayFollow-v0 112px": lambda: steps_per_second("sb3_hjsafe/HighwayFollow-v0", image_size=112),
+        "HighwayFollow-v0 64px frame history": lambda: steps_per_second("sb3_hjsafe/HighwayFollow-v0", frame_history=3),
         "highway-fast-v0 kinematics": lambda: steps_per_second("highway-fast-v0"),
     }
     timings = interleaved(variants, rounds=rounds)
