@@ -14,6 +14,7 @@ one test episode with the shield's interventions marked. Results: ``results/high
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,7 @@ import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_highway import FIGURES, TEST_SEED, cpu_flags
 from benchmarks.common import save
 from sb3_hjsafe.common.algorithms import load_safety_model
-from sb3_hjsafe.common.utils import atomic_path
+from sb3_hjsafe.common.utils import atomic_path, write_json_atomic
 from sb3_hjsafe.envs.highway_follow import ACCELERATION_RANGE, FollowPID
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, select_tau
 from sb3_hjsafe.shield import ShieldedPolicy
@@ -43,6 +44,8 @@ MAX_STEPS = 200
 #: (``initial_gap``) is not: evaluation runs the task's own
 OBSERVATION_OPTIONS = ("image_size", "frame_history", "history_stride", "proprio", "continuous")
 KEYS = {"failure_key": "crashed", "success_key": None}
+#: each run's evaluation, kept in its folder: a benchmark run again (more seeds trained) evaluates only new runs
+CACHE = "highway_follow_evaluation.json"
 
 
 def observation_options(run: Path) -> dict[str, Any]:
@@ -85,6 +88,19 @@ def evaluate_run(run: Path, n_episodes: int, n_validation: int = N_VALIDATION) -
         "distance_kept": shielded["mean_return"] / pid["mean_return"],
         "episodes": {"pid": report["unshielded_episodes"], "shielded": report["shielded_episodes"]},
     }
+
+
+def cached(run: Path, n_episodes: int, evaluate: Any) -> dict[str, Any]:
+    """A run's evaluation, from ``<run>/highway_follow_evaluation.json`` when an earlier call with as many test
+    episodes wrote it (delete the file to evaluate again)."""
+    path = run / CACHE
+    if path.is_file():
+        result = json.loads(path.read_text())
+        if result["pid"]["n_episodes"] == n_episodes:
+            return result
+    result = evaluate()
+    write_json_atomic(path, result)
+    return result
 
 
 def spread(values: list[float]) -> dict[str, float]:
@@ -185,7 +201,7 @@ def episode_figure(path: Path, traces: dict[str, Any], tau: float, seed: int) ->
 
 def main(runs: list[Path], n_episodes: int = N_EPISODES, n_validation: int = N_VALIDATION) -> dict[str, Any]:
     th.set_num_threads(1)
-    results = [evaluate_run(run, n_episodes, n_validation) for run in runs]
+    results = [cached(run, n_episodes, lambda run=run: evaluate_run(run, n_episodes, n_validation)) for run in runs]
     summary = {key: spread([r[key] for r in results]) for key in ("collisions_kept", "distance_kept")}
     summary["pid_collisions_per_episode"] = spread([r["pid"]["violations_per_episode"] for r in results])
     summary["shielded_collisions_per_episode"] = spread([r["shielded"]["violations_per_episode"] for r in results])
