@@ -58,6 +58,10 @@ def test_options_and_bad_values():
         HighwayFollowEnv(image_size=8)
     with pytest.raises(ValueError, match=r"initial_gap must be \(low, high\) metres"):
         HighwayFollowEnv(initial_gap=(30.0, 10.0))
+    with pytest.raises(
+        ValueError, match=r"initial_speed must be m/s, one speed >= 0 for both cars or \(low, high\).*got \(30"
+    ):
+        HighwayFollowEnv(initial_speed=(30.0, 10.0))
     with pytest.raises(ValueError, match=r"unknown HighwayFollow option\(s\) \['gap'\]; valid: \["):
         HighwayFollowEnv(gap=3)
 
@@ -165,3 +169,16 @@ def test_braking_stops_the_ego_it_never_drives_backwards():
     position = obs["proprio"][0]
     obs, *_ = env.step(0)
     assert obs["proprio"][0] == position
+
+
+def test_a_speed_range_draws_the_two_cars_speeds_apart():
+    env = gym.make("sb3_hjsafe/HighwayFollow-v0", initial_speed=(10.0, 35.0))
+    pairs = []
+    for seed in range(6):
+        env.reset(seed=seed)
+        pairs.append((env.unwrapped.vehicle.speed, env.unwrapped.lead.speed))
+    assert all(10.0 <= speed <= 35.0 for pair in pairs for speed in pair)
+    assert all(ego != lead for ego, lead in pairs) and len({ego for ego, _ in pairs}) == 6
+    env = gym.make("sb3_hjsafe/HighwayFollow-v0")  # the task's own episodes: both at 20 m/s
+    env.reset(seed=0)
+    assert env.unwrapped.vehicle.speed == env.unwrapped.lead.speed == 20.0

@@ -64,6 +64,9 @@ class ForwardVehicle(Vehicle):
 class HighwayFollowEnv(AbstractEnv):
     """Follow a lead vehicle that brakes and speeds up at random; frames and proprioception in, a margin in ``info``.
 
+    ``initial_speed`` is one speed for both cars (20 m/s: the task's episodes) or a ``(low, high)`` range from which
+    the ego's and the lead's are drawn apart (gaps that close and open from the first step: for training).
+
     :param config: highway-env config overrides; the keys of :meth:`default_config` (``image_size``,
         ``frame_history``, ``history_stride``, ``continuous``, ``initial_gap``, ``lead_change_probability``,
         ``min_gap``, ``time_headway``, ``terminate_on_failure``, ``duration`` ...).
@@ -141,10 +144,14 @@ class HighwayFollowEnv(AbstractEnv):
             network=RoadNetwork.straight_road_network(1, speed_limit=35), np_random=self.np_random, record_history=False
         )
         lane = self.road.network.get_lane(("0", "1", 0))
-        speed = float(self.config["initial_speed"])
-        ego = ForwardVehicle(self.road, lane.position(50.0, 0), lane.heading_at(50.0), speed)
+        speeds = self.config["initial_speed"]
+        if isinstance(speeds, int | float):  # both at one speed (no draw: the task's own episodes)
+            ego_speed = lead_speed = float(speeds)
+        else:  # each its own: closing and opening gaps from the first step (a training distribution)
+            ego_speed, lead_speed = (float(self.np_random.uniform(*speeds)) for _ in range(2))
+        ego = ForwardVehicle(self.road, lane.position(50.0, 0), lane.heading_at(50.0), ego_speed)
         gap = float(self.np_random.uniform(*self.config["initial_gap"]))
-        lead = RandomSpeedLead(self.road, lane.position(50.0 + gap + ego.LENGTH, 0), lane.heading_at(50.0), speed)
+        lead = RandomSpeedLead(self.road, lane.position(50.0 + gap + ego.LENGTH, 0), lane.heading_at(50.0), lead_speed)
         lead.rng = self.np_random
         lead.change_probability = float(self.config["lead_change_probability"])
         lead.target_speed = float(self.np_random.uniform(*LEAD_SPEEDS))
@@ -218,6 +225,12 @@ def _check_follow_config(config: dict[str, Any]) -> None:
     if isinstance(history, bool) or history not in FRAME_HISTORIES:
         raise ValueError(
             f"frame_history must be one of {FRAME_HISTORIES} (1: the RGB frame; 3: three greyscale frames), got {history!r}"
+        )
+    speed = config.get("initial_speed", 20.0)
+    one_speed = isinstance(speed, int | float) and not isinstance(speed, bool) and speed >= 0
+    if not one_speed and not (isinstance(speed, tuple | list) and len(speed) == 2 and 0 <= float(speed[0]) <= float(speed[1])):
+        raise ValueError(
+            f"initial_speed must be m/s, one speed >= 0 for both cars or (low, high) with 0 <= low <= high, got {speed!r}"
         )
     gap = config.get("initial_gap", (20.0, 40.0))
     if not (isinstance(gap, tuple | list) and len(gap) == 2 and 0 < float(gap[0]) <= float(gap[1])):
