@@ -211,5 +211,6 @@ def test_the_vec_env_face_filters_every_env_in_one_decision():
         assert [info["shield"]["episode_interventions"] for info in infos] == [0 if d else step for d in dones]
     with pytest.raises(TypeError, match="for an SB3 VecEnv use SafetyShieldVecEnv"):
         SafetyShieldWrapper(venv, LineCritic())
-    with pytest.raises(TypeError, match="wraps an SB3 VecEnv, got TimeLimit"):
+    # (rl-zoo3, once imported, replaces gymnasium's TimeLimit by its PatchedTimeLimit)
+    with pytest.raises(TypeError, match=r"wraps an SB3 VecEnv, got \w*TimeLimit"):
         SafetyShieldVecEnv(gym.make("sb3_hjsafe/DubinsCar-v0"), LineCritic())
