@@ -113,7 +113,7 @@ def episode_trace(run: Path, tau: float, seed: int) -> dict[str, list[Any]]:
     traces: dict[str, Any] = {}
     for name in ("pid", "shielded"):
         env = gym.make(ENV_ID, **observation_options(run))
-        pid = FollowPID(env)
+        pid = FollowPID(env, seed=seed)  # the same noise alone and shielded
         policy = ShieldedPolicy(pid, model, tau=tau) if name == "shielded" else None
         obs, info = env.reset(seed=seed)
         rows: dict[str, list[Any]] = {"gap": [], "value": [], "intervened": [], "acceleration": [], "frames": []}
@@ -140,11 +140,12 @@ def episode_trace(run: Path, tau: float, seed: int) -> dict[str, list[Any]]:
     return traces
 
 
-def figure_episode(run: Path, tau: float, seeds: list[int], tries: int = 10) -> tuple[int, dict[str, Any]]:
+def figure_episode(run: Path, tau: float, seeds: list[int], tries: int = 20) -> tuple[int, dict[str, Any]]:
     """The first of ``seeds`` (episodes the PID crashed in) whose fresh draw crashes alone and not shielded.
 
-    The PID's noise runs on across the evaluation's episodes, so a fresh draw of a seed differs from its test
-    episode; the figure's episode is chosen among fresh draws.
+    The PID's noise runs on across the evaluation's episodes, so a fresh draw of a seed (the PID's noise seeded
+    by it) differs from its test episode; the figure's episode is chosen among fresh draws, the last one tried
+    where none fits.
     """
     seed, traces = TEST_SEED, {}
     for seed in (seeds or [TEST_SEED])[:tries]:
@@ -176,7 +177,9 @@ def episode_figure(path: Path, traces: dict[str, Any], tau: float, seed: int) ->
                 axes.scatter(t[hit], np.asarray(rows[key])[hit], color="tab:red", s=14, zorder=3, label="intervention")
     margin_axes.axhline(0.0, color="grey", lw=0.8)
     margin_axes.set_ylabel("margin h (m)")
-    margin_axes.set_title(f"HighwayFollow test seed {seed}: the shield brakes where the PID closes in (tau = {tau:g} m)")
+    margin_axes.set_title(
+        f"HighwayFollow, env seed {seed}: the PID alone and shielded, interventions in red (tau = {tau:g} m)"
+    )
     margin_axes.legend(loc="upper right", fontsize=8)
     value_axes.axhline(tau, color="tab:red", lw=0.8, ls=":", label="tau")
     value_axes.set_ylabel("critic value V(s)")
