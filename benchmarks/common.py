@@ -28,6 +28,11 @@ def interleaved(variants: dict[str, Callable[[], float]], rounds: int = 5) -> di
     return {name: {"median": statistics.median(s), "min": min(s), "max": max(s)} for name, s in samples.items()}
 
 
+def spread(values: list[float]) -> dict[str, float]:
+    """Mean and sample standard deviation of a result over seeds (``nan`` for one draw)."""
+    return {"mean": statistics.fmean(values), "sd": statistics.stdev(values) if len(values) > 1 else float("nan")}
+
+
 def timed(fn: Callable[[], Any]) -> float:
     start = time.perf_counter()
     fn()

@@ -20,7 +20,6 @@ per critic and as mean and spread over critics. Results: ``results/highway_fast_
 from __future__ import annotations
 
 import argparse
-import statistics
 from pathlib import Path
 from typing import Any, SupportsFloat
 
@@ -31,7 +30,7 @@ import torch as th
 import yaml
 
 from benchmarks.bench_highway import TEST_SEED, cpu_flags
-from benchmarks.common import save
+from benchmarks.common import save, spread
 from sb3_hjsafe.cli import NOMINAL_ALGOS
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, select_tau
@@ -121,10 +120,6 @@ def evaluate_critic(run: Path, agent: Any, n_episodes: int, n_validation: int) -
         "crashes_kept": shielded["violations_per_episode"] / max(alone["violations_per_episode"], 1e-9),
         "speed_kept": speeds["shielded"] / speeds["alone"],
     }
-
-
-def spread(values: list[float]) -> dict[str, float]:
-    return {"mean": statistics.fmean(values), "sd": statistics.stdev(values) if len(values) > 1 else float("nan")}
 
 
 def main(agent_path: Path, algo: str, runs: list[Path], n_episodes: int, n_validation: int) -> dict[str, Any]:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +25,7 @@ import yaml
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_highway import FIGURES, TEST_SEED, cpu_flags
-from benchmarks.common import save
+from benchmarks.common import save, spread
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import atomic_path, write_json_atomic
 from sb3_hjsafe.envs.highway_follow import ACCELERATION_RANGE, FollowPID
@@ -101,10 +100,6 @@ def cached(run: Path, n_episodes: int, evaluate: Any) -> dict[str, Any]:
     result = evaluate()
     write_json_atomic(path, result)
     return result
-
-
-def spread(values: list[float]) -> dict[str, float]:
-    return {"mean": statistics.fmean(values), "sd": statistics.stdev(values) if len(values) > 1 else float("nan")}
 
 
 def episode_trace(run: Path, tau: float, seed: int) -> dict[str, list[Any]]:
