@@ -13,7 +13,6 @@ from typing import Any
 
 import yaml
 
-#: SB3 algorithms a nominal agent may have been trained with.
 #: the algorithms a saved nominal agent may come from: Stable-Baselines3's and sb3-contrib's (installed with rl-zoo3)
 NOMINAL_ALGOS = {
     **{name: ("stable_baselines3", name.upper()) for name in ("a2c", "ddpg", "dqn", "ppo", "sac", "td3")},

@@ -6,8 +6,8 @@ renderer, square (no distortion), with the proprioception ``(x, y, v, heading)``
 (``proprio=False``: the frames alone). One frame shows the gap but not how fast it closes, so ``frame_history=3``
 replaces the colour frame by a short history: the greyscale frames of now, ``history_stride`` and
 ``2 * history_stride`` steps ago in the image's three channels (every image backbone takes it, as it takes an RGB
-frame; the ego is fixed in the frame, so the lead's shift between the channels is the closing speed and the
-lane markings' shift the ego's speed). ``info["margin"]`` is
+frame; the ego is fixed in the frame, so the lead's shift between the channels is the closing speed).
+``info["margin"]`` is
 the bumper-to-bumper gap to the lead minus a closing-speed safe distance
 (:func:`~sb3_hjsafe.wrappers.highway.lane_gap_margin`), ``info["failure"]`` is ``margin < 0`` and
 ``info["crashed"]`` is highway-env's own collision flag; a collision ends the episode unless
@@ -34,7 +34,8 @@ from sb3_hjsafe.wrappers.history import GreyHistory
 ACCELERATION_RANGE = (-6.0, 3.0)
 #: the speeds the lead picks its targets from, m/s
 LEAD_SPEEDS = (10.0, 30.0)
-#: metres of road across the frame: the PID's following gap and a braking distance from 30 m/s both lie in view
+#: metres of road across the frame (51 ahead of the ego): the PID's 20 m gap and the 33 m it takes to brake away a
+#: 20 m/s closing speed at 6 m/s^2 both lie in view
 FRAME_METRES = 60.0
 #: what ``frame_history`` accepts: one RGB frame, or three greyscale frames in the image's channels
 FRAME_HISTORIES = (1, 3)
