@@ -197,14 +197,22 @@ def episode_figure(path: Path, traces: dict[str, Any], tau: float, seed: int) ->
     return path
 
 
-def main(runs: list[Path], n_episodes: int = N_EPISODES, n_validation: int = N_VALIDATION) -> dict[str, Any]:
+def main(
+    runs: list[Path],
+    n_episodes: int = N_EPISODES,
+    n_validation: int = N_VALIDATION,
+    results_name: str = "highway_follow_seeds",
+    figure: bool = True,
+) -> dict[str, Any]:
     th.set_num_threads(1)
     results = [cached(run, n_episodes, lambda run=run: evaluate_run(run, n_episodes, n_validation)) for run in runs]
     summary = {key: spread([r[key] for r in results]) for key in ("collisions_kept", "distance_kept")}
     summary["pid_collisions_per_episode"] = spread([r["pid"]["violations_per_episode"] for r in results])
     summary["shielded_collisions_per_episode"] = spread([r["shielded"]["violations_per_episode"] for r in results])
     summary["interventions_per_episode"] = spread([r["shielded"]["interventions_per_episode"] for r in results])
-    save("highway_follow_seeds", {"cpu_flags": cpu_flags(), "summary": summary, "runs": results})
+    save(results_name, {"cpu_flags": cpu_flags(), "summary": summary, "runs": results})
+    if not figure:
+        return summary
     first = results[0]
     seed, traces = figure_episode(runs[0], first["tau"], [e["seed"] for e in first["episodes"]["pid"] if e["violations"]])
     episode_figure(FIGURES / "highway_follow_episode.png", traces, first["tau"], seed)
@@ -216,6 +224,9 @@ if __name__ == "__main__":
     parser.add_argument("runs", nargs="+", type=Path, help="run folders of sb3-hjsafe train (model.zip, config.yml)")
     parser.add_argument("--episodes", type=int, default=N_EPISODES, help="test episodes per run")
     parser.add_argument("--validation-episodes", type=int, default=N_VALIDATION, help="episodes that choose tau")
+    parser.add_argument("--results", default="highway_follow_seeds", help="name of the results file (results/NAME.json)")
+    parser.add_argument("--no-figure", action="store_true", help="skip the episode figure")
     args = parser.parse_args()
-    for key, value in main(args.runs, args.episodes, args.validation_episodes).items():
+    summary = main(args.runs, args.episodes, args.validation_episodes, args.results, not args.no_figure)
+    for key, value in summary.items():
         print(key, value)

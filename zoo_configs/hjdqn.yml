@@ -46,10 +46,13 @@ sb3_hjsafe/HighwayFollow-v0:
     net_arch: [256, 256]
     activation_fn: LeakyReLU
   n_envs: 2
+  # Training episodes start with the two cars at speeds drawn apart (10-35 m/s) and gaps of 3-45 m, so that gaps
+  # closing fast, where a critic trained from equal speeds called unsafe states safe, fill the buffer.
   env_kwargs:
     frame_history: 3
     history_stride: 3
     initial_gap: [3.0, 45.0]
+    initial_speed: [10.0, 35.0]
   gamma: 0.95
   learning_rate: 0.0005
   buffer_size: 50000
