@@ -6,6 +6,7 @@ from helpers import SMALL_IMAGE, TINY_CNN
 from stable_baselines3 import DQN
 
 from sb3_hjsafe import DubinsPID, SafetyFilter, SafetyShieldVecEnv, SafetyShieldWrapper, ShieldedPolicy
+from sb3_hjsafe.shield import KeyedPolicy
 
 
 class LineCritic:
@@ -186,6 +187,11 @@ def test_an_agent_and_a_critic_that_read_different_observations():
         ShieldedPolicy(ReadsState(), LineCritic(), nominal_keys="kinematics", critic_keys="image").predict(obs)
     with pytest.raises(ValueError, match="critic_keys='image' applies to a critic; the filter given reads None"):
         ShieldedPolicy(ReadsState(), SafetyFilter(LineCritic()), critic_keys="image")
+    alone = KeyedPolicy(ReadsState(), "proprio")  # the same agent without the shield reads the same key
+    assert alone.predict(obs)[0] == ReadsState().predict(obs["proprio"])[0] == 2
+    for make in (lambda: ShieldedPolicy(object(), LineCritic()), lambda: KeyedPolicy(object(), "proprio")):
+        with pytest.raises(TypeError, match=r"the nominal policy must have SB3's predict\(observation, \.\.\.\); got object"):
+            make()
 
 
 def test_the_vec_env_face_filters_every_env_in_one_decision():

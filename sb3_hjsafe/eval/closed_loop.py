@@ -158,7 +158,7 @@ def compare_with_and_without_shield(
         policy: NominalPolicy = (
             ShieldedPolicy(nominal, safety, tau, mode, world_model, nominal_keys=nominal_keys, critic_keys=critic_keys)
             if name == "shielded"
-            else _alone(nominal, nominal_keys)
+            else KeyedPolicy(nominal, nominal_keys)
         )
         episodes = run_episodes(
             env, policy, n_episodes, seed, max_steps, failure_key, name, progress_bar, success_key=success_key
@@ -167,11 +167,6 @@ def compare_with_and_without_shield(
         report[name] = asdict(EvaluationSummary.of(episodes))
         report[f"{name}_episodes"] = [asdict(e) for e in episodes]
     return report
-
-
-def _alone(nominal: NominalPolicy, keys: str | Sequence[str] | None) -> NominalPolicy:
-    """The nominal policy without the shield, reading its own keys of the observation as it does shielded."""
-    return nominal if keys is None else KeyedPolicy(nominal, keys)
 
 
 def markdown_table(report: dict[str, Any]) -> str:
@@ -235,7 +230,7 @@ def select_tau(
         episodes = run_episodes(env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key)
         return EvaluationSummary.of(episodes)
 
-    nominal = summary(_alone(make_nominal(env), nominal_keys), "validation: nominal")
+    nominal = summary(KeyedPolicy(make_nominal(env), nominal_keys), "validation: nominal")
     rows = []
     for tau in sorted(candidates):
         policy = ShieldedPolicy(

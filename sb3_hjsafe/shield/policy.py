@@ -42,16 +42,16 @@ def as_filter(
 class KeyedPolicy:
     """A policy that reads only some keys of a Dict observation: the nominal agent alone, beside its shielded self.
 
-    :class:`ShieldedPolicy` hands its nominal policy ``nominal_keys`` of each observation; evaluating that agent
-    without the shield, in the same environment, needs the same selection.
+    :class:`ShieldedPolicy` hands its nominal policy ``nominal_keys`` of each observation through one of these;
+    evaluating that agent without the shield, in the same environment, needs the same selection.
 
     :param policy: anything with SB3's ``predict``.
-    :param keys: the key (or keys) of Dict observations it reads.
+    :param keys: the key (or keys) of Dict observations it reads; ``None``: all of it.
     """
 
-    def __init__(self, policy: NominalPolicy, keys: str | Sequence[str]) -> None:
+    def __init__(self, policy: NominalPolicy, keys: str | Sequence[str] | None = None) -> None:
         if not callable(getattr(policy, "predict", None)):
-            raise TypeError(f"the policy must have SB3's predict(observation, ...); got {type(policy).__name__}")
+            raise TypeError(f"the nominal policy must have SB3's predict(observation, ...); got {type(policy).__name__}")
         self.policy, self.keys = policy, keys
 
     def predict(
@@ -98,8 +98,7 @@ class ShieldedPolicy:
         nominal_keys: str | Sequence[str] | None = None,
         critic_keys: str | Sequence[str] | None = None,
     ) -> None:
-        if not callable(getattr(nominal, "predict", None)):
-            raise TypeError(f"the nominal policy must have SB3's predict(observation, ...); got {type(nominal).__name__}")
+        self.reader = KeyedPolicy(nominal, nominal_keys)  # (checks that it has a predict)
         self.nominal = nominal
         self.nominal_keys = nominal_keys
         self.filter = as_filter(safety, tau, mode, world_model, critic_keys)
@@ -113,8 +112,7 @@ class ShieldedPolicy:
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        own = select_keys(observation, self.nominal_keys, "the nominal policy")
-        nominal_action, state = self.nominal.predict(own, state, episode_start, deterministic)
+        nominal_action, state = self.reader.predict(observation, state, episode_start, deterministic)
         action, self.last_info = self.filter.decide(observation, nominal_action, episode_start)
         intervened = np.atleast_1d(self.last_info["intervened"])
         if self.episode_interventions.shape != intervened.shape:
