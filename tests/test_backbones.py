@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 import torchvision
 from gymnasium import spaces
+from stable_baselines3.common.utils import get_parameters_by_name
 from torch import nn
 
 from sb3_hjsafe.backbones import (
@@ -557,6 +558,21 @@ def test_sb3_normalize_images_is_undone(normalize_images):
     for online, target in zip(q_net.parameters(), model.policy.q_net_target.parameters(), strict=True):
         assert torch.equal(online, target)
     model.predict(TinyImageEnv().observation_space.sample())
+
+
+def test_hard_target_update_leaves_shared_batchnorm_statistics_alone():
+    # SB3 gathers BatchNorm statistics through state_dict(), whose tensors are new objects at every call: a shared
+    # backbone's statistics must be recognised by their memory, or tau=1 zeroes them (running_var 0 blows up).
+    shared = make_backbone("r3m", size="18", image_size=32)
+    online = nn.ModuleDict({"backbone": shared, "head": nn.BatchNorm1d(4)})
+    target = nn.ModuleDict({"backbone": shared, "head": nn.BatchNorm1d(4)})
+    online["head"].running_mean.fill_(2.0)
+    stats = get_parameters_by_name(online, ["running_"])
+    stats_target = get_parameters_by_name(target, ["running_"])
+    before = {k: v.clone() for k, v in shared.state_dict().items()}
+    polyak_update_unshared(stats, stats_target, 1.0)
+    assert all(torch.equal(before[k], v) for k, v in shared.state_dict().items())
+    assert torch.equal(target["head"].running_mean, torch.full((4,), 2.0))  # what is not shared is copied
 
 
 def test_grayscale_frames_are_grey_rgb_and_other_shapes_keep_their_aspect_ratio():

@@ -171,15 +171,20 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+def _same_memory(a: th.Tensor, b: th.Tensor) -> bool:
+    return a.data_ptr() == b.data_ptr() and a.shape == b.shape
+
+
 def polyak_update_unshared(params: Iterable[th.Tensor], target_params: Iterable[th.Tensor], tau: float) -> None:
     """SB3's ``polyak_update``, skipping the tensors that the online and target networks share.
 
     A backbone shared by both networks is its own target: the in-place update would scale it by
-    ``(1 - tau) * (1 + tau)`` each call (zero for ``tau=1``).
+    ``(1 - tau) * (1 + tau)`` each call (zero for ``tau=1``). Sharing is told by memory, not by object: SB3 gathers
+    BatchNorm statistics from ``state_dict()``, whose tensors are new views of the module's buffers at every call.
 
     :param params: parameters (or BatchNorm statistics) of the online network.
     :param target_params: the matching tensors of the target network, in the same order.
     :param tau: the soft update coefficient (1 copies).
     """
-    pairs = [(p, t) for p, t in zip(params, target_params, strict=True) if p is not t]
+    pairs = [(p, t) for p, t in zip(params, target_params, strict=True) if not _same_memory(p, t)]
     polyak_update([p for p, _ in pairs], [t for _, t in pairs], tau)
