@@ -161,6 +161,13 @@ def build_parser() -> argparse.ArgumentParser:
     tc.add_argument("--output", required=True, help="output folder; rerun with the same config to resume")
     tc.add_argument("--backbone", default=None, help="registry backbone, replacing the config's (e.g. r3m, scratch_vit)")
     tc.add_argument("--finetune", action="store_true", default=None, help="train the backbone with the classifier")
+    tc.add_argument(
+        "--finetune-blocks",
+        type=int,
+        default=None,
+        metavar="K",
+        help="train only the backbone's last K blocks with the classifier (implies --finetune)",
+    )
     tc.add_argument("--device", default="cpu")
     tc.add_argument(
         "--hyperparams",
@@ -391,8 +398,8 @@ def _train_classifier(args: argparse.Namespace) -> int:
         args.config,
         args.output,
         backbone=args.backbone,
-        finetune=args.finetune,
-        overrides=dict(args.hyperparams),
+        finetune=True if args.finetune_blocks is not None else args.finetune,
+        overrides={**dict(args.hyperparams), **({"finetune_blocks": args.finetune_blocks} if args.finetune_blocks else {})},
         device=args.device,
     )
     print(f"saved {run.path}")

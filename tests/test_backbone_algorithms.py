@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_hjsafe import HJDDPG, HJDQN, SafetyShieldWrapper
 from sb3_hjsafe.backbones import Backbone, LatentExtractor, make_backbone
-from sb3_hjsafe.common.buffers import MarginDictReplayBuffer
+from sb3_hjsafe.common.compact_buffers import CompactMarginDictReplayBuffer
 from sb3_hjsafe.wrappers.latent import LatentVecEnv
 
 IMAGE = 32
@@ -141,17 +141,20 @@ def test_buffer_holds_latents_of_the_visited_states_not_images(proprio):
     model = make(HJDQN, env_id, proprio=True, learning_starts=1000)
     model.learn(40)
     buffer = model.replay_buffer
-    assert isinstance(buffer, MarginDictReplayBuffer)
+    # Latents are stored once per transition (the next observation is the following one's, see compact_buffers).
+    assert isinstance(buffer, CompactMarginDictReplayBuffer)
     n = buffer.pos
-    for stored in (buffer.observations, buffer.next_observations):
-        assert stored["image"].dtype == np.float16 and stored["image"].shape == (250, 2, 1, 16)
-        assert not any(array.dtype == np.uint8 for array in stored.values())
-        draw = gym.make(env_id, image_size=IMAGE).unwrapped.render_state
-        states = stored["proprio"][:n].reshape(-1, 3)
-        images = np.stack([draw(*s) for s in states]).transpose(0, 3, 1, 2)
-        with th.no_grad():
-            latents = model.backbone(th.as_tensor(images)).numpy()
-        np.testing.assert_allclose(stored["image"][:n].reshape(-1, 1, 16), latents, atol=3e-3)
+    stored = buffer.observations
+    assert stored["image"].dtype == np.float16 and stored["image"].shape == (250, 2, 1, 16)
+    assert not any(array.dtype == np.uint8 for array in stored.values())
+    assert buffer.next_observations["image"].nbytes == 0
+    assert buffer.sample(8).next_observations["image"].dtype == th.float16
+    draw = gym.make(env_id, image_size=IMAGE).unwrapped.render_state
+    states = stored["proprio"][:n].reshape(-1, 3)
+    images = np.stack([draw(*s) for s in states]).transpose(0, 3, 1, 2)
+    with th.no_grad():
+        latents = model.backbone(th.as_tensor(images)).numpy()
+    np.testing.assert_allclose(stored["image"][:n].reshape(-1, 1, 16), latents, atol=3e-3)
     if not proprio:
         image_model = make(HJDQN, env_id, latent_dtype="float32")
         assert image_model.replay_buffer.observations.dtype == np.float32

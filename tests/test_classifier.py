@@ -543,9 +543,9 @@ def test_hjdqn_on_the_classifiers_frozen_backbone_stores_its_margins(tmp_path):
     latents = buffer.observations[:n].reshape(-1, *buffer.observations.shape[2:])
     h = classifier.head.predict_margin(latents).reshape(n, 2)
     np.testing.assert_allclose(buffer.margins[:n], h, rtol=1e-5, atol=1e-6)  # h(z) of the latents the HJ model stored
-    next_latents = buffer.next_observations[:n].reshape(-1, *buffer.observations.shape[2:])
-    next_h = classifier.head.predict_margin(next_latents).reshape(n, 2)
-    np.testing.assert_allclose(buffer.next_margins[:n], next_h, rtol=1e-5, atol=1e-6)
+    sample = buffer.sample(32)  # next latents are not stored apart from the latents (compact_buffers)
+    next_h = classifier.head.predict_margin(sample.next_observations.numpy())
+    np.testing.assert_allclose(sample.next_margins.numpy().ravel(), next_h, rtol=1e-5, atol=1e-6)
     assert len(calls) == model.num_timesteps // 2 + 1  # one backbone call per step: the margin reuses the latents
     # the same margins as the classifier on the raw images, up to the float16 rounding of cached latents
     obs = make_vec_env("sb3_hjsafe/DubinsCar-v0", n_envs=1, seed=3, env_kwargs=ENV).reset()

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import abc
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from typing import cast
 
 import torch
@@ -155,12 +156,126 @@ class Backbone(nn.Module, abc.ABC):
         """
         return self.forward_tokens(self.preprocess(images))
 
-    @abc.abstractmethod
     def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        """Run the network on preprocessed images and return tokens ``(B, T, D)``.
+        """Run the network on preprocessed images and return tokens ``(B, T, D)``: embed, every block, finish.
 
         :param x: the output of :meth:`preprocess`.
         """
+        return self.finish(self.run_blocks(self.embed(x), 0, self.n_blocks))
+
+    # ------------------------------------------------------------------ the network as embed -> blocks -> finish
+    # Partial fine-tuning trains the last k blocks and what follows them: the frozen part before them (the trunk)
+    # runs once per observation, its output is stored, and a gradient step runs only the trained top.
+    @abc.abstractmethod
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        """What runs before the first block: patch embedding and position embedding (ViTs), the stem (CNNs).
+
+        :param x: the output of :meth:`preprocess`.
+        """
+
+    @abc.abstractmethod
+    def blocks(self) -> Sequence[nn.Module]:
+        """The blocks partial fine-tuning counts, in order: transformer blocks (ViTs), stages (CNNs)."""
+
+    @abc.abstractmethod
+    def finish(self, hidden: torch.Tensor) -> torch.Tensor:
+        """What runs after the last block (final norm, pooling, projection), returning tokens ``(B, T, D)``.
+
+        :param hidden: the output of the last block.
+        """
+
+    def finish_modules(self) -> list[nn.Module]:
+        """The modules :meth:`finish` runs that hold parameters; they train with any trained block."""
+        return []
+
+    @property
+    def n_blocks(self) -> int:
+        """Number of :meth:`blocks`."""
+        return len(self.blocks())
+
+    def run_blocks(self, hidden: torch.Tensor, start: int, stop: int) -> torch.Tensor:
+        """Run blocks ``start`` to ``stop - 1`` on ``hidden``."""
+        for block in list(self.blocks())[start:stop]:
+            hidden = block(hidden)
+        return hidden
+
+    def check_trainable_blocks(self, trainable_blocks: object) -> int:
+        """Validate a number of trained last blocks: an int from 1 to :attr:`n_blocks`.
+
+        :param trainable_blocks: the requested number.
+        :return: it, as an int.
+        """
+        total = self.n_blocks
+        if isinstance(trainable_blocks, bool) or not isinstance(trainable_blocks, int):
+            raise TypeError(f"finetune_blocks must be an int from 1 to {total}, got {trainable_blocks!r}")
+        if not 1 <= trainable_blocks <= total:
+            raise ValueError(
+                f"finetune_blocks={trainable_blocks} is out of range for {self.cfg.name}, which has {total} blocks: "
+                f"use 1 to {total} (finetune=True without finetune_blocks trains the whole backbone)"
+            )
+        return trainable_blocks
+
+    def forward_trunk(self, images: torch.Tensor, trainable_blocks: int) -> torch.Tensor:
+        """The frozen part's output for raw images: preprocessing, embedding and every block but the last ``k``.
+
+        :param images: raw images ``(B, 3, H, W)``, uint8 or float in [0, 255].
+        :param trainable_blocks: ``k``, the number of last blocks that train.
+        :return: the input of the first trained block (``(B, N, D)`` tokens for ViTs, ``(B, C, H, W)`` maps for CNNs).
+        """
+        k = self.check_trainable_blocks(trainable_blocks)
+        return self.run_blocks(self.embed(self.preprocess(images)), 0, self.n_blocks - k)
+
+    def forward_top(self, hidden: torch.Tensor, trainable_blocks: int) -> torch.Tensor:
+        """The trained part: the last ``k`` blocks and :meth:`finish`, on what :meth:`forward_trunk` returned.
+
+        :param hidden: the trunk's output.
+        :param trainable_blocks: ``k``, the number of last blocks that train.
+        :return: tokens ``(B, T, D)``.
+        """
+        k = self.check_trainable_blocks(trainable_blocks)
+        return self.finish(self.run_blocks(hidden, self.n_blocks - k, self.n_blocks))
+
+    def top_modules(self, trainable_blocks: int) -> list[nn.Module]:
+        """The modules that train with the last ``k`` blocks: those blocks and :meth:`finish_modules`."""
+        k = self.check_trainable_blocks(trainable_blocks)
+        return [*list(self.blocks())[self.n_blocks - k :], *self.finish_modules()]
+
+    def freeze_trunk(self, trainable_blocks: int) -> Backbone:
+        """Freeze everything but the last ``k`` blocks and :meth:`finish_modules` (in place; returns ``self``).
+
+        The frozen modules also stay in eval mode (no dropout, no BatchNorm statistics updates); the trained ones
+        follow ``train()`` / ``eval()`` as usual.
+        """
+        top = self.top_modules(trainable_blocks)
+        self.requires_grad_(False)
+        for module in top:
+            module.requires_grad_(True)
+        self.trunk_eval(trainable_blocks)
+        return self
+
+    def trunk_eval(self, trainable_blocks: int) -> None:
+        """Put the frozen modules (all but :meth:`top_modules`) in eval mode, leaving the trained ones as they are."""
+        top = {id(sub) for module in self.top_modules(trainable_blocks) for sub in module.modules()}
+        for module in self.modules():
+            if id(module) not in top:
+                module.training = False  # not .eval(): that would recurse into the trained modules below it
+
+    def trunk_output_shape(self, trainable_blocks: int) -> tuple[int, ...]:
+        """Shape of :meth:`forward_trunk`'s output for one image at the size this module runs on."""
+        probe = torch.zeros((1, 3, self.image_size, self.image_size), dtype=torch.uint8, device=self.pixel_mean.device)
+        with self.evaluating(), torch.no_grad():
+            return tuple(self.forward_trunk(probe, trainable_blocks).shape[1:])
+
+    @contextmanager
+    def evaluating(self) -> Iterator[Backbone]:
+        """Eval mode inside the block; each module's own mode is restored after it (a frozen trunk stays in eval)."""
+        modes = [(module, module.training) for module in self.modules()]
+        self.eval()
+        try:
+            yield self
+        finally:
+            for module, mode in modes:
+                module.training = mode
 
     def convert_checkpoint(self, state: Mapping[str, torch.Tensor], layout: str) -> dict[str, torch.Tensor]:
         """Turn a state dict of an accepted ``layout`` into the key names and shapes of :attr:`net`.

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import functools
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import cast
 
 import timm
@@ -60,8 +60,18 @@ class EfficientNetBackbone(Backbone):
         super().__init__(cfg, image_size=image_size, resize=resize)
         self.net = cast(EfficientNet, timm.create_model(cfg.arch, pretrained=False, num_classes=0, **cfg.arch_kwargs))
 
-    def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x).unsqueeze(1)
+    # timm's EfficientNet.forward_features and forward_head, split at its stages
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net.bn1(self.net.conv_stem(x))
+
+    def blocks(self) -> Sequence[nn.Module]:
+        return list(self.net.blocks)
+
+    def finish(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.net.forward_head(self.net.bn2(self.net.conv_head(hidden))).unsqueeze(1)
+
+    def finish_modules(self) -> list[nn.Module]:
+        return [self.net.conv_head, self.net.bn2]
 
     def convert_checkpoint(self, state: Mapping[str, torch.Tensor], layout: str) -> dict[str, torch.Tensor]:
         if layout == "efficientnet-pytorch":

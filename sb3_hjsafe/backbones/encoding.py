@@ -52,38 +52,44 @@ def image_space_of(space: spaces.Space, image_key: str = "image") -> spaces.Box:
     return image
 
 
-def latent_space_of(space: spaces.Space, backbone: Backbone, dtype: DTypeLike, image_key: str = "image") -> spaces.Space:
+def latent_space_of(
+    space: spaces.Space, backbone: Backbone, dtype: DTypeLike, image_key: str = "image", trainable_blocks: int = 0
+) -> spaces.Space:
     """The observation space with the image replaced by the backbone's tokens ``Box(-inf, inf, (T, D), dtype)``.
 
     :param space: the raw observation space (a Box image, or a Dict holding ``image_key``).
     :param backbone: a registry backbone (``.n_tokens()``, ``.embed_dim``).
     :param dtype: ``"float16"`` or ``"float32"``.
     :param image_key: key of the image in Dict spaces.
+    :param trainable_blocks: with ``k > 0``, the image is replaced by the output of the frozen trunk before the
+        last ``k`` blocks (:meth:`~sb3_hjsafe.backbones.base.Backbone.forward_trunk`) instead.
     """
     image_space_of(space, image_key)
     if backbone.embed_dim is None:
         raise ValueError(f"backbone {backbone.cfg.name} does not know its embedding size (embed_dim=None)")
-    tokens = spaces.Box(-np.inf, np.inf, (backbone.n_tokens(), backbone.embed_dim), dtype=np.dtype(dtype))
+    shape = backbone.trunk_output_shape(trainable_blocks) if trainable_blocks else (backbone.n_tokens(), backbone.embed_dim)
+    tokens = spaces.Box(-np.inf, np.inf, shape, dtype=np.dtype(dtype))
     if isinstance(space, spaces.Dict):
         return spaces.Dict({key: tokens if key == image_key else sub for key, sub in space.spaces.items()})
     return tokens
 
 
-def encode_images(backbone: Backbone, images: np.ndarray, dtype: DTypeLike) -> np.ndarray:
+def encode_images(backbone: Backbone, images: np.ndarray, dtype: DTypeLike, trainable_blocks: int = 0) -> np.ndarray:
     """Tokens ``(B, T, D)`` of a batch of raw images ``(B, 3, H, W)`` (uint8), in ``dtype``, without autograd.
 
-    :param backbone: a frozen registry backbone.
+    :param backbone: a frozen registry backbone (with ``trainable_blocks``: one whose trunk is frozen).
     :param images: the images.
     :param dtype: the dtype of the returned latents (``"float16"`` or ``"float32"``).
+    :param trainable_blocks: with ``k > 0``, the frozen trunk's output before the last ``k`` blocks instead.
     """
-    if backbone.training:
-        backbone.eval()  # a frozen backbone encodes in eval mode: no dropout, no BatchNorm statistics updates
     device, parts = next(iter(backbone.parameters()), torch.empty(0)).device, []
-    # Overflow in the cast to float16 is reported below, with what to do about it.
-    with torch.inference_mode(), np.errstate(over="ignore"):
+    # Overflow in the cast to float16 is reported below, with what to do about it. The frozen part encodes in eval
+    # mode (no dropout, no BatchNorm statistics updates); trained blocks keep their mode.
+    with backbone.evaluating(), torch.inference_mode(), np.errstate(over="ignore"):
         for start in range(0, len(images), ENCODE_BATCH):
             batch = torch.as_tensor(np.ascontiguousarray(images[start : start + ENCODE_BATCH]), device=device)
-            parts.append(backbone(batch).float().cpu().numpy().astype(dtype, copy=False))
+            out = backbone.forward_trunk(batch, trainable_blocks) if trainable_blocks else backbone(batch)
+            parts.append(out.float().cpu().numpy().astype(dtype, copy=False))
     latents = np.concatenate(parts) if len(parts) != 1 else parts[0]
     if not np.all(np.isfinite(latents)):
         hint = " (they overflow float16: use latent_dtype='float32')" if np.dtype(dtype) == np.float16 else ""
@@ -91,7 +97,9 @@ def encode_images(backbone: Backbone, images: np.ndarray, dtype: DTypeLike) -> n
     return latents
 
 
-def float16_error(backbone: Backbone, image_shape: tuple[int, ...], seed: int = 0) -> dict[str, float]:
+def float16_error(
+    backbone: Backbone, image_shape: tuple[int, ...], seed: int = 0, trainable_blocks: int = 0
+) -> dict[str, float]:
     """How much storing the backbone's latents in float16 changes them, on probe images.
 
     The probes are uniform noise, flat grey levels and smooth gradients, so that no environment needs resetting.
@@ -99,6 +107,7 @@ def float16_error(backbone: Backbone, image_shape: tuple[int, ...], seed: int = 
     :param backbone: a frozen registry backbone.
     :param image_shape: the raw image shape ``(C, H, W)`` (RGB or grayscale).
     :param seed: seed of the noise images.
+    :param trainable_blocks: measure the trunk's output before the last ``k`` blocks (see :func:`encode_images`).
     :return: ``max_abs_error``, ``std`` and ``max_abs`` of the latents, and ``relative_error`` (max error / std).
     """
     channels, height, width = image_shape
@@ -107,7 +116,8 @@ def float16_error(backbone: Backbone, image_shape: tuple[int, ...], seed: int = 
     columns = np.linspace(0, 255, width, dtype=np.float32)[None, None, :] * np.ones((channels, height, 1), np.float32)
     rows = np.linspace(0, 255, height, dtype=np.float32)[None, :, None] * np.ones((channels, 1, width), np.float32)
     gradients = np.stack([columns, 255 - columns, rows, 255 - rows]).astype(np.uint8)
-    latents = encode_images(backbone, np.concatenate([noise, grey, gradients]), np.float32).astype(np.float64)
+    probes = np.concatenate([noise, grey, gradients])
+    latents = encode_images(backbone, probes, np.float32, trainable_blocks).astype(np.float64)
     with np.errstate(over="ignore"):
         error = np.abs(latents - latents.astype(np.float16).astype(np.float64))
     std = float(latents.std())
@@ -120,17 +130,20 @@ def float16_error(backbone: Backbone, image_shape: tuple[int, ...], seed: int = 
     }
 
 
-def resolve_latent_dtype(requested: str, backbone: Backbone, image_shape: tuple[int, ...]) -> tuple[str, dict[str, float]]:
+def resolve_latent_dtype(
+    requested: str, backbone: Backbone, image_shape: tuple[int, ...], trainable_blocks: int = 0
+) -> tuple[str, dict[str, float]]:
     """The dtype latents are stored in: ``requested``, or for ``"auto"`` float16 where it is lossless enough.
 
     :param requested: one of :data:`LATENT_DTYPES`.
     :param backbone: the frozen backbone.
     :param image_shape: the raw image shape ``(3, H, W)``.
+    :param trainable_blocks: the latents are the trunk's output before the last ``k`` blocks.
     :return: ``"float16"`` or ``"float32"``, and the measured float16 error (see :func:`float16_error`).
     """
     if requested not in LATENT_DTYPES:
         raise ValueError(f"latent_dtype must be one of {LATENT_DTYPES}, got {requested!r}")
-    error = float16_error(backbone, image_shape)
+    error = float16_error(backbone, image_shape, trainable_blocks=trainable_blocks)
     if requested != "auto":
         return requested, error
     return ("float16" if error["relative_error"] <= FP16_TOLERANCE else "float32"), error
@@ -155,6 +168,8 @@ class LatentEncoder:
     :param latent_dtype: ``"float16"`` or ``"float32"`` (:meth:`resolved` measures ``"auto"``).
     :param image_key: key of the image in Dict observations.
     :param proprio_key: key of the proprioception in Dict observations (absent keys are fine: then there is none).
+    :param trainable_blocks: partial fine-tuning: the latent is the output of the frozen trunk before the last
+        ``k`` blocks, which train (they and what follows them are left unfrozen); ``0``: the whole backbone is frozen.
     """
 
     def __init__(
@@ -164,17 +179,22 @@ class LatentEncoder:
         latent_dtype: str = "float16",
         image_key: str = "image",
         proprio_key: str = "proprio",
+        trainable_blocks: int = 0,
     ) -> None:
         if not isinstance(backbone, Backbone):
             raise TypeError(f"a LatentEncoder needs a sb3_hjsafe.backbones.Backbone, got {type(backbone).__name__}")
         if latent_dtype not in ("float16", "float32"):
             raise ValueError(f"latent_dtype must be 'float16' or 'float32' (resolve 'auto' first), got {latent_dtype!r}")
-        self.backbone = backbone.requires_grad_(False).eval()
+        if trainable_blocks:
+            self.backbone = backbone.freeze_trunk(trainable_blocks)
+        else:
+            self.backbone = backbone.requires_grad_(False).eval()
+        self.trainable_blocks = trainable_blocks
         self.raw_space = raw_space
         self.image_key, self.proprio_key = image_key, proprio_key
         self.image_space = image_space_of(raw_space, image_key)
         self.latent_dtype = np.dtype(latent_dtype)
-        self.latent_space = latent_space_of(raw_space, backbone, latent_dtype, image_key)
+        self.latent_space = latent_space_of(raw_space, backbone, latent_dtype, image_key, trainable_blocks)
 
     @classmethod
     def resolved(
@@ -184,13 +204,15 @@ class LatentEncoder:
         latent_dtype: str = "auto",
         image_key: str = "image",
         proprio_key: str = "proprio",
+        trainable_blocks: int = 0,
     ) -> tuple[LatentEncoder, dict[str, float]]:
         """An encoder whose dtype is ``latent_dtype``, ``"auto"`` resolved by :func:`resolve_latent_dtype`.
 
         :return: the encoder and the measured float16 error.
         """
-        dtype, error = resolve_latent_dtype(latent_dtype, backbone, image_space_of(raw_space, image_key).shape)
-        return cls(backbone, raw_space, dtype, image_key, proprio_key), error
+        shape = image_space_of(raw_space, image_key).shape
+        dtype, error = resolve_latent_dtype(latent_dtype, backbone, shape, trainable_blocks)
+        return cls(backbone, raw_space, dtype, image_key, proprio_key, trainable_blocks), error
 
     @property
     def has_proprio(self) -> bool:
@@ -219,7 +241,7 @@ class LatentEncoder:
 
     def tokens_of_images(self, images: np.ndarray) -> np.ndarray:
         """Tokens ``(B, T, D)`` in the latent dtype of a batch of channel-first uint8 images ``(B, 3, H, W)``."""
-        return encode_images(self.backbone, images, self.latent_dtype)
+        return encode_images(self.backbone, images, self.latent_dtype, self.trainable_blocks)
 
     # ------------------------------------------------------------------ parts of an observation
     def images(self, observation: Any) -> np.ndarray:

@@ -163,11 +163,19 @@ class LatentExtractor(BaseFeaturesExtractor):
     image. This extractor pools them and fuses the proprioception exactly as :class:`BackboneExtractor` does, so
     a gradient step never runs the backbone.
 
+    With partial fine-tuning (``backbone`` and ``trainable_blocks=k``), the cached latents are the output of the
+    backbone's frozen trunk (:meth:`~sb3_hjsafe.backbones.base.Backbone.forward_trunk`), and this extractor runs
+    the trained last ``k`` blocks and the backbone's finish on them before pooling: a gradient step runs only
+    those blocks. As with :class:`BackboneExtractor`, pass one module to every network that shares it.
+
     >>> from gymnasium import spaces
     >>> LatentExtractor(spaces.Box(-float("inf"), float("inf"), (4, 32), dtype="float16"), pool="mean").features_dim
     32
 
-    :param observation_space: tokens ``Box(-inf, inf, (T, D))``, or a ``Dict`` of them and a 1-D proprio ``Box``.
+    :param observation_space: tokens ``Box(-inf, inf, (T, D))`` (with ``backbone``: the trunk's outputs), or a
+        ``Dict`` of them and a 1-D proprio ``Box``.
+    :param backbone: partial fine-tuning: the backbone whose last ``trainable_blocks`` blocks run here.
+    :param trainable_blocks: the number of last blocks of ``backbone`` that train (with ``backbone`` only).
     :param pool: ``"flatten"`` or ``"mean"`` over tokens.
     :param image_key: key of the tokens in Dict observations.
     :param proprio_key: key of the proprioception in Dict observations.
@@ -180,6 +188,8 @@ class LatentExtractor(BaseFeaturesExtractor):
         self,
         observation_space: spaces.Space,
         *,
+        backbone: Backbone | None = None,
+        trainable_blocks: int = 0,
         pool: str = "flatten",
         image_key: str = "image",
         proprio_key: str = "proprio",
@@ -188,6 +198,11 @@ class LatentExtractor(BaseFeaturesExtractor):
         proprio_fusion: str = "concat",
     ) -> None:
         _check_head_options(pool, proprio_fusion)
+        if (backbone is None) != (trainable_blocks == 0):
+            raise ValueError(
+                "partial fine-tuning needs both backbone= (the shared module) and trainable_blocks >= 1; "
+                f"got backbone={type(backbone).__name__} and trainable_blocks={trainable_blocks!r}"
+            )
         proprio_space: spaces.Box | None = None
         tokens_space = observation_space
         if isinstance(observation_space, spaces.Dict):
@@ -203,17 +218,40 @@ class LatentExtractor(BaseFeaturesExtractor):
                 if not (isinstance(proprio, spaces.Box) and len(proprio.shape) == 1):
                     raise TypeError(f"proprioception {proprio_key!r} must be a 1-D Box, got {proprio}")
                 proprio_space = proprio
-        if not (isinstance(tokens_space, spaces.Box) and len(tokens_space.shape) == 2):
+        if backbone is not None:
+            trunk_shape = backbone.trunk_output_shape(backbone.check_trainable_blocks(trainable_blocks))
+            if not (isinstance(tokens_space, spaces.Box) and tokens_space.shape == trunk_shape):
+                raise ValueError(
+                    f"the latents {tokens_space} are not the output {trunk_shape} of {backbone.cfg.name}'s trunk "
+                    f"before its last {trainable_blocks} blocks"
+                )
+            assert backbone.embed_dim is not None  # checked by every Backbone user before
+            n_tokens, embed_dim = backbone.n_tokens(), backbone.embed_dim
+        elif not (isinstance(tokens_space, spaces.Box) and len(tokens_space.shape) == 2):
             raise TypeError(f"LatentExtractor needs backbone tokens, a Box of shape (T, D), got {tokens_space}")
-        n_tokens, embed_dim = tokens_space.shape
+        else:
+            n_tokens, embed_dim = tokens_space.shape
         super().__init__(
             observation_space, _features_dim(n_tokens, embed_dim, proprio_space, proprio_dim, pool, proprio_fusion)
         )
         self.pool, self.image_key, self.proprio_key, self.proprio_fusion = pool, image_key, proprio_key, proprio_fusion
+        self.backbone, self.trainable_blocks = backbone, trainable_blocks
         self.proprio_encoder = _proprio_encoder(proprio_space, proprio_hidden, proprio_dim)
+
+    def train(self, mode: bool = True) -> LatentExtractor:
+        """Set training mode; the frozen trunk of a partially fine-tuned backbone stays in eval mode.
+
+        :param mode: training (``True``) or evaluation mode.
+        """
+        super().train(mode)
+        if self.backbone is not None:
+            self.backbone.trunk_eval(self.trainable_blocks)
+        return self
 
     def forward(self, observations: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
         tokens = observations[self.image_key] if isinstance(observations, dict) else observations
+        if self.backbone is not None:
+            tokens = self.backbone.forward_top(tokens.float(), self.trainable_blocks)
         proprio = None
         if self.proprio_encoder is not None:
             assert isinstance(observations, dict)  # the space had a proprio key

@@ -51,9 +51,8 @@ class R3MBackbone(ResNetBackbone):
         self.register_buffer("r3m_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("r3m_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
-    def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        x = (x / 255.0 - self.r3m_mean) / self.r3m_std
-        return self.net(x).unsqueeze(1)
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        return super().embed((x / 255.0 - self.r3m_mean) / self.r3m_std)
 
     def convert_checkpoint(self, state: Mapping[str, torch.Tensor], layout: str) -> dict[str, torch.Tensor]:
         if layout == "r3m":

@@ -6,7 +6,7 @@ The embedding is the global-average-pooled output of the last stage, ``(B, 1, 20
 from __future__ import annotations
 
 import functools
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import torch
 import torchvision
@@ -28,14 +28,22 @@ class ResNetBackbone(Backbone):
     """
 
     accepted_layouts: tuple[str, ...] = ("torchvision-resnet",)
+    net: torchvision.models.ResNet
 
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__(cfg, image_size=image_size, resize=resize)
         self.net = getattr(torchvision.models, cfg.arch)(weights=None)
         self.net.fc = nn.Identity()
 
-    def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x).unsqueeze(1)
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        net = self.net
+        return net.maxpool(net.relu(net.bn1(net.conv1(x))))
+
+    def blocks(self) -> Sequence[nn.Module]:
+        return [self.net.layer1, self.net.layer2, self.net.layer3, self.net.layer4]
+
+    def finish(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.net.fc(torch.flatten(self.net.avgpool(hidden), 1)).unsqueeze(1)
 
     def convert_checkpoint(self, state: Mapping[str, torch.Tensor], layout: str) -> dict[str, torch.Tensor]:
         # The ImageNet classifier is not part of the representation.

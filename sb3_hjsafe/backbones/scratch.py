@@ -12,18 +12,16 @@ import functools
 from collections.abc import Mapping, Sequence
 from typing import TypedDict, cast
 
-import timm
 import torch
-from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
 from sb3_hjsafe.backbones.base import Backbone
 from sb3_hjsafe.backbones.registry import BackboneCfg, TokenLayout, ValueRange, get_backbone_cfg, register_backbone
-from sb3_hjsafe.backbones.vit_utils import fit_pos_embed
+from sb3_hjsafe.backbones.vit_utils import TimmViTBackbone, fit_pos_embed
 from sb3_hjsafe.backbones.weights import build_backbone
 
 
-class ScratchViTBackbone(Backbone):
+class ScratchViTBackbone(TimmViTBackbone):
     """Small randomly initialised ViT/8 returning its CLS token after the final norm.
 
     :param cfg: configuration (``scratch_vit`` at one size).
@@ -32,17 +30,6 @@ class ScratchViTBackbone(Backbone):
     """
 
     accepted_layouts = ("timm-vit",)
-    net: VisionTransformer
-
-    def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
-        super().__init__(cfg, image_size=image_size, resize=resize)
-        self.net = cast(
-            VisionTransformer,
-            timm.create_model(cfg.arch, pretrained=False, img_size=self.image_size, num_classes=0, **cfg.arch_kwargs),
-        )
-
-    def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net.forward_features(x)[:, :1]
 
     def convert_checkpoint(self, state: Mapping[str, torch.Tensor], layout: str) -> dict[str, torch.Tensor]:
         state = dict(state)
@@ -83,12 +70,25 @@ class ScratchCNNBackbone(Backbone):
     :param resize: resize inputs of another size (otherwise they raise).
     """
 
+    net: SmallCNN
+
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__(cfg, image_size=image_size, resize=resize)
         self.net = SmallCNN(self.image_size, cfg.arch_kwargs["channels"], cast(int, cfg.embed_dim))  # set for both sizes
 
-    def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x).unsqueeze(1)
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        return x
+
+    def blocks(self) -> Sequence[nn.Module]:
+        # a block is one convolution and its ReLU (they sit side by side in ``convs``, whose keys checkpoints use)
+        layers = list(self.net.convs)
+        return [nn.Sequential(conv, relu) for conv, relu in zip(layers[::2], layers[1::2], strict=True)]
+
+    def finish(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.net.proj(hidden).unsqueeze(1)
+
+    def finish_modules(self) -> list[nn.Module]:
+        return [self.net.proj]
 
 
 def scratch_vit(

@@ -54,6 +54,7 @@ class BackboneSpec(Mapping):
     :param sha256: checksum of its weights (:func:`~sb3_hjsafe.backbones.weights.state_sha256`).
     :param latent_dtype: dtype its cached latents are stored in (frozen HJ backbones; ``None`` elsewhere).
     :param float16_error: the float16 rounding error measured when ``latent_dtype`` was chosen.
+    :param finetune_blocks: partial fine-tuning: the number of last blocks that train (``None``: all or none).
     """
 
     name: str
@@ -68,6 +69,7 @@ class BackboneSpec(Mapping):
     sha256: str
     latent_dtype: str | None = None
     float16_error: dict[str, float] | None = None
+    finetune_blocks: int | None = None
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -143,6 +145,8 @@ class BackboneSpec(Mapping):
     def describe(self) -> str:
         """One line for error messages: mode, name, size, image size and weights."""
         mode = "fine-tuned" if self.finetune else "frozen"
+        if self.finetune_blocks is not None:
+            mode = f"partially fine-tuned (last {self.finetune_blocks} blocks)"
         return f"{mode} {self.name} (size {self.size!r}, {self.image_size} px, weights: {self.weights})"
 
     def differences(self, other: Mapping[str, Any], weights: bool, fields: tuple[str, ...] = IDENTITY_FIELDS) -> list[str]:

@@ -12,20 +12,17 @@ import functools
 from collections.abc import Callable, Mapping
 from typing import Literal, TypedDict, cast
 
-import timm
 import torch
-from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
-from sb3_hjsafe.backbones.base import Backbone
 from sb3_hjsafe.backbones.registry import BackboneCfg, TokenLayout, WeightSource, get_backbone_cfg, register_backbone
-from sb3_hjsafe.backbones.vit_utils import check_vit_size, fit_pos_embed
+from sb3_hjsafe.backbones.vit_utils import TimmViTBackbone, check_vit_size, fit_pos_embed
 from sb3_hjsafe.backbones.weights import build_backbone
 
 _LICENCE = "CC-BY-NC-4.0"
 
 
-class VC1Backbone(Backbone):
+class VC1Backbone(TimmViTBackbone):
     """VC-1 ViT/16 returning its CLS token after the final norm.
 
     :param cfg: configuration (``vc1`` at one size).
@@ -34,17 +31,6 @@ class VC1Backbone(Backbone):
     """
 
     accepted_layouts = ("timm-vit",)
-    net: VisionTransformer
-
-    def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
-        super().__init__(cfg, image_size=image_size, resize=resize)
-        self.net = cast(
-            VisionTransformer,
-            timm.create_model(cfg.arch, pretrained=False, img_size=self.image_size, num_classes=0, **cfg.arch_kwargs),
-        )
-
-    def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net.forward_features(x)[:, :1]
 
     def convert_checkpoint(self, state: Mapping[str, torch.Tensor], layout: str) -> dict[str, torch.Tensor]:
         # MAE pre-training extras (decoder, mask token) and any classifier head are not part of the encoder.

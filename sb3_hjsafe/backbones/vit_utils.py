@@ -1,15 +1,19 @@
-"""Helpers shared by the ViT backbones: position-embedding resampling and checkpoint size checks."""
+"""What the ViT backbones share: the timm ViT module split into blocks, position-embedding resampling, size checks."""
 
 from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping
-from typing import Literal
+from collections.abc import Mapping, Sequence
+from typing import Literal, cast
 
+import timm
 import torch
 import torch.nn.functional as F
+from timm.models.vision_transformer import VisionTransformer
+from torch import nn
 
+from sb3_hjsafe.backbones.base import Backbone
 from sb3_hjsafe.backbones.registry import BackboneCfg, backbone_sizes, get_backbone_cfg
 
 #: how each implementation resamples a position-embedding grid to another image size:
@@ -75,3 +79,42 @@ def check_vit_size(state: Mapping[str, torch.Tensor], cfg: BackboneCfg, depth: i
         f"checkpoint is a ViT {width} wide with {blocks} blocks, but {cfg.name} size {cfg.size!r} is "
         f"{cfg.embed_dim} wide with {depth} blocks{hint}"
     )
+
+
+class TimmViTBackbone(Backbone):
+    """A timm ``VisionTransformer`` as a registry backbone: the CLS token after the final norm, ``(B, 1, D)``.
+
+    Its :meth:`blocks` are the transformer blocks; :meth:`finish` is the final norm and the token selection
+    (:meth:`select_tokens`, which subclasses returning patch tokens override).
+
+    :param cfg: configuration; ``cfg.arch`` names the timm architecture, ``cfg.arch_kwargs`` its options.
+    :param image_size: side of the square image the ViT runs on (a multiple of the patch size).
+    :param resize: resize inputs of another size (otherwise they raise).
+    """
+
+    net: VisionTransformer
+
+    def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
+        super().__init__(cfg, image_size=image_size, resize=resize)
+        self.net = cast(
+            VisionTransformer,
+            timm.create_model(cfg.arch, pretrained=False, img_size=self.image_size, num_classes=0, **cfg.arch_kwargs),
+        )
+
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        # timm's VisionTransformer.forward_features up to its blocks
+        net = self.net
+        return net.norm_pre(net.patch_drop(net._pos_embed(net.patch_embed(x))))
+
+    def blocks(self) -> Sequence[nn.Module]:
+        return list(self.net.blocks)
+
+    def finish(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.select_tokens(self.net.norm(hidden))
+
+    def finish_modules(self) -> list[nn.Module]:
+        return [self.net.norm]
+
+    def select_tokens(self, tokens: torch.Tensor) -> torch.Tensor:
+        """The output tokens among all of them after the final norm, ``(B, 1 + N, D)``: here the CLS token."""
+        return tokens[:, :1]

@@ -83,13 +83,24 @@ class WMRBackbone(Backbone):
     :param resize: resize inputs of another size (otherwise they raise).
     """
 
+    net: SmallResNet
+
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__(cfg, image_size=image_size, resize=resize)
         kwargs = cfg.arch_kwargs
         self.net = SmallResNet(self.image_size, kwargs["channels"], kwargs["blocks"], int(cfg.embed_dim or 0))
 
-    def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x).unsqueeze(1)
+    def embed(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net.stem(x)
+
+    def blocks(self) -> Sequence[nn.Module]:
+        return list(self.net.stages)
+
+    def finish(self, hidden: torch.Tensor) -> torch.Tensor:
+        return self.net.proj(hidden).unsqueeze(1)
+
+    def finish_modules(self) -> list[nn.Module]:
+        return [self.net.proj]
 
     def convert_checkpoint(self, state: Mapping[str, torch.Tensor], layout: str) -> dict[str, torch.Tensor]:
         # Encoder files hold the whole backbone's state dict ("net.*"); plain state dicts of the network also load.

@@ -29,6 +29,8 @@ class ClassifierConfig:
         ``pretrained``, ``weights``, ...).
     :param finetune: train the backbone with the head (the paper's FT); a random-init backbone such as
         ``scratch_vit`` fine-tuned at ``backbone_lr = learning_rate`` is the paper's Scratch.
+    :param finetune_blocks: with ``finetune``, train only the backbone's last ``k`` blocks (transformer blocks of a
+        ViT, stages of a CNN); the frozen trunk's outputs of every frame are computed once, before the first epoch.
     :param use_proprio: read the dataset's proprioception besides the image: ``True``, ``False`` (the paper on
         Dubins, where the state can be read off the image) or ``"auto"`` (when the dataset has it).
     :param pool: ``"flatten"`` or ``"mean"`` over tokens.
@@ -55,6 +57,7 @@ class ClassifierConfig:
     backbone: str = "dinov2_cls"
     backbone_kwargs: dict[str, Any] = field(default_factory=dict)
     finetune: bool = False
+    finetune_blocks: int | None = None
     use_proprio: bool | str = "auto"
     pool: str = "flatten"
     proprio_dim: int = 16
@@ -80,6 +83,12 @@ class ClassifierConfig:
         _check_type("backbone", self.backbone, str)
         _check_type("backbone_kwargs", self.backbone_kwargs, dict)
         _check_type("finetune", self.finetune, bool)
+        if self.finetune_blocks is not None:
+            _check_count("finetune_blocks", self.finetune_blocks)
+            if not self.finetune:
+                raise ValueError(
+                    f"finetune_blocks={self.finetune_blocks} trains the backbone's last blocks: set finetune: true"
+                )
         if self.use_proprio not in (True, False, "auto"):
             raise ValueError(f"use_proprio must be true, false or 'auto', got {self.use_proprio!r}")
         for name in ("alpha", "gp_lambda", "learning_rate", "backbone_lr"):

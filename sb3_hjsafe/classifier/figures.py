@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_hjsafe.classifier.metrics import backbone_label
 from sb3_hjsafe.common.utils import atomic_path
 
 
@@ -44,7 +45,7 @@ def accuracy_scatter(results: Iterable[Mapping[str, Any]], path: str | Path, tit
             raise ValueError(f"result {index} lacks {missing}")
         points.append(
             (
-                str(result["backbone"]),
+                backbone_label(result),
                 bool(result["finetune"]),
                 float(result["failure_accuracy"]),
                 float(result["non_failure_accuracy"]),

@@ -184,8 +184,20 @@ def _cell(value: float | None, best: bool) -> str:
     return f"**{value:.3f}**" if best else f"{value:.3f}"
 
 
+def backbone_label(result: Mapping[str, Any]) -> str:
+    """A result's backbone as tables and figures name it: ``"dinov2_cls (last 2 blocks)"`` when partially fine-tuned.
+
+    >>> backbone_label({"backbone": "dinov2_cls", "finetune": True, "finetune_blocks": 2})
+    'dinov2_cls (last 2 blocks)'
+    """
+    blocks = result.get("finetune_blocks")
+    return str(result["backbone"]) + (f" (last {blocks} blocks)" if blocks else "")
+
+
 def probe_table(results: Iterable[Mapping[str, Any]]) -> str:
     """The paper's correlation table as markdown: one row per backbone, FT / No FT columns per environment.
+
+    A partially fine-tuned classifier has its own row (:func:`backbone_label`), in the FT columns.
 
     The best correlation of each column is in bold; ``-`` marks a combination without a result (the paper's
     Scratch has no No FT entry).
@@ -207,7 +219,7 @@ def probe_table(results: Iterable[Mapping[str, Any]]) -> str:
         missing = [key for key in ("backbone", "finetune", "correlation") if key not in result]
         if missing:
             raise ValueError(f"result {index} lacks {missing}; each result needs 'backbone', 'finetune' and 'correlation'")
-        backbone, env, finetune = str(result["backbone"]), str(result.get("env", "")), bool(result["finetune"])
+        backbone, env, finetune = backbone_label(result), str(result.get("env", "")), bool(result["finetune"])
         if (backbone, env, finetune) in cells:
             raise ValueError(f"two results for backbone {backbone!r}, env {env!r}, finetune={finetune}")
         cells[(backbone, env, finetune)] = float(result["correlation"])

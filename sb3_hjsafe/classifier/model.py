@@ -52,6 +52,7 @@ OPTION_NAMES = (
     "image_shape",
     "proprio_size",
     "finetune",
+    "finetune_blocks",
     "pool",
     "proprio_dim",
     "proprio_hidden",
@@ -77,6 +78,8 @@ class FailureClassifier(nn.Module):
         Dubins setting: the state can be read off the image).
     :param finetune: train the backbone with the head; ``False`` freezes it (kept in eval mode, run without
         autograd).
+    :param finetune_blocks: with ``finetune=True``, train only the backbone's last ``k`` blocks (and what follows
+        them); the trunk before them is frozen, and training runs it once per frame (see the trainer).
     :param backbone_kwargs: the ``make_backbone`` arguments the backbone was built with (other than its name),
         recorded in its spec.
     :param backbone_weights: description of the backbone's weights for its spec (default: from
@@ -97,6 +100,7 @@ class FailureClassifier(nn.Module):
         *,
         proprio_size: int | None = None,
         finetune: bool = False,
+        finetune_blocks: int | None = None,
         backbone_kwargs: Mapping[str, Any] | None = None,
         backbone_weights: str | None = None,
         pool: str = "flatten",
@@ -112,6 +116,10 @@ class FailureClassifier(nn.Module):
             raise TypeError(f"backbone must be a sb3_hjsafe.backbones.Backbone (make_backbone), got {type(backbone).__name__}")
         if not isinstance(finetune, bool):
             raise TypeError(f"finetune must be True or False, got {type(finetune).__name__} {finetune!r}")
+        if finetune_blocks is not None:
+            if not finetune:
+                raise ValueError(f"finetune_blocks={finetune_blocks!r} trains the backbone's last blocks: set finetune=True")
+            backbone.check_trainable_blocks(finetune_blocks)
         if backbone.embed_dim is None:
             raise ValueError(f"backbone {backbone.cfg.name} does not know its embedding size (embed_dim=None)")
         if proprio_size is not None and (
@@ -124,6 +132,7 @@ class FailureClassifier(nn.Module):
             "image_shape": list(image.shape),
             "proprio_size": proprio_size,
             "finetune": finetune,
+            "finetune_blocks": finetune_blocks,
             "pool": pool,
             "proprio_dim": proprio_dim,
             "proprio_hidden": proprio_hidden,
@@ -132,7 +141,8 @@ class FailureClassifier(nn.Module):
             "image_key": image_key,
             "proprio_key": proprio_key,
         }
-        self.finetune, self.image_key, self.proprio_key = finetune, image_key, proprio_key
+        self.finetune, self.finetune_blocks = finetune, finetune_blocks
+        self.image_key, self.proprio_key = image_key, proprio_key
         self.raw_space: spaces.Space = image
         if proprio_size is not None:
             proprio = spaces.Box(-np.inf, np.inf, (proprio_size,), dtype=np.float32)
@@ -150,11 +160,15 @@ class FailureClassifier(nn.Module):
             proprio_key=proprio_key,
         )
         backbone.requires_grad_(finetune)
-        if not finetune:
+        if finetune_blocks is not None:
+            backbone.freeze_trunk(finetune_blocks)
+        elif not finetune:
             backbone.eval()
         if backbone_kwargs is None and backbone_weights is None:
             backbone_weights = "those of the module passed in (saved with the classifier)"
-        self._spec = BackboneSpec.of(backbone, backbone_kwargs, finetune, backbone_weights)
+        self._spec = BackboneSpec.of(backbone, backbone_kwargs, finetune, backbone_weights).replace(
+            finetune_blocks=finetune_blocks
+        )
         #: a frozen backbone's raw -> latent boundary, the one the HJ models use (``None`` when fine-tuning)
         self.latent_encoder = None if finetune else LatentEncoder(backbone, self.raw_space, "float32", image_key, proprio_key)
         #: the training config it was saved with (filled by :meth:`load`)
@@ -177,6 +191,8 @@ class FailureClassifier(nn.Module):
         super().train(mode)
         if not self.finetune:
             self.backbone.eval()
+        elif self.finetune_blocks is not None:
+            self.backbone.trunk_eval(self.finetune_blocks)
         return self
 
     # ------------------------------------------------------------------ torch interface
@@ -187,6 +203,15 @@ class FailureClassifier(nn.Module):
         """
         with torch.set_grad_enabled(self.finetune and torch.is_grad_enabled()):
             return self.backbone(images).float()
+
+    def encode_trunk_outputs(self, hidden: torch.Tensor) -> torch.Tensor:
+        """Tokens ``(B, T, D)`` (float32) from the frozen trunk's outputs of a partially fine-tuned backbone.
+
+        :param hidden: what ``backbone.forward_trunk(images, finetune_blocks)`` returned (cached, any float dtype).
+        """
+        if self.finetune_blocks is None:
+            raise ValueError("only a classifier with finetune_blocks reads trunk outputs; this one reads images or tokens")
+        return self.backbone.forward_top(hidden.float(), self.finetune_blocks).float()
 
     def latents(self, tokens: torch.Tensor, proprio: torch.Tensor | None = None) -> torch.Tensor | dict[str, torch.Tensor]:
         """The head's input: tokens, or a dict of tokens and proprioception when the classifier reads it.
@@ -307,7 +332,8 @@ class FailureClassifier(nn.Module):
                 f"this package reads {FORMAT_VERSION}"
             )
         options, spec = json.loads(metadata["options"]), BackboneSpec.from_dict(json.loads(metadata["backbone_spec"]))
-        kwargs = {key: options[key] for key in OPTION_NAMES if key not in ("image_shape",)}
+        # files written before an option existed lack it: the constructor's default applies
+        kwargs = {key: options[key] for key in OPTION_NAMES if key != "image_shape" and key in options}
         classifier = cls(
             spec.build(),
             options["image_shape"],

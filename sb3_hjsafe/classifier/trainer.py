@@ -81,7 +81,19 @@ class _Frames:
 def margins_of(
     classifier: FailureClassifier, frames: _Frames, rows: np.ndarray, latents: np.ndarray | None, batch_size: int
 ) -> np.ndarray:
-    """``h`` of the frames ``rows``: from their cached latents with a frozen backbone (``latents``), else their pixels."""
+    """``h`` of the frames ``rows``: from their cached latents with a frozen backbone (``latents``), else their pixels.
+
+    With a partially fine-tuned backbone, ``latents`` are the frozen trunk's outputs: the trained blocks run on them.
+    """
+    if latents is not None and classifier.finetune_blocks is not None:
+        device, parts = classifier.backbone.pixel_mean.device, []
+        with torch.no_grad(), classifier.backbone.evaluating():
+            for start in range(0, len(rows), batch_size):
+                hidden = torch.as_tensor(latents[rows[start : start + batch_size]], device=device)
+                parts.append(classifier.encode_trunk_outputs(hidden).cpu().numpy())
+        tokens = np.concatenate(parts)
+        inputs = tokens if frames.proprio is None else {"image": tokens, "proprio": frames.proprio[rows]}
+        return classifier.latent_margin(inputs, batch_size)
     inputs = frames.inputs(rows, latents)
     if latents is None:
         return classifier.predict_margin(inputs, batch_size)
@@ -185,6 +197,7 @@ def build_classifier(
             image_shape,
             proprio_size=proprio_size,
             finetune=config.finetune,
+            finetune_blocks=config.finetune_blocks,
             backbone_kwargs=config.backbone_kwargs or {"resize": backbone.resize},
             backbone_weights=weights,
             pool=config.pool,
@@ -200,19 +213,22 @@ def encode_frames(
 ) -> np.ndarray:
     """Tokens ``(N, T, D)`` of channel-last frames ``(N, H, W, 3)``, encoded once by a frozen backbone.
 
-    :param classifier: the classifier (its backbone must be frozen).
+    With a partially fine-tuned backbone (``finetune_blocks``), the outputs of its frozen trunk instead.
+
+    :param classifier: the classifier (its backbone must be frozen, or partially fine-tuned).
     :param pixels: uint8 frames.
     :param dtype: ``"float16"`` or ``"float32"``.
     :param batch_size: frames per backbone call.
     :param progress_bar: show a progress bar.
     """
-    if classifier.finetune:
+    blocks = classifier.finetune_blocks or 0
+    if classifier.finetune and not blocks:
         raise ValueError("a fine-tuned backbone changes while it trains: its latents cannot be computed once")
     parts = []
     for start in tqdm(range(0, len(pixels), batch_size), desc="encoding frames", disable=not progress_bar, leave=False):
         chunk = np.ascontiguousarray(pixels[start : start + batch_size].transpose(0, 3, 1, 2))
         try:
-            parts.append(encode_images(classifier.backbone, chunk, dtype))
+            parts.append(encode_images(classifier.backbone, chunk, dtype, blocks))
         except ValueError as error:
             raise ValueError(f"frames {start}..{start + len(chunk) - 1}: {error}") from error
     return np.concatenate(parts)
@@ -320,11 +336,11 @@ def train_classifier(
     resumed = state.epoch if state.epoch > 0 else None
     _write_record(output, cfg, env_id, train_ids, val_ids)
     started = time.perf_counter()
-    latents = None
-    if not cfg.finetune:
+    latents = None  # the frozen backbone's tokens, or the frozen trunk's outputs, of every frame
+    if not cfg.finetune or cfg.finetune_blocks:
         dtype = cfg.latent_dtype
         if dtype == "auto":
-            dtype, _ = resolve_latent_dtype("auto", classifier.backbone, (3, height, width))
+            dtype, _ = resolve_latent_dtype("auto", classifier.backbone, (3, height, width), cfg.finetune_blocks or 0)
         latents = encode_frames(classifier, frames.pixels, dtype, cfg.encode_batch_size, progress_bar)
     encode_seconds = time.perf_counter() - started
     loop = _Loop(classifier, optimizer, cfg, frames, latents, train_rows, val_rows, torch.device(device))
@@ -345,7 +361,8 @@ def train_classifier(
         if writer is not None:
             writer.close()
     best = FailureClassifier.load(output / CLASSIFIER_FILE, device=device)
-    metrics = _final_metrics(best, frames, val_rows, latents, cfg, env_id, state)
+    # A partially fine-tuned classifier is measured on the pixels: its cached trunk outputs are not its latents.
+    metrics = _final_metrics(best, frames, val_rows, None if cfg.finetune else latents, cfg, env_id, state)
     metrics.update(encode_seconds=encode_seconds, n_train_episodes=len(train_ids), n_val_episodes=len(val_ids))
     write_json_atomic(output / METRICS_FILE, metrics)
     write_json_atomic(output / "history.json", state.history)
@@ -393,6 +410,8 @@ class _Loop:
         proprio = None if frames.proprio is None else torch.as_tensor(frames.proprio[rows], device=device)
         if self.latents is not None:
             tokens = torch.as_tensor(self.latents[rows], device=device).float()
+            if self.classifier.finetune_blocks is not None:  # cached trunk outputs: the trained blocks run here
+                tokens = self.classifier.encode_trunk_outputs(tokens)
             return self.classifier.head.features(self.classifier.latents(tokens, proprio))
         images = torch.as_tensor(np.ascontiguousarray(frames.pixels[rows].transpose(0, 3, 1, 2)), device=device)
         return self.classifier.features(images, proprio)
@@ -463,6 +482,7 @@ def _final_metrics(
         "env": env_id,
         "backbone": cfg.backbone,
         "finetune": cfg.finetune,
+        "finetune_blocks": cfg.finetune_blocks,
         **metrics,
         "split": "validation episodes",
         "best_epoch": state.best_epoch,

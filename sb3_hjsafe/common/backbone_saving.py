@@ -131,8 +131,8 @@ class BackboneSaving:
     ) -> SelfBackboneSaving:
         """SB3's ``load``; the backbone is rebuilt from the saved spec and weights, with no download.
 
-        ``backbone`` / ``backbone_kwargs`` / ``finetune`` may be passed to assert what the file must hold: a saved
-        model keeps the backbone it was trained with, so another one is refused.
+        ``backbone`` / ``backbone_kwargs`` / ``finetune`` / ``finetune_blocks`` may be passed to assert what the file
+        must hold: a saved model keeps the backbone it was trained with, so another one is refused.
 
         :param path: the saved model (path or file-like).
         :param env: the environment to run it on (raw observations); ``None`` to only predict.
@@ -142,7 +142,9 @@ class BackboneSaving:
         :param force_reset: reset ``env`` before training.
         :param kwargs: attributes to set on the loaded model.
         """
-        requested = {key: kwargs.pop(key) for key in ("backbone", "backbone_kwargs", "finetune") if key in kwargs}
+        requested = {
+            key: kwargs.pop(key) for key in ("backbone", "backbone_kwargs", "finetune", "finetune_blocks") if key in kwargs
+        }
         try:
             model = super().load(  # type: ignore[misc]
                 path, env, device, custom_objects, print_system_info, force_reset, **kwargs
@@ -173,6 +175,7 @@ class BackboneSaving:
             "size": kwargs.get("size"),
             "image_size": kwargs.get("image_size"),
             "finetune": requested.get("finetune"),
+            "finetune_blocks": requested.get("finetune_blocks"),
         }
         clashes = [
             f"{key}={value!r} (saved: {spec[key]!r})"

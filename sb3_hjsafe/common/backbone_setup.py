@@ -14,6 +14,13 @@
   encode them there; ``latent_q_value``, ``latent_value`` and ``latent_safe_action`` take latents.
   ``model.observation_space`` stays the raw space, as the shield and ``load(path, env)`` expect. A callable
   ``margin`` then receives the latent observations, which is what a latent failure classifier ``h(z)`` needs.
+* **partially fine-tuned** (``finetune=True, finetune_blocks=k``): the last ``k`` blocks of the backbone and what
+  follows them (its final norm or head) train, the trunk before them is frozen. The trunk's output for each
+  observation is computed once, as a frozen backbone's latents are (``LatentVecEnv``, the same
+  :class:`~sb3_hjsafe.backbones.encoding.LatentEncoder` with ``trainable_blocks=k``, float16 where lossless), and
+  the replay buffer stores it; the networks' :class:`~sb3_hjsafe.backbones.LatentExtractor` run the trained
+  blocks on it, so a gradient step runs only the top. The trained blocks learn at ``backbone_lr`` and are
+  saved as a fine-tuned backbone's are (the whole module, once, in the policy's state dict).
 * **fine-tuned** (``finetune=True``): the networks' extractors are
   :class:`~sb3_hjsafe.backbones.BackboneExtractor` around the shared module, the replay buffer keeps the uint8
   images, and the backbone trains through the critic loss only, in its own optimizer parameter group with
@@ -86,9 +93,15 @@ class BackboneMixin(BackboneSaving):
         backbone_kwargs: dict[str, Any] | None,
         backbone_lr: float,
         latent_dtype: str,
+        finetune_blocks: int | None = None,
     ) -> None:
         if not isinstance(finetune, bool):
             raise TypeError(f"finetune must be True or False, got {type(finetune).__name__} {finetune!r}")
+        if finetune_blocks is not None and not finetune:
+            raise ValueError(
+                f"finetune_blocks={finetune_blocks!r} trains the backbone's last blocks: pass finetune=True with it "
+                "(finetune=False freezes the whole backbone)"
+            )
         if isinstance(backbone_lr, bool) or not (isinstance(backbone_lr, int | float) and math.isfinite(backbone_lr)):
             raise TypeError(f"backbone_lr must be a positive finite number, got {backbone_lr!r}")
         if backbone_lr <= 0:
@@ -96,11 +109,13 @@ class BackboneMixin(BackboneSaving):
         if backbone_kwargs is not None and not isinstance(backbone_kwargs, dict):
             raise TypeError(f"backbone_kwargs must be a dict of make_backbone arguments, got {type(backbone_kwargs).__name__}")
         self.finetune = finetune
+        #: partial fine-tuning: the number of last blocks that train (``None``: all of a fine-tuned backbone)
+        self.finetune_blocks = finetune_blocks
         self.backbone_lr = float(backbone_lr)
         self.latent_dtype = latent_dtype
         self.backbone: Backbone | None = None
         self.backbone_spec: BackboneSpec | None = None
-        #: the raw -> latent boundary of a frozen backbone (``None`` with a fine-tuned backbone or none)
+        #: the raw -> latent boundary of a frozen or partially fine-tuned backbone (``None`` otherwise)
         self.latent_encoder: LatentEncoder | None = None
         if backbone is None:
             if finetune or backbone_kwargs:
@@ -112,7 +127,7 @@ class BackboneMixin(BackboneSaving):
             return
         from sb3_hjsafe.backbones import Backbone, make_backbone
         from sb3_hjsafe.backbones.encoding import LATENT_DTYPES
-        from sb3_hjsafe.backbones.spec import RANDOM_WEIGHTS, BackboneSpec
+        from sb3_hjsafe.backbones.spec import BackboneSpec
 
         if latent_dtype not in LATENT_DTYPES:
             raise ValueError(f"latent_dtype must be one of {LATENT_DTYPES}, got {latent_dtype!r}")
@@ -131,21 +146,37 @@ class BackboneMixin(BackboneSaving):
         else:
             raise TypeError(f"backbone must be a registry name, a Backbone module or None, got {type(backbone).__name__}")
         spec = BackboneSpec.of(module, kwargs, finetune, weights)  # also refuses a module that is not a Backbone
-        if not finetune:
+        self.backbone = cast("Backbone", module)
+        self.backbone_spec = self._freeze_as_asked(self.backbone, spec, finetune_blocks)
+
+    def _freeze_as_asked(self, module: Backbone, spec: BackboneSpec, finetune_blocks: int | None) -> BackboneSpec:
+        """Freeze all, none or the trunk of a new model's backbone; warn where frozen weights are random."""
+        from sb3_hjsafe.backbones.spec import RANDOM_WEIGHTS
+
+        finetune = spec.finetune
+        if finetune and not any(p.requires_grad for p in module.parameters()):
+            raise ValueError("finetune=True, but the backbone module passed in is frozen (requires_grad_(False))")
+        if finetune_blocks is not None:
+            module.check_trainable_blocks(finetune_blocks)
+            module.freeze_trunk(finetune_blocks)
+            spec = spec.replace(finetune_blocks=finetune_blocks)
+        elif not finetune:
             module.requires_grad_(False)
             module.eval()
-        elif not any(p.requires_grad for p in module.parameters()):
-            raise ValueError("finetune=True, but the backbone module passed in is frozen (requires_grad_(False))")
-        if not finetune and spec.weights == RANDOM_WEIGHTS:
+        if (not finetune or finetune_blocks is not None) and spec.weights == RANDOM_WEIGHTS:
+            frozen = "frozen" if not finetune else f"frozen but for its last {finetune_blocks} of {module.n_blocks} blocks,"
             warnings.warn(
-                f"backbone={spec.name!r} is frozen with random weights: its features never learn. Pass finetune=True "
-                "to train it with the critic (the paper's Scratch), or pretrained weights in backbone_kwargs "
-                "(pretrained=True, weights=...)",
+                f"backbone={spec.name!r} is {frozen} with random weights: its frozen features never learn. Pass "
+                "finetune=True (without finetune_blocks) to train it with the critic (the paper's Scratch), or "
+                "pretrained weights in backbone_kwargs (pretrained=True, weights=...)",
                 UserWarning,
-                stacklevel=3,
+                stacklevel=4,
             )
-        self.backbone = cast("Backbone", module)
-        self.backbone_spec = spec
+        return spec
+
+    def _caches_latents(self) -> bool:
+        """Whether the replay buffer stores latents (a frozen backbone's, or a partially fine-tuned one's trunk's)."""
+        return self.backbone_spec is not None and (not self.finetune or bool(self.finetune_blocks))
 
     @property
     def latent_observation_space(self) -> spaces.Space | None:
@@ -171,15 +202,11 @@ class BackboneMixin(BackboneSaving):
     def _probe_backbone(self, image_space: spaces.Box) -> None:
         """Run the backbone on one image of the env's size: a size it refuses is reported now, not mid-training."""
         assert self.backbone is not None
-        was_training = self.backbone.training
-        self.backbone.eval()
         try:
-            with th.no_grad():
+            with self.backbone.evaluating(), th.no_grad():
                 self.backbone(th.zeros((1, *image_space.shape), dtype=th.uint8, device=self.device))
         except ValueError as error:
             raise ValueError(f"the env's images {image_space.shape} do not suit the backbone: {error}") from error
-        finally:
-            self.backbone.train(was_training)
 
     @contextmanager
     def _backbone_setup(self) -> Iterator[None]:
@@ -199,9 +226,13 @@ class BackboneMixin(BackboneSaving):
 
         spec = self.backbone_spec = BackboneSpec.from_dict(self.backbone_spec)  # a loaded model's data holds a dict
         backbone = self.backbone
+        blocks = self.finetune_blocks or 0
         if backbone is None:  # loading: the saved file supplies the weights, nothing is fetched
             backbone = spec.build()
-            backbone.requires_grad_(self.finetune).train(self.finetune)
+            if blocks:
+                backbone.freeze_trunk(blocks)
+            else:
+                backbone.requires_grad_(self.finetune).train(self.finetune)
             self.backbone = backbone
         backbone.to(self.device)
         options = self._extractor_options()
@@ -210,7 +241,7 @@ class BackboneMixin(BackboneSaving):
         image_space = image_space_of(raw_space, image_key)
         self._probe_backbone(image_space)
         policy_kwargs = self.policy_kwargs
-        if self.finetune:
+        if self.finetune and not blocks:
             # The buffer keeps uint8 images; SB3 only casts sampled batches to float, which the backbone reads as
             # pixels in [0, 255] (normalize_images=False spares dividing by 255 and multiplying back).
             normalize = policy_kwargs.get("normalize_images", False)
@@ -218,14 +249,18 @@ class BackboneMixin(BackboneSaving):
             injected = {"features_extractor_class": BackboneExtractor, "normalize_images": normalize}
             policy_space = raw_space
         else:
+            # Frozen, or partially: the latents are the outputs of the whole backbone, or of its frozen trunk.
             if spec.latent_dtype is None:  # a new model measures the dtype; a loaded one keeps the saved one
-                encoder, error = LatentEncoder.resolved(backbone, raw_space, self.latent_dtype, image_key, proprio_key)
+                encoder, error = LatentEncoder.resolved(
+                    backbone, raw_space, self.latent_dtype, image_key, proprio_key, trainable_blocks=blocks
+                )
                 spec = self.backbone_spec = spec.replace(latent_dtype=str(encoder.latent_dtype), float16_error=error)
             else:
-                encoder = LatentEncoder(backbone, raw_space, str(spec.latent_dtype), image_key, proprio_key)
+                encoder = LatentEncoder(backbone, raw_space, str(spec.latent_dtype), image_key, proprio_key, blocks)
             self.latent_encoder = encoder
             self.latent_dtype = str(encoder.latent_dtype)
-            extractor, injected = options, {"features_extractor_class": LatentExtractor}
+            extractor = {**options, "backbone": backbone, "trainable_blocks": blocks} if blocks else options
+            injected = {"features_extractor_class": LatentExtractor}
             policy_space = self.latent_encoder.latent_space
             if self.env is not None:
                 self.env = self._latent_env(self.env)

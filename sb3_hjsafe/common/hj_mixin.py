@@ -16,7 +16,7 @@ import math
 import pathlib
 from collections.abc import Callable
 from copy import deepcopy
-from typing import Any, ClassVar, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, TypeVar
 
 import cloudpickle
 import numpy as np
@@ -28,6 +28,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_hjsafe.common.buffers import MarginDictReplayBuffer, MarginReplayBuffer, MarginReplayBufferSamples, MarginStorage
+from sb3_hjsafe.common.compact_buffers import CompactMarginDictReplayBuffer, CompactMarginReplayBuffer, CompactStorage
 from sb3_hjsafe.common.margins import (
     CallableMargin,
     MarginFn,
@@ -60,6 +61,10 @@ class HJMixin:
     _last_original_obs: Any
     replay_buffer_kwargs: dict[str, Any]
     logger: Logger
+
+    if TYPE_CHECKING:  # provided by BackboneMixin, the other base of the HJ algorithms
+
+        def _caches_latents(self) -> bool: ...
 
     #: entries the parent algorithm adds to ``policy_kwargs`` when they are missing (DDPG: ``n_critics=1``)
     _policy_kwargs_defaults: ClassVar[dict[str, Any]] = {}
@@ -102,7 +107,10 @@ class HJMixin:
                 )
         if self.replay_buffer_class is None:
             is_dict = isinstance(self.observation_space, spaces.Dict)
-            self.replay_buffer_class = MarginDictReplayBuffer if is_dict else MarginReplayBuffer
+            if self._caches_latents():  # latents are the largest arrays of a run: each is stored once
+                self.replay_buffer_class = CompactMarginDictReplayBuffer if is_dict else CompactMarginReplayBuffer
+            else:
+                self.replay_buffer_class = MarginDictReplayBuffer if is_dict else MarginReplayBuffer
         elif not issubclass(self.replay_buffer_class, MarginStorage):
             raise ValueError(
                 f"replay_buffer_class={self.replay_buffer_class.__name__} does not keep safety margins; use "
@@ -112,6 +120,13 @@ class HJMixin:
             self.gamma = self.gamma_schedule(0)
         if not isinstance(self.margin_source, MarginSource):  # load(custom_objects={"margin_source": None})
             self.margin_source = UnsavedMargin(self.margin_description)
+        if getattr(self, "finetune_blocks", None) and isinstance(self.margin_source, CallableMargin):
+            raise ValueError(
+                f"margin={self.margin_source.name} would receive the outputs of the frozen trunk of a partially "
+                "fine-tuned backbone (finetune_blocks), which are neither the images nor the latents it reads. Give "
+                "the margin through info (margin='info', e.g. a wrapper that writes h into info['margin']), or use a "
+                "frozen or fully fine-tuned backbone"
+            )
         self.margin_source.bind(self)  # a failure classifier checks it was trained on this model's backbone
 
     # ------------------------------------------------------------------ the margin, saved or not
@@ -229,6 +244,8 @@ class HJMixin:
     def _setup_learn(self, *args: Any, **kwargs: Any) -> Any:
         previous_obs = self._last_obs
         result = super()._setup_learn(*args, **kwargs)  # type: ignore[misc]
+        if self._last_obs is not previous_obs and isinstance(self.replay_buffer, CompactStorage):
+            self.replay_buffer.detach_last_transitions()  # the envs were reset: the stored episodes end here
         if self._last_obs is not previous_obs or self._current_margins is None:
             assert self.env is not None  # set by _setup_learn
             # SB3 keeps the original observation beside the normalized one under VecNormalize

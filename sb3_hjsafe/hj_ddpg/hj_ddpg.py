@@ -54,6 +54,9 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
         ``None`` keeps SB3's feature extractors. Head options (``pool``, ``proprio_dim``, ...) go in
         ``policy_kwargs["features_extractor_kwargs"]``; a Dict observation holds ``"image"`` and ``"proprio"``.
     :param finetune: train the backbone (the replay buffer then keeps images); ``False`` freezes it and caches latents.
+    :param finetune_blocks: with ``finetune=True``, train only the backbone's last ``k`` blocks (transformer blocks of
+        a ViT, stages of a CNN) and what follows them; the frozen trunk's outputs are cached in the replay buffer,
+        so a gradient step runs only the trained blocks. ``None`` trains the whole backbone.
     :param backbone_kwargs: arguments of :func:`~sb3_hjsafe.backbones.make_backbone` (``size``, ``image_size``,
         ``pretrained``, ``weights``, ...).
     :param backbone_lr: learning rate of a fine-tuned backbone (the heads use ``learning_rate``); it follows the
@@ -77,13 +80,14 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
         margin_scale: float = 1.0,
         backbone: str | Backbone | None = None,
         finetune: bool = False,
+        finetune_blocks: int | None = None,
         backbone_kwargs: dict[str, Any] | None = None,
         backbone_lr: float = 1e-6,
         latent_dtype: str = "auto",
         **kwargs: Any,
     ) -> None:
         self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale)
-        self._init_backbone(backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype)
+        self._init_backbone(backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype, finetune_blocks)
         if kwargs.get("policy_kwargs") is not None:
             # DDPG writes n_critics into policy_kwargs: a copy keeps the caller's dict (often reused) unchanged, and
             # load() completes a dict given to check against the saved one the same way.
