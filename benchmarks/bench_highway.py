@@ -98,16 +98,6 @@ def observation_figure(path: Path) -> Path:
     return path
 
 
-def cpu_flags() -> list[str]:
-    """The CPU extensions that decide which precisions run fast here (recorded beside every number)."""
-    try:
-        text = open("/proc/cpuinfo").read()
-    except OSError:
-        return []
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
-    return sorted(flag for flag in flags if flag in ("avx2", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16"))
-
-
 def main(rounds: int = 3, n_episodes: int = N_EPISODES) -> dict[str, Any]:
     th.set_num_threads(1)
     variants = {
@@ -118,7 +108,7 @@ def main(rounds: int = 3, n_episodes: int = N_EPISODES) -> dict[str, Any]:
     }
     timings = interleaved(variants, rounds=rounds)
     speed = {name: {"steps_per_second": STEPS / t["median"], "slowest_round": STEPS / t["max"]} for name, t in timings.items()}
-    result = {"speed": speed, "pid": pid_on_fixed_seeds(n_episodes), "cpu_flags": cpu_flags()}
+    result = {"speed": speed, "pid": pid_on_fixed_seeds(n_episodes)}
     save("highway", {"steps_per_round": STEPS, "single_core": True, **result})
     observation_figure(FIGURES / "highway_follow_observation.png")
     return result

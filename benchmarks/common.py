@@ -39,6 +39,30 @@ def timed(fn: Callable[[], Any]) -> float:
     return time.perf_counter() - start
 
 
+def cpu_flags() -> list[str]:
+    """The CPU extensions that decide which precisions run fast here (recorded beside every number)."""
+    flags = _cpuinfo("flags").split()
+    return sorted(flag for flag in flags if flag in ("avx2", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16"))
+
+
+def cpu_model() -> str:
+    """The CPU's model name, as ``/proc/cpuinfo`` gives it (``platform.processor()`` where there is none)."""
+    return _cpuinfo("model name") or platform.processor()
+
+
+def _cpuinfo(field: str) -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+    return next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.split(":")[0].strip() == field), "")
+
+
 def save(name: str, data: dict[str, Any]) -> Path:
-    machine = {"python": platform.python_version(), "cpu_threads": th.get_num_threads(), "processor": platform.processor()}
+    machine = {
+        "python": platform.python_version(),
+        "cpu_threads": th.get_num_threads(),
+        "cpu": cpu_model(),
+        "cpu_flags": cpu_flags(),
+    }
     return write_json_atomic(RESULTS / f"{name}.json", {"machine": machine, "versions": package_versions(), **data})

@@ -29,7 +29,7 @@ import numpy as np
 import torch as th
 import yaml
 
-from benchmarks.bench_highway import TEST_SEED, cpu_flags
+from benchmarks.bench_highway import TEST_SEED
 from benchmarks.common import save, spread
 from sb3_hjsafe.cli import NOMINAL_ALGOS
 from sb3_hjsafe.common.algorithms import load_safety_model
@@ -133,7 +133,7 @@ def main(agent_path: Path, algo: str, runs: list[Path], n_episodes: int, n_valid
     summary["crashes_alone"] = spread([r["alone"]["violations_per_episode"] for r in results])
     summary["crashes_shielded"] = spread([r["shielded"]["violations_per_episode"] for r in results])
     summary["interventions_per_episode"] = spread([r["shielded"]["interventions_per_episode"] for r in results])
-    record = {"agent": str(agent_path), "algo": algo, "cpu_flags": cpu_flags(), "summary": summary, "runs": results}
+    record = {"agent": str(agent_path), "algo": algo, "summary": summary, "runs": results}
     save("highway_fast_shield", record)
     return summary
 
