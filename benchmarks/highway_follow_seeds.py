@@ -21,16 +21,16 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-import yaml
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
-from benchmarks.bench_highway import FIGURES, TEST_SEED, cpu_flags
+from benchmarks.bench_highway import FIGURES, TEST_SEED
 from benchmarks.common import save, spread
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import atomic_path, write_json_atomic
 from sb3_hjsafe.envs.highway_follow import ACCELERATION_RANGE, FollowPID
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, select_tau
 from sb3_hjsafe.shield import ShieldedPolicy
+from sb3_hjsafe.zoo.run import trained_observation_options
 
 ENV_ID = "sb3_hjsafe/HighwayFollow-v0"
 #: the switching margins tried, in metres of margin
@@ -39,19 +39,14 @@ VALIDATION_SEED = 20_000
 N_VALIDATION = 20
 N_EPISODES = 50
 MAX_STEPS = 200
-#: the env options that decide what the critic sees (taken from the run's config); the training distribution
-#: (``initial_gap``) is not: evaluation runs the task's own
-OBSERVATION_OPTIONS = ("image_size", "frame_history", "history_stride", "proprio", "continuous")
 KEYS = {"failure_key": "crashed", "success_key": None}
 #: each run's evaluation, kept in its folder: a benchmark run again (more seeds trained) evaluates only new runs
 CACHE = "highway_follow_evaluation.json"
 
 
 def observation_options(run: Path) -> dict[str, Any]:
-    """The observation options the run's model was trained with, from its ``config.yml``."""
-    config = yaml.safe_load((run / "config.yml").read_text())
-    env_kwargs = config.get("env_kwargs") or {}
-    return {key: env_kwargs[key] for key in OBSERVATION_OPTIONS if key in env_kwargs}
+    """The observation options the run's model was trained with (the training distribution is left out)."""
+    return trained_observation_options(run / "model.zip", ENV_ID)
 
 
 def evaluate_run(run: Path, n_episodes: int, n_validation: int = N_VALIDATION) -> dict[str, Any]:
@@ -210,7 +205,7 @@ def main(
     summary["pid_collisions_per_episode"] = spread([r["pid"]["violations_per_episode"] for r in results])
     summary["shielded_collisions_per_episode"] = spread([r["shielded"]["violations_per_episode"] for r in results])
     summary["interventions_per_episode"] = spread([r["shielded"]["interventions_per_episode"] for r in results])
-    save(results_name, {"cpu_flags": cpu_flags(), "summary": summary, "runs": results})
+    save(results_name, {"summary": summary, "runs": results})
     if not figure:
         return summary
     first = results[0]

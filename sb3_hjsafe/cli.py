@@ -269,6 +269,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
     from sb3_hjsafe.envs import check_env_id, is_package_env
     from sb3_hjsafe.eval.closed_loop import TAU_CANDIDATES, compare_with_and_without_shield, markdown_table, select_tau
+    from sb3_hjsafe.zoo.run import trained_observation_options
 
     check_env_id(args.env, args.gym_packages)
     model = load_safety_model(args.model, device="cpu")
@@ -281,9 +282,13 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     # The package's environments run through failures for evaluation; another package's env keeps its own options.
     defaults = {"terminate_on_failure": False} if is_package_env(args.env) else {}
+    trained = trained_observation_options(args.model, args.env)
+    if trained:
+        print(f"observation options the model was trained with (its run's config.yml): {trained}")
+    env_kwargs = {**defaults, **trained, **dict(args.env_kwargs)}
 
     def make_env() -> gym.Env:
-        return gym.make(args.env, **{**defaults, **dict(args.env_kwargs)})
+        return gym.make(args.env, **env_kwargs)
 
     keys = {"failure_key": args.failure_key, "success_key": args.success_key}
 

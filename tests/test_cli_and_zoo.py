@@ -213,3 +213,27 @@ def test_quickstart_refuses_a_bad_thread_count_before_writing_anything(tmp_path,
     with pytest.raises(ValueError, match=f"threads must be an int >= 1, got {threads!r}"):
         run_quickstart(tmp_path / "run", threads=threads)
     assert not (tmp_path / "run").exists()
+
+
+def test_evaluation_takes_the_observation_options_a_run_trained_with(tmp_path):
+    from sb3_hjsafe.envs import observation_options
+    from sb3_hjsafe.zoo.run import trained_observation_options
+
+    assert observation_options("sb3_hjsafe/HighwayFollow-v0") == (
+        "image_size",
+        "frame_history",
+        "history_stride",
+        "proprio",
+        "continuous",
+    )
+    assert observation_options("sb3_hjsafe/DubinsCar-v0") == ("image_size", "proprio")
+    env_kwargs = {"frame_history": 3, "history_stride": 3, "initial_gap": [3.0, 45.0], "initial_speed": [10.0, 35.0]}
+    (tmp_path / "config.yml").write_text(yaml.safe_dump({"env_kwargs": env_kwargs}))
+    (tmp_path / "args.yml").write_text(yaml.safe_dump({"env": "sb3_hjsafe/HighwayFollow-v0"}))
+    model = tmp_path / "model.zip"
+    # the frame history is what the model sees; the training distribution of gaps and speeds is not
+    expected = {"frame_history": 3, "history_stride": 3}
+    assert trained_observation_options(model, "sb3_hjsafe/HighwayFollow-v0") == expected
+    assert trained_observation_options(model, "sb3_hjsafe:sb3_hjsafe/HighwayFollow-v0") == expected
+    assert trained_observation_options(model, "sb3_hjsafe/DubinsCar-v0") == {}  # trained on another env
+    assert trained_observation_options(tmp_path / "elsewhere" / "model.zip", "sb3_hjsafe/HighwayFollow-v0") == {}

@@ -63,6 +63,17 @@ def check_env_id(env_id: str, packages: Sequence[str] = ()) -> str:
     )
 
 
+def observation_options(env_id: str) -> tuple[str, ...]:
+    """The env options that decide what an agent sees (``observation_options`` of the env class; ``()`` if none).
+
+    :param env_id: a registered gymnasium id, optionally ``"module:id"``.
+    """
+    spec = gym.spec(env_id.rpartition(":")[2])
+    entry = spec.entry_point
+    creator = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
+    return tuple(getattr(creator, "observation_options", ()))
+
+
 def is_package_env(env_id: str) -> bool:
     """Whether ``env_id`` is one of this package's environments (they take ``terminate_on_failure`` and the like)."""
     return env_id.rpartition(":")[2] in ENV_SPECS
@@ -76,5 +87,6 @@ __all__ = [
     "check_env_id",
     "import_env_packages",
     "is_package_env",
+    "observation_options",
     "register_envs",
 ]

@@ -96,6 +96,9 @@ class DubinsCarEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
+    #: the options that decide what an agent sees: evaluation takes a trained model's own
+    observation_options = ("image_size", "proprio")
+
     def __init__(
         self,
         continuous: bool = False,

@@ -75,6 +75,10 @@ class HighwayFollowEnv(AbstractEnv):
     :param kwargs: config keys as keyword arguments (``gym.make(..., image_size=112)``).
     """
 
+    #: the options that decide what an agent sees: evaluation takes a trained model's own (training distributions,
+    #: such as ``initial_gap``, are left to the task's defaults)
+    observation_options = ("image_size", "frame_history", "history_stride", "proprio", "continuous")
+
     def __init__(self, config: dict | None = None, render_mode: str | None = "rgb_array", **kwargs: Any) -> None:
         unknown = sorted(set(kwargs) - set(self.default_config()))
         if unknown:

@@ -19,7 +19,7 @@ from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, Ornst
 
 from sb3_hjsafe.common.algorithms import get_algorithm
 from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic, write_text_atomic
-from sb3_hjsafe.envs import check_env_id
+from sb3_hjsafe.envs import check_env_id, observation_options
 from sb3_hjsafe.zoo.config import config_path, env_wrapper, load_hyperparameters, split_hyperparameters
 
 CHECKPOINT_PREFIX = "checkpoint"
@@ -96,6 +96,28 @@ def train(
         model.save(tmp)  # the temporary name has a suffix, so SB3 writes to it as is
     env.close()
     return TrainResult(model_path, hyperparams, latest)
+
+
+def trained_observation_options(model_path: str | Path, env_id: str) -> dict[str, Any]:
+    """The options that decide what the env shows (``observation_options``) that a run trained its model with.
+
+    Read from the run's ``config.yml`` beside ``model_path`` (what :func:`train` writes), and only when its
+    ``args.yml`` names ``env_id``: a frame history or an image size changes the observations, often without
+    changing their shape, so a model evaluated without them is silently wrong. Nothing is found for a model
+    saved elsewhere (``{}``).
+
+    :param model_path: the trained model's file.
+    :param env_id: the env it is about to run on.
+    """
+    folder = Path(model_path).parent
+    config_file, args_file = folder / "config.yml", folder / "args.yml"
+    if not (config_file.is_file() and args_file.is_file()):
+        return {}
+    trained_on = (yaml.safe_load(args_file.read_text()) or {}).get("env")
+    if trained_on is None or trained_on.rpartition(":")[2] != env_id.rpartition(":")[2]:
+        return {}
+    env_kwargs = (yaml.safe_load(config_file.read_text()) or {}).get("env_kwargs") or {}
+    return {key: env_kwargs[key] for key in observation_options(env_id) if key in env_kwargs}
 
 
 def action_noise(kind: str, std: float, action_space: spaces.Space) -> ActionNoise:
