@@ -93,7 +93,14 @@ def test_the_encoder_caches_the_trunk_output_float16_where_lossless():
     encoder, error = LatentEncoder.resolved(backbone, raw, "auto", trainable_blocks=1)
     n_patches = (28 // 14) ** 2
     assert encoder.latent_space.shape == (1 + n_patches, backbone.embed_dim)
-    assert error["relative_error"] >= 0
+    # the rounding is judged by what it does to the trained block's output, not to the residual stream itself
+    probe = np.random.default_rng(1).integers(0, 256, (4, 3, 28, 28), dtype=np.uint8)
+    with th.no_grad():
+        hidden = backbone.eval().forward_trunk(th.as_tensor(probe), 1)
+        out, out16 = backbone.forward_top(hidden, 1), backbone.forward_top(hidden.half().float(), 1)
+    by_hand = float((out - out16).abs().max() / out.std())
+    assert 0 < by_hand < 1e-2 and 0 < error["relative_error"] < 1e-2
+    assert encoder.latent_dtype == np.float16
     images = np.random.default_rng(0).integers(0, 256, (3, 3, 28, 28), dtype=np.uint8)
     with th.no_grad():
         expected = backbone.eval().forward_trunk(th.as_tensor(images), 1).numpy()

@@ -107,8 +107,12 @@ def float16_error(
     :param backbone: a frozen registry backbone.
     :param image_shape: the raw image shape ``(C, H, W)`` (RGB or grayscale).
     :param seed: seed of the noise images.
-    :param trainable_blocks: measure the trunk's output before the last ``k`` blocks (see :func:`encode_images`).
-    :return: ``max_abs_error``, ``std`` and ``max_abs`` of the latents, and ``relative_error`` (max error / std).
+    :param trainable_blocks: the latents are the trunk's outputs before the last ``k`` blocks (see
+        :func:`encode_images`). What counts is then what the rounding does to the tokens those blocks compute from
+        them: a ViT's residual stream holds a few channels far larger than the rest, whose float16 rounding is
+        large next to the stream's spread and small next to everything after the blocks' LayerNorm.
+    :return: ``max_abs_error`` and ``std`` of the tokens the model reads (the latents themselves, or the trained
+        blocks' outputs on them), ``relative_error`` (max error / std), and ``max_abs`` of the stored latents.
     """
     channels, height, width = image_shape
     noise = np.random.default_rng(seed).integers(0, 256, (4, *image_shape), dtype=np.uint8)
@@ -117,15 +121,24 @@ def float16_error(
     rows = np.linspace(0, 255, height, dtype=np.float32)[None, :, None] * np.ones((channels, 1, width), np.float32)
     gradients = np.stack([columns, 255 - columns, rows, 255 - rows]).astype(np.uint8)
     probes = np.concatenate([noise, grey, gradients])
-    latents = encode_images(backbone, probes, np.float32, trainable_blocks).astype(np.float64)
+    stored = encode_images(backbone, probes, np.float32, trainable_blocks)
     with np.errstate(over="ignore"):
-        error = np.abs(latents - latents.astype(np.float16).astype(np.float64))
+        rounded = stored.astype(np.float16).astype(np.float32)
+    latents, rounded_latents = stored.astype(np.float64), rounded.astype(np.float64)
+    if trainable_blocks:
+        device = next(iter(backbone.parameters()), torch.empty(0)).device
+        with backbone.evaluating(), torch.inference_mode():
+            latents, rounded_latents = (
+                backbone.forward_top(torch.as_tensor(array, device=device), trainable_blocks).double().cpu().numpy()
+                for array in (stored, rounded)
+            )
+    error = np.abs(latents - rounded_latents)
     std = float(latents.std())
     max_error = float(error.max())
     return {
         "max_abs_error": max_error,
         "std": std,
-        "max_abs": float(np.abs(latents).max()),
+        "max_abs": float(np.abs(stored).max()),
         "relative_error": max_error / std if std > 0 else (0.0 if max_error == 0 else float("inf")),
     }
 
