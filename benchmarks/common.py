@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import platform
 import statistics
 import time
@@ -56,6 +57,25 @@ def _cpuinfo(field: str) -> str:
     except OSError:
         return ""
     return next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.split(":")[0].strip() == field), "")
+
+
+def cached_evaluation(path: Path, protocol: dict[str, Any], evaluate: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """A run's evaluation, kept in its folder: read back when an earlier one followed the same ``protocol``.
+
+    A benchmark run again with more training seeds then evaluates only the new runs; delete the file (or change
+    the protocol: episodes, seeds, tau candidates, agent) to evaluate again.
+
+    :param path: the cache file, inside the run's folder.
+    :param protocol: what the evaluation depends on besides the run (JSON values).
+    :param evaluate: computes the evaluation.
+    """
+    if path.is_file():
+        result = json.loads(path.read_text())
+        if result.get("protocol") == protocol:
+            return result
+    result = {"protocol": protocol, **evaluate()}
+    write_json_atomic(path, result)
+    return result
 
 
 def save(name: str, data: dict[str, Any]) -> Path:

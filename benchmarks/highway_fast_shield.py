@@ -30,7 +30,7 @@ import torch as th
 import yaml
 
 from benchmarks.bench_highway import TEST_SEED
-from benchmarks.common import save, spread
+from benchmarks.common import cached_evaluation, save, spread
 from sb3_hjsafe.cli import NOMINAL_ALGOS
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, select_tau
@@ -39,10 +39,12 @@ from sb3_hjsafe.wrappers.highway import HighwayMargin
 
 ENV_ID = "highway-fast-v0"
 #: the switching margins tried, in metres of margin
-TAU_CANDIDATES = (0.0, 2.0, 4.0, 8.0, 12.0)
+TAU_CANDIDATES = (0.0, 2.0, 4.0, 8.0, 12.0, 16.0, 20.0)
 VALIDATION_SEED = 20_000
 N_VALIDATION = 20
 N_EPISODES = 50
+#: each critic's evaluation, kept in its run folder (read back for the same agent and protocol)
+CACHE = "highway_fast_evaluation.json"
 KEYS = {"failure_key": "crashed", "success_key": None, "nominal_keys": "kinematics", "critic_keys": "image"}
 
 
@@ -128,7 +130,16 @@ def main(agent_path: Path, algo: str, runs: list[Path], n_episodes: int, n_valid
     th.set_num_threads(1)
     module, name = NOMINAL_ALGOS[algo]
     agent = getattr(importlib.import_module(module), name).load(agent_path, device="cpu")
-    results = [evaluate_critic(run, agent, n_episodes, n_validation) for run in runs]
+    protocol = {
+        "agent": str(Path(agent_path).resolve()),
+        "episodes": n_episodes,
+        "validation_episodes": n_validation,
+        "tau_candidates": list(TAU_CANDIDATES),
+    }
+    results = [
+        cached_evaluation(run / CACHE, protocol, lambda run=run: evaluate_critic(run, agent, n_episodes, n_validation))
+        for run in runs
+    ]
     summary = {key: spread([r[key] for r in results]) for key in ("crashes_kept", "speed_kept")}
     summary["crashes_alone"] = spread([r["alone"]["violations_per_episode"] for r in results])
     summary["crashes_shielded"] = spread([r["shielded"]["violations_per_episode"] for r in results])

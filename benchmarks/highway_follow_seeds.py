@@ -14,7 +14,6 @@ one test episode with the shield's interventions marked. Results: ``results/high
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -24,9 +23,9 @@ import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_highway import FIGURES, TEST_SEED
-from benchmarks.common import save, spread
+from benchmarks.common import cached_evaluation, save, spread
 from sb3_hjsafe.common.algorithms import load_safety_model
-from sb3_hjsafe.common.utils import atomic_path, write_json_atomic
+from sb3_hjsafe.common.utils import atomic_path
 from sb3_hjsafe.envs.highway_follow import ACCELERATION_RANGE, FollowPID
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, select_tau
 from sb3_hjsafe.shield import ShieldedPolicy
@@ -82,19 +81,6 @@ def evaluate_run(run: Path, n_episodes: int, n_validation: int = N_VALIDATION) -
         "distance_kept": shielded["mean_return"] / pid["mean_return"],
         "episodes": {"pid": report["unshielded_episodes"], "shielded": report["shielded_episodes"]},
     }
-
-
-def cached(run: Path, n_episodes: int, evaluate: Any) -> dict[str, Any]:
-    """A run's evaluation, from ``<run>/highway_follow_evaluation.json`` when an earlier call with as many test
-    episodes wrote it (delete the file to evaluate again)."""
-    path = run / CACHE
-    if path.is_file():
-        result = json.loads(path.read_text())
-        if result["pid"]["n_episodes"] == n_episodes:
-            return result
-    result = evaluate()
-    write_json_atomic(path, result)
-    return result
 
 
 def episode_trace(run: Path, tau: float, seed: int) -> dict[str, list[Any]]:
@@ -200,7 +186,10 @@ def main(
     figure: bool = True,
 ) -> dict[str, Any]:
     th.set_num_threads(1)
-    results = [cached(run, n_episodes, lambda run=run: evaluate_run(run, n_episodes, n_validation)) for run in runs]
+    protocol = {"episodes": n_episodes, "validation_episodes": n_validation, "tau_candidates": list(TAU_CANDIDATES)}
+    results = [
+        cached_evaluation(run / CACHE, protocol, lambda run=run: evaluate_run(run, n_episodes, n_validation)) for run in runs
+    ]
     summary = {key: spread([r[key] for r in results]) for key in ("collisions_kept", "distance_kept")}
     summary["pid_collisions_per_episode"] = spread([r["pid"]["violations_per_episode"] for r in results])
     summary["shielded_collisions_per_episode"] = spread([r["shielded"]["violations_per_episode"] for r in results])
