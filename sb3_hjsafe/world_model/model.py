@@ -33,7 +33,7 @@ from sb3_hjsafe.backbones.encoding import ENCODE_BATCH
 from sb3_hjsafe.backbones.spec import BackboneSpec
 from sb3_hjsafe.backbones.weights import load_state_strict
 from sb3_hjsafe.backbones.wmr import ENCODER_FILE, read_encoder_file, write_encoder_file
-from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic
+from sb3_hjsafe.common.utils import atomic_path, package_versions, replace_folder, write_json_atomic
 from sb3_hjsafe.world_model.config import WorldModelConfig, make_config
 from sb3_hjsafe.world_model.decoder import TokenDecoder
 from sb3_hjsafe.world_model.encoders import VectorEncoder
@@ -404,7 +404,7 @@ class LatentWorldModel(nn.Module):
             with atomic_path(tmp / WEIGHTS_FILE) as weights:
                 save_file(state, str(weights))
             write_json_atomic(tmp / CONFIG_FILE, self._description())
-            _replace_folder(tmp, path)
+            replace_folder(tmp, path)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         return path
@@ -469,14 +469,3 @@ def read_description(path: str | os.PathLike) -> dict[str, Any]:
             f"{file} does not describe a world model (format {info.get('format') if isinstance(info, dict) else info!r})"
         )
     return info
-
-
-def _replace_folder(new: Path, path: Path) -> None:
-    """Put the folder ``new`` at ``path``; a folder already there is moved aside first and removed after."""
-    old = None
-    if path.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
-        os.replace(path, old / path.name)
-    os.replace(new, path)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
