@@ -1,5 +1,5 @@
-"""The ``sb3-hjsafe`` command (also ``python -m sb3_hjsafe``): quickstart, train, evaluate, report, probe-report, brs,
-collect, train-classifier, train-wm."""
+"""The ``sb3-hjsafe`` command (also ``python -m sb3_hjsafe``): quickstart, train, evaluate, shield, report,
+probe-report, brs, collect, train-classifier, train-wm."""
 
 from __future__ import annotations
 
@@ -124,6 +124,45 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--output", default=None, help="folder for evaluation[_lookahead].json/.md (default: beside the model)")
 
+    sh = commands.add_parser("shield", help="video of an agent under a trained filter, value and interventions drawn")
+    sh.add_argument(
+        "--agent",
+        required=True,
+        help="a saved SB3 / sb3-contrib agent (.zip, its class in --algo), or 'pid' (the env's reference controller)",
+    )
+    sh.add_argument("--algo", default=None, help=f"algorithm of the saved agent: {list(NOMINAL_ALGOS)}")
+    sh.add_argument(
+        "--filter",
+        required=True,
+        help="a saved HJDQN/HJDDPG critic (.zip, with --tau) or a filter bundle folder (its tau and mode by default)",
+    )
+    sh.add_argument("--tau", type=float, default=None, help="switching margin (required with a critic zip)")
+    sh.add_argument(
+        "--mode",
+        choices=("critic", "lookahead"),
+        default=None,
+        help="switching rule; lookahead needs --world-model (default: the bundle's, else critic)",
+    )
+    sh.add_argument("--world-model", default=None, help="trained world model folder (lookahead; a bundle has its own)")
+    sh.add_argument("--env", default=None, help="gymnasium env id (see train --env; default: the bundle's env)")
+    _add_gym_packages(sh)
+    sh.add_argument(
+        "--env-kwargs",
+        type=_key_value,
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="environment options, e.g. image_size=128 (the critic's training options are read from its run)",
+    )
+    sh.add_argument("--failure-key", default="failure", help="the info key that flags a failure (default: failure)")
+    sh.add_argument("--nominal-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the agent")
+    sh.add_argument("--critic-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the critic")
+    sh.add_argument("--episodes", type=int, default=3, help="episodes to record (default: 3)")
+    sh.add_argument("--seed", type=int, default=10_000, help="first episode's seed (default: evaluate's first one)")
+    sh.add_argument("--max-steps", type=int, default=500)
+    sh.add_argument("--fps", type=int, default=20, help="frame rate of the video (default: 20)")
+    sh.add_argument("--video", required=True, help="the video to write: .mp4 (imageio-ffmpeg) or .gif (imageio)")
+
     rep = commands.add_parser("report", help="the closed-loop table of several evaluated training runs")
     rep.add_argument("runs", nargs="+", help="training output folders holding evaluation.json files")
     rep.add_argument("--output", default=None, help="markdown file to write (default: print only)")
@@ -194,6 +233,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "quickstart": _quickstart,
         "train": _train,
         "evaluate": _evaluate,
+        "shield": _shield,
         "brs": _brs,
         "report": _report,
         "probe-report": _probe_report,
@@ -332,6 +372,100 @@ def _evaluate(args: argparse.Namespace) -> int:
     table = markdown_table(report)
     write_text_atomic(output / f"{name}.md", table)
     print(table)
+    return 0
+
+
+def _keys(values: list[str] | None) -> str | list[str] | None:
+    return values[0] if values is not None and len(values) == 1 else values
+
+
+def _shield_critic(args: argparse.Namespace) -> tuple[Any, Path, float, str, Any, str | None]:
+    """The critic of ``--filter``, its file, tau, mode, world model and env id (a bundle's own, unless given)."""
+    from sb3_hjsafe.common.algorithms import load_safety_model
+
+    path = Path(args.filter)
+    if not (path.exists() or path.with_suffix(".zip").is_file()):
+        raise FileNotFoundError(f"no filter at {path}: --filter takes a critic zip or a filter bundle folder")
+    world_model = None
+    if args.world_model is not None:
+        from sb3_hjsafe.world_model import LatentWorldModel
+
+        world_model = LatentWorldModel.load(args.world_model).eval()
+    if path.is_dir():
+        from sb3_hjsafe.shield.bundle import load_filter_bundle
+
+        bundle = load_filter_bundle(path)
+        tau = bundle.tau if args.tau is None else args.tau
+        mode = args.mode or bundle.mode
+        if world_model is None and mode == "lookahead":
+            world_model = bundle.world_model
+        return bundle.critic, path / bundle.manifest["critic"], tau, mode, world_model, args.env or bundle.env_id
+    if args.tau is None:
+        raise ValueError(f"--tau is required with a critic zip (--filter {path}); a filter bundle holds its own")
+    return load_safety_model(path, device="cpu"), path, args.tau, args.mode or "critic", world_model, args.env
+
+
+def _shield_agent(args: argparse.Namespace, env_id: str) -> Any:
+    """The agent of ``--agent`` / ``--algo``, as ``evaluate --nominal`` / ``--nominal-algo`` loads it."""
+    import importlib.util
+
+    if args.agent == "pid":
+        if args.algo is not None:
+            raise ValueError(f"--algo {args.algo} names the class of a saved agent; --agent pid needs none")
+    else:
+        if args.algo is None:
+            raise ValueError(f"--algo is required with a saved agent (--agent {args.agent}): {list(NOMINAL_ALGOS)}")
+        name = args.algo.lower().replace("-", "").replace("_", "")
+        if name not in NOMINAL_ALGOS:
+            close = difflib.get_close_matches(name, list(NOMINAL_ALGOS), n=1)
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            raise ValueError(f"--algo {args.algo!r} is not one of {list(NOMINAL_ALGOS)}.{hint}")
+        module = NOMINAL_ALGOS[name][0]
+        if importlib.util.find_spec(module) is None:
+            raise ValueError(f"--algo {name} needs {module}: pip install sb3-contrib")
+        agent = Path(args.agent)
+        if not (agent.is_file() or agent.with_suffix(".zip").is_file()):
+            raise FileNotFoundError(f"no saved agent at {agent}")
+    return _make_nominal(argparse.Namespace(nominal=args.agent, nominal_algo=args.algo, env=env_id))
+
+
+def _shield(args: argparse.Namespace) -> int:
+    from sb3_hjsafe.envs import check_env_id, is_package_env
+    from sb3_hjsafe.eval.video import check_video_path, make_recording_env, record_shielded_episodes
+    from sb3_hjsafe.shield import SafetyFilter
+    from sb3_hjsafe.zoo.run import trained_observation_options
+
+    video = check_video_path(args.video)  # before any model is loaded
+    critic, critic_file, tau, mode, world_model, env_id = _shield_critic(args)
+    if env_id is None:
+        raise ValueError(f"--env is required: {args.filter} names no environment")
+    check_env_id(env_id, args.gym_packages)
+    if mode == "lookahead" and world_model is None:
+        raise ValueError("--mode lookahead needs --world-model (a trained world model folder)")
+    nominal = _shield_agent(args, env_id)
+    critic_keys = _keys(args.critic_keys)
+    safety_filter = SafetyFilter(critic, tau=tau, mode=mode, world_model=world_model, critic_keys=critic_keys)
+
+    # as evaluate builds it: the package's environments run through failures, the critic's observation options
+    defaults = {"terminate_on_failure": False} if is_package_env(env_id) else {}
+    trained = trained_observation_options(critic_file, env_id)
+    if trained:
+        print(f"observation options the critic was trained with (its run's config.yml): {trained}")
+    env_kwargs = {**defaults, **trained, **dict(args.env_kwargs)}
+    summary = record_shielded_episodes(
+        lambda: make_recording_env(env_id, **env_kwargs),
+        nominal,
+        safety_filter,
+        video,
+        n_episodes=args.episodes,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        fps=args.fps,
+        failure_key=args.failure_key,
+        nominal_keys=_keys(args.nominal_keys),
+        critic_keys=critic_keys,
+    )
+    print(summary.table())
     return 0
 
 
