@@ -91,8 +91,13 @@ def test_cli_train_evaluate_brs(tmp_path, capsys):
     assert "| critic-only |" in table and f"| {report['tau']:g} |" in table
     assert main(["report", str(tmp_path / "missing")]) == 2
     assert "no config.yml" in capsys.readouterr().err
-    # the model was trained on 40 px images: a 64 px env is refused with the expected shape
-    assert main(["evaluate", "--model", model, "--env", "sb3_hjsafe/DubinsCar-v0", "--episodes", "1"]) == 2
+    # the model was trained on 40 px images: evaluate takes that from its run, and a 64 px env asked for is refused
+    one = ["evaluate", "--model", model, "--env", "sb3_hjsafe/DubinsCar-v0", "--episodes", "1", "--max-steps", "5"]
+    assert main(one) == 0
+    assert "observation options the model was trained with (its run's config.yml): {'image_size': 40}" in (
+        capsys.readouterr().out
+    )
+    assert main([*one, "--env-kwargs", "image_size=64"]) == 2
     assert "expected (3, 40, 40)" in capsys.readouterr().err
 
     assert main(["brs", "--model", model, "--output", str(tmp_path / "brs.png")]) == 0
