@@ -37,7 +37,7 @@ sb3_hjsafe/DubinsCar-v0:
 # Car following on highway-env: a critic on a short history of frames (the greyscale frames of now, 0.6 s and
 # 1.2 s ago in the three channels: one frame shows the gap, not how fast it closes) and the ego's proprioception.
 sb3_hjsafe/HighwayFollow-v0:
-  n_timesteps: 20000
+  n_timesteps: 10000
   policy: MultiInputPolicy
   backbone: scratch_cnn
   finetune: true
@@ -61,7 +61,8 @@ sb3_hjsafe/HighwayFollow-v0:
   train_freq: 1
   gradient_steps: 1
   target_update_interval: 1000
-  exploration_fraction: 0.3
+  # epsilon reaches its final value after 6,000 steps
+  exploration_fraction: 0.6
   exploration_final_eps: 0.1
 
 default:
