@@ -40,6 +40,7 @@ and raise a ``MemoryError`` that says what to change if they do not; SB3's own w
 
 from __future__ import annotations
 
+import abc
 import math
 import warnings
 from collections.abc import Iterator
@@ -189,17 +190,17 @@ class CompactStorage(MarginStorage):
     next_margins: np.ndarray
     handle_timeout_termination: bool
 
+    @abc.abstractmethod
     def _fields(self) -> dict[str, np.ndarray]:
         """The observation arrays, by field."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _field_spaces(self) -> dict[str, spaces.Space]:
         """The observation space of each field."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _split(self, obs: Any) -> dict[str, Any]:
         """An observation (batch) as a dict of fields."""
-        raise NotImplementedError
 
     def _init_compact(self) -> None:
         fields = self._fields()
