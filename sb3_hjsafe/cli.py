@@ -277,6 +277,16 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _nominal_algo(algo: str | None, option: str) -> tuple[str, tuple[str, str]]:
+    """The normalised name (``qr-dqn`` -> ``qrdqn``) and ``(module, class)`` of a saved agent's algorithm."""
+    name = (algo or "").lower().replace("-", "").replace("_", "")
+    if name not in NOMINAL_ALGOS:
+        close = difflib.get_close_matches(name, list(NOMINAL_ALGOS), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"{option} {algo!r} is not one of {list(NOMINAL_ALGOS)}.{hint}")
+    return name, NOMINAL_ALGOS[name]
+
+
 def _make_nominal(args: argparse.Namespace) -> Any:
     from sb3_hjsafe.envs import DubinsPID
 
@@ -288,12 +298,7 @@ def _make_nominal(args: argparse.Namespace) -> Any:
         return DubinsPID
     import importlib
 
-    name = (args.nominal_algo or "").lower().replace("-", "").replace("_", "")
-    if name not in NOMINAL_ALGOS:
-        close = difflib.get_close_matches(name, list(NOMINAL_ALGOS), n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"--nominal-algo {args.nominal_algo!r} is not one of {list(NOMINAL_ALGOS)}.{hint}")
-    module_name, class_name = NOMINAL_ALGOS[name]
+    name, (module_name, class_name) = _nominal_algo(args.nominal_algo, "--nominal-algo")
     try:
         module = importlib.import_module(module_name)
     except ImportError as error:
@@ -415,12 +420,7 @@ def _shield_agent(args: argparse.Namespace, env_id: str) -> Any:
     else:
         if args.algo is None:
             raise ValueError(f"--algo is required with a saved agent (--agent {args.agent}): {list(NOMINAL_ALGOS)}")
-        name = args.algo.lower().replace("-", "").replace("_", "")
-        if name not in NOMINAL_ALGOS:
-            close = difflib.get_close_matches(name, list(NOMINAL_ALGOS), n=1)
-            hint = f" Did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"--algo {args.algo!r} is not one of {list(NOMINAL_ALGOS)}.{hint}")
-        module = NOMINAL_ALGOS[name][0]
+        name, (module, _) = _nominal_algo(args.algo, "--algo")
         if importlib.util.find_spec(module) is None:
             raise ValueError(f"--algo {name} needs {module}: pip install sb3-contrib")
         agent = Path(args.agent)
