@@ -161,7 +161,7 @@ class Backbone(nn.Module, abc.ABC):
 
         :param x: the output of :meth:`preprocess`.
         """
-        return self.finish(self.run_blocks(self.embed(x), 0, self.n_blocks))
+        return self.finish(self.run_blocks(self.embed(x), 0))
 
     # ------------------------------------------------------------------ the network as embed -> blocks -> finish
     # Partial fine-tuning trains the last k blocks and what follows them: the frozen part before them (the trunk)
@@ -193,8 +193,8 @@ class Backbone(nn.Module, abc.ABC):
         """Number of :meth:`blocks`."""
         return len(self.blocks())
 
-    def run_blocks(self, hidden: torch.Tensor, start: int, stop: int) -> torch.Tensor:
-        """Run blocks ``start`` to ``stop - 1`` on ``hidden``."""
+    def run_blocks(self, hidden: torch.Tensor, start: int, stop: int | None = None) -> torch.Tensor:
+        """Run the blocks of ``blocks()[start:stop]`` (Python slice bounds) on ``hidden``."""
         for block in list(self.blocks())[start:stop]:
             hidden = block(hidden)
         return hidden
@@ -223,7 +223,7 @@ class Backbone(nn.Module, abc.ABC):
         :return: the input of the first trained block (``(B, N, D)`` tokens for ViTs, ``(B, C, H, W)`` maps for CNNs).
         """
         k = self.check_trainable_blocks(trainable_blocks)
-        return self.run_blocks(self.embed(self.preprocess(images)), 0, self.n_blocks - k)
+        return self.run_blocks(self.embed(self.preprocess(images)), 0, -k)
 
     def forward_top(self, hidden: torch.Tensor, trainable_blocks: int) -> torch.Tensor:
         """The trained part: the last ``k`` blocks and :meth:`finish`, on what :meth:`forward_trunk` returned.
@@ -233,7 +233,7 @@ class Backbone(nn.Module, abc.ABC):
         :return: tokens ``(B, T, D)``.
         """
         k = self.check_trainable_blocks(trainable_blocks)
-        return self.finish(self.run_blocks(hidden, self.n_blocks - k, self.n_blocks))
+        return self.finish(self.run_blocks(hidden, -k))
 
     def top_modules(self, trainable_blocks: int) -> list[nn.Module]:
         """The modules that train with the last ``k`` blocks: those blocks and :meth:`finish_modules`."""

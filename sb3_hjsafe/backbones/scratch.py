@@ -75,14 +75,16 @@ class ScratchCNNBackbone(Backbone):
     def __init__(self, cfg: BackboneCfg, *, image_size: int | None = None, resize: bool = True) -> None:
         super().__init__(cfg, image_size=image_size, resize=resize)
         self.net = SmallCNN(self.image_size, cfg.arch_kwargs["channels"], cast(int, cfg.embed_dim))  # set for both sizes
+        # A block is one convolution and its ReLU, which sit side by side in ``convs`` (whose keys checkpoints use).
+        # The pairs are a plain list, built once: not submodules, so the state dict keeps its keys.
+        layers = list(self.net.convs)
+        self._blocks = [nn.Sequential(conv, relu) for conv, relu in zip(layers[::2], layers[1::2], strict=True)]
 
     def embed(self, x: torch.Tensor) -> torch.Tensor:
         return x
 
     def blocks(self) -> Sequence[nn.Module]:
-        # a block is one convolution and its ReLU (they sit side by side in ``convs``, whose keys checkpoints use)
-        layers = list(self.net.convs)
-        return [nn.Sequential(conv, relu) for conv, relu in zip(layers[::2], layers[1::2], strict=True)]
+        return self._blocks
 
     def finish(self, hidden: torch.Tensor) -> torch.Tensor:
         return self.net.proj(hidden).unsqueeze(1)
