@@ -187,6 +187,35 @@ def test_one_backbone_module_is_shared():
     assert frozen.latent_encoder.backbone is frozen.backbone
 
 
+@pytest.mark.parametrize(
+    "kwargs, runs_once",
+    [
+        (dict(finetune=True, proprio=True), True),
+        (dict(finetune=True, finetune_blocks=1), True),
+        (dict(), False),  # frozen: the networks read cached latents, no backbone runs in a gradient step
+        (dict(backbone=None, env_kwargs={"image_size": 64}), False),  # SB3's NatureCNN: two networks, two passes
+    ],
+)
+def test_double_dqn_next_values_run_a_shared_backbone_once_with_the_numbers_of_two_passes(kwargs, runs_once):
+    model = make(HJDQN, "sb3_hjsafe/DubinsCar-v0", **kwargs)
+    model.learn(64)
+    if kwargs.get("proprio"):
+        with th.no_grad():  # the target's own head (its proprioception encoder) must still be the one used
+            for p in model.q_net_target.features_extractor.proprio_encoder.parameters():
+                p.add_(0.5)
+    data = model.replay_buffer.sample(16)
+    with th.no_grad():
+        expected = model.q_net(data.next_observations), model.q_net_target(data.next_observations)
+        runs = []
+        if model.backbone is not None:  # every pass of a backbone, whole or its top, runs its blocks once
+            blocks = model.backbone.run_blocks
+            model.backbone.run_blocks = lambda *args: runs.append(1) or blocks(*args)
+        online, target = model._next_q_values(data.next_observations)
+    assert th.equal(online, expected[0]) and th.equal(target, expected[1])
+    assert not th.equal(online, target)
+    assert len(runs) == (1 if runs_once else 0)
+
+
 def test_backbone_none_keeps_sb3_extractors():
     model = make(HJDQN, "sb3_hjsafe/DubinsCar-v0", backbone=None, env_kwargs={"image_size": 40},
                  policy_kwargs={"net_arch": [16], "features_extractor_kwargs": {"features_dim": 16}})  # fmt: skip

@@ -143,11 +143,22 @@ class BackboneExtractor(BaseFeaturesExtractor):
         return self
 
     def forward(self, observations: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.head(self.tokens(observations), observations)
+
+    def tokens(self, observations: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
+        """What the shared backbone computes: its tokens ``(B, T, D)`` for the observations' images."""
         images = observations[self.image_key] if isinstance(observations, dict) else observations
         if self.normalize_images and images.is_floating_point():
             images = torch.round(images * 255.0)  # SB3 divided the uint8 pixels by 255: recover them exactly
         with torch.set_grad_enabled(self.finetune and torch.is_grad_enabled()):
-            tokens = self.backbone(images)
+            return self.backbone(images)
+
+    def shares_tokens_with(self, other: BaseFeaturesExtractor) -> bool:
+        """Whether ``other`` computes the same :meth:`tokens` (the same backbone module), so one pass serves both."""
+        return isinstance(other, BackboneExtractor) and other.backbone is self.backbone and other.finetune == self.finetune
+
+    def head(self, tokens: torch.Tensor, observations: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
+        """This extractor's own part: pooling, and the proprioception encoder and its fusion."""
         proprio = None
         if self.proprio_encoder is not None:
             assert isinstance(observations, dict)  # the space had a proprio key
@@ -249,9 +260,25 @@ class LatentExtractor(BaseFeaturesExtractor):
         return self
 
     def forward(self, observations: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.head(self.tokens(observations), observations)
+
+    def tokens(self, observations: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
+        """The backbone's tokens: the cached latents, or the trained top of a partially fine-tuned backbone on them."""
         tokens = observations[self.image_key] if isinstance(observations, dict) else observations
         if self.backbone is not None:
             tokens = self.backbone.forward_top(tokens.float(), self.trainable_blocks)
+        return tokens
+
+    def shares_tokens_with(self, other: BaseFeaturesExtractor) -> bool:
+        """Whether ``other`` computes the same :meth:`tokens`, so one pass serves both (see :class:`BackboneExtractor`)."""
+        return (
+            isinstance(other, LatentExtractor)
+            and other.backbone is self.backbone
+            and other.trainable_blocks == self.trainable_blocks
+        )
+
+    def head(self, tokens: torch.Tensor, observations: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
+        """This extractor's own part: pooling, and the proprioception encoder and its fusion."""
         proprio = None
         if self.proprio_encoder is not None:
             assert isinstance(observations, dict)  # the space had a proprio key

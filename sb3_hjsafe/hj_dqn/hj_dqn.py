@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 import torch as th
 from stable_baselines3 import DQN
+from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.dqn.policies import DQNPolicy
 from torch.nn import functional as F
@@ -19,7 +20,7 @@ from sb3_hjsafe.common.reach_avoid import GammaSchedule
 from sb3_hjsafe.common.utils import polyak_update_unshared
 
 if TYPE_CHECKING:
-    from sb3_hjsafe.backbones import Backbone
+    from sb3_hjsafe.backbones import Backbone, BackboneExtractor, LatentExtractor
 
 
 class HJDQN(HJMixin, BackboneMixin, DQN):
@@ -121,8 +122,8 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
             data = cast(MarginReplayBufferSamples, self.replay_buffer.sample(batch_size, env=self._vec_normalize_env))  # type: ignore[union-attr]
             with th.no_grad():
                 # Double DQN: the online network picks the next action, the target network values it.
-                next_actions = self.q_net(data.next_observations).argmax(dim=1, keepdim=True)
-                next_values = th.gather(self.q_net_target(data.next_observations), dim=1, index=next_actions)
+                online_next, target_next = self._next_q_values(data.next_observations)
+                next_values = th.gather(target_next, dim=1, index=online_next.argmax(dim=1, keepdim=True))
                 target = self.hj_target(data, next_values)
 
             current = th.gather(self.q_net(data.observations), dim=1, index=data.actions.long())
@@ -139,6 +140,26 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", np.mean(losses))
         self._record_hj(losses, unsafe_fractions)
+
+    def _next_q_values(self, next_observations: Any) -> tuple[th.Tensor, th.Tensor]:
+        """``Q(s', .)`` of the online and the target network; a backbone they share runs once for both.
+
+        The two networks' extractors differ only in their heads (pooling, proprioception), so the shared module's
+        tokens are computed once: the same numbers as two full passes, at a third less of a fine-tuned step.
+        """
+        online, target = self.q_net, self.q_net_target
+        # the backbone extractors (sb3_hjsafe.backbones, not imported here: it loads timm) have shares_tokens_with
+        shares = getattr(online.features_extractor, "shares_tokens_with", None)
+        if shares is None or not shares(target.features_extractor):
+            return online(next_observations), target(next_observations)
+        extractor = cast("BackboneExtractor | LatentExtractor", online.features_extractor)
+        target_extractor = cast("BackboneExtractor | LatentExtractor", target.features_extractor)
+        observations = preprocess_obs(next_observations, online.observation_space, online.normalize_images)
+        tokens = extractor.tokens(observations)
+        return (
+            online.q_net(extractor.head(tokens, observations)),
+            target.q_net(target_extractor.head(tokens, observations)),
+        )
 
     # ------------------------------------------------------------------ the safety-critic interface (latents in)
     def latent_q_values(self, latents: Any) -> th.Tensor:
