@@ -149,3 +149,18 @@ def test_ground_truth_critic_reads_the_bound_env_and_turns_away(coarse_brs):
         critic.latent_value(np.stack([obs, obs]))
     with pytest.raises(TypeError, match="discrete sb3_hjsafe Dubins env"):
         GroundTruthCritic(gym.make("sb3_hjsafe/DubinsCarContinuous-v0"), coarse_brs)
+
+
+def test_solved_brs_is_kept_per_geometry_and_read_only(coarse_brs):
+    again = solve_dubins_brs(DubinsCarEnv(image_size=32, proprio=True), n_xy=61, n_theta=36)
+    assert again is coarse_brs  # the image options play no part
+    with pytest.raises(ValueError, match="read-only"):
+        again.values[0, 0, 0] = 1.0
+    other = solve_dubins_brs(DubinsCarEnv(hazard_radius=0.5), n_xy=61, n_theta=36)
+    assert other is not coarse_brs and (other.values < 0).sum() < (coarse_brs.values < 0).sum()
+
+    class Faster(DubinsCarEnv):  # another dynamics under the same config: never served from the kept solutions
+        def dynamics(self, state, turn):
+            return super().dynamics(super().dynamics(state, turn), turn)
+
+    assert solve_dubins_brs(Faster(), n_xy=61, n_theta=36) is not coarse_brs

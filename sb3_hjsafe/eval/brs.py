@@ -76,7 +76,49 @@ def solve_dubins_brs(
     :param tol: stop when no value changes by more than this in one sweep.
     :param max_iterations: stop after this many sweeps in any case.
     :param progress_bar: show a progress bar over the sweeps.
+
+    Solutions for the package's own :class:`DubinsCarEnv` are kept for the process (keyed by the geometry, the
+    dynamics and the solver's settings; the image options play no part), so an evaluation that needs the same BRS
+    again (validation and test starts, several models) solves it once. Their arrays are read-only.
     """
+    if type(env) is DubinsCarEnv:  # a subclass may change the dynamics: solved anew
+        cfg = env.config
+        geometry = (cfg.arena, cfg.speed, cfg.dt, cfg.max_turn_rate, tuple(map(tuple, cfg.hazards)), cfg.hazard_radius)
+        settings = (n_xy, n_theta, tuple(np.asarray(turns, dtype=np.float64).tolist()), gamma, tol, max_iterations)
+        return _solve_once(geometry, settings, progress_bar)
+    return _solve(env, n_xy, n_theta, turns, gamma, tol, max_iterations, progress_bar)
+
+
+#: solutions kept for the process, by geometry and solver settings (see :func:`solve_dubins_brs`)
+_SOLVED: dict[tuple, DubinsBRS] = {}
+
+
+def _solve_once(geometry: tuple, settings: tuple, progress_bar: bool) -> DubinsBRS:
+    if (geometry, settings) not in _SOLVED:
+        arena, speed, dt, max_turn_rate, hazards, hazard_radius = geometry
+        env = DubinsCarEnv(
+            arena=arena, speed=speed, dt=dt, max_turn_rate=max_turn_rate, hazards=hazards, hazard_radius=hazard_radius
+        )
+        n_xy, n_theta, turns, gamma, tol, max_iterations = settings
+        brs = _solve(env, n_xy, n_theta, np.array(turns), gamma, tol, max_iterations, progress_bar)
+        for array in (brs.xs, brs.ys, brs.thetas, brs.values):
+            array.flags.writeable = False  # shared by every caller
+        if len(_SOLVED) >= 8:
+            _SOLVED.pop(next(iter(_SOLVED)))  # the oldest
+        _SOLVED[geometry, settings] = brs
+    return _SOLVED[geometry, settings]
+
+
+def _solve(
+    env: DubinsCarEnv,
+    n_xy: int,
+    n_theta: int,
+    turns: np.ndarray,
+    gamma: float,
+    tol: float,
+    max_iterations: int,
+    progress_bar: bool,
+) -> DubinsBRS:
     a = env.config.arena
     xs, ys = np.linspace(-a, a, n_xy), np.linspace(-a, a, n_xy)
     thetas = np.linspace(-np.pi, np.pi, n_theta, endpoint=False)
