@@ -60,7 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
     quick.add_argument("--n-timesteps", type=int, default=None, help="override the config's n_timesteps")
     quick.add_argument("--episodes", type=int, default=50, help="evaluation episodes (default: 50)")
     quick.add_argument("--tau", type=float, default=None, help="switching margin (default: chosen on validation episodes)")
-    quick.add_argument("--threads", type=int, default=1, help="torch threads (default: 1, whatever the machine's core count)")
+    quick.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
+    quick.add_argument(
+        "--config", default=None, help="YAML with a sb3_hjsafe/DubinsCar-v0 entry (default: zoo_configs/hjdqn.yml)"
+    )
+    quick.add_argument(
+        "--threads", type=int, default=None, help="torch threads (default: every core; recorded in results.json)"
+    )
 
     tr = commands.add_parser("train", help="train an HJ safety critic from an rl-zoo-format YAML config")
     tr.add_argument("--algo", required=True, help="hjdqn or hjddpg")
@@ -113,6 +119,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--world-model", default=None, help="trained world model folder (mode 'lookahead')")
     ev.add_argument("--episodes", type=int, default=50)
     ev.add_argument("--seed", type=int, default=10_000)
+    ev.add_argument(
+        "--starts",
+        choices=STARTS,
+        default="auto",
+        help="'recoverable': starts outside the true BRS (Dubins cars only, solved on a grid first); 'all': the env's "
+        "own starts; 'auto' (default): recoverable for the Dubins cars, all elsewhere",
+    )
     ev.add_argument("--max-steps", type=int, default=500)
     ev.add_argument(
         "--env-kwargs",
@@ -252,7 +265,13 @@ def _quickstart(args: argparse.Namespace) -> int:
     from sb3_hjsafe.quickstart import run_quickstart
 
     results = run_quickstart(
-        args.output, n_timesteps=args.n_timesteps, n_episodes=args.episodes, tau=args.tau, threads=args.threads
+        args.output,
+        n_timesteps=args.n_timesteps,
+        n_episodes=args.episodes,
+        tau=args.tau,
+        seed=args.seed,
+        threads=args.threads,
+        config=args.config,
     )
     print((Path(args.output) / "report.md").read_text())
     print(json.dumps({k: results[k] for k in ("model", "brs_iou")}, indent=2))
@@ -317,6 +336,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     from sb3_hjsafe.zoo.run import trained_observation_options
 
     check_env_id(args.env, args.gym_packages)
+    starts = _starts(args.starts, args.env)
     model = load_safety_model(args.model, device="cpu")
     world_model = None
     if args.world_model is not None:
@@ -334,6 +354,16 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     def make_env() -> gym.Env:
         return gym.make(args.env, **env_kwargs)
+
+    if starts == "recoverable":
+        from sb3_hjsafe.eval.starts import RecoverableStarts
+
+        print("episodes start outside the true BRS (--starts recoverable): solving it on a grid first")
+        ordinary_env = make_env
+        truth = RecoverableStarts(ordinary_env()).truth  # solved once, for the validation and the test episodes
+
+        def make_env() -> gym.Env:
+            return RecoverableStarts(ordinary_env(), truth)
 
     keys = {"failure_key": args.failure_key, "success_key": args.success_key}
 
@@ -371,6 +401,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         **keys,
     )
     report["tau_validation"] = validation
+    report["starts"] = starts
     output = Path(args.output) if args.output else Path(args.model).parent
     name = "evaluation" if args.mode == "critic" else f"evaluation_{args.mode}"
     write_json_atomic(output / f"{name}.json", report)
@@ -378,6 +409,23 @@ def _evaluate(args: argparse.Namespace) -> int:
     write_text_atomic(output / f"{name}.md", table)
     print(table)
     return 0
+
+
+#: the start sets of ``evaluate --starts``
+STARTS = ("auto", "all", "recoverable")
+DUBINS_IDS = ("sb3_hjsafe/DubinsCar-v0", "sb3_hjsafe/DubinsCarContinuous-v0")
+
+
+def _starts(starts: str, env_id: str) -> str:
+    """The start set an evaluation uses: recoverable starts exist where the true BRS can be solved (the Dubins cars)."""
+    if starts == "auto":
+        return "recoverable" if env_id in DUBINS_IDS else "all"
+    if starts == "recoverable" and env_id not in DUBINS_IDS:
+        raise ValueError(
+            f"--starts recoverable needs a true BRS, solved for the Dubins cars {list(DUBINS_IDS)} only; "
+            f"evaluate {env_id} with --starts all"
+        )
+    return starts
 
 
 def _keys(values: list[str] | None) -> str | list[str] | None:

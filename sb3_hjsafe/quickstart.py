@@ -2,14 +2,20 @@
 
 1. trains HJDQN (the registry's ``scratch_cnn`` encoder, trained from scratch with the critic) on
    ``sb3_hjsafe/DubinsCar-v0`` images, with the hyperparameters of ``zoo_configs/hjdqn.yml``;
-2. picks the switching margin ``tau`` on 20 validation episodes (seeds disjoint from the test seeds);
-3. evaluates the PID reference controller alone and shielded, on the same 50 fixed-seed test episodes;
-4. compares the learned BRS at ``theta = 0`` with the grid-solver ground truth and draws both;
-5. writes ``results.json``, ``report.md``, ``brs.png`` and the model into the output folder.
+2. solves the true BRS of the car on a grid (:func:`~sb3_hjsafe.eval.brs.solve_dubins_brs`);
+3. picks the switching margin ``tau`` on 20 validation episodes (seeds disjoint from the test seeds) whose starts
+   lie outside the true BRS (:class:`~sb3_hjsafe.eval.starts.RecoverableStarts`);
+4. evaluates the PID reference controller alone, shielded, and shielded by the true BRS (the oracle), on 50
+   fixed-seed test episodes from recoverable starts, where a perfect filter has no violation, and again on the
+   environment's ordinary starts (some inside the BRS), for continuity with earlier results;
+5. compares the learned BRS at ``theta = 0`` with the ground truth and draws both;
+6. writes ``results.json``, ``episodes.json``, ``report.md``, ``brs.png`` and the model into the output folder.
 """
 
 from __future__ import annotations
 
+import functools
+import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -26,15 +32,27 @@ from sb3_hjsafe.eval.brs import DubinsBRS, GroundTruthCritic, brs_comparison, du
 from sb3_hjsafe.eval.closed_loop import (
     EvaluationSummary,
     compare_with_and_without_shield,
-    markdown_table,
+    format_rate,
     run_episodes,
     select_tau,
 )
+from sb3_hjsafe.eval.starts import RecoverableStarts
 from sb3_hjsafe.wrappers import ShieldedPolicy
+from sb3_hjsafe.zoo.config import config_path
 from sb3_hjsafe.zoo.run import train
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
 TEST_SEED, VALIDATION_SEED, VALIDATION_EPISODES = 10_000, 20_000, 20
+#: ``select_tau`` keeps the candidates whose success rate is at least this share of the PID's
+SUCCESS_TOLERANCE = 0.95
+#: the oracle shield switches one grid step (6 / 120) before the solved boundary: the solved values are
+#: interpolated, and at tau = 0 a few episodes graze a hazard from starts outside the BRS
+ORACLE_TAU = 0.05
+
+
+def default_threads() -> int:
+    """The CPU cores this process may run on: the quickstart's default torch thread count."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def run_quickstart(
@@ -44,77 +62,126 @@ def run_quickstart(
     tau: float | None = None,
     seed: int = 0,
     progress_bar: bool = True,
-    threads: int = 1,
+    threads: int | None = None,
+    config: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run the whole quickstart; returns what ``results.json`` holds.
 
     :param output_dir: where everything is written (training resumes from its checkpoints there).
     :param n_timesteps: override the config's training length.
-    :param n_episodes: test episodes, from seeds ``10000, 10001, ...``.
+    :param n_episodes: test episodes, from seeds ``10000, 10001, ...`` (recoverable starts, and ordinary ones).
     :param tau: the switching margin; ``None`` selects it on 20 validation episodes (seeds ``20000, ...``).
     :param seed: training seed.
     :param progress_bar: show progress bars.
-    :param threads: torch threads for the run (restored afterwards). One by default, whatever the machine's core
-        count (torch's own default): another count sums in another order, and training takes another path.
+    :param threads: torch threads for the run (restored afterwards); ``None``: every core the process may use.
+        Results are reproducible for a given thread count (another count sums in another order, and training takes
+        another path), so the count is recorded in ``results.json``.
+    :param config: an rl-zoo-format YAML with an ``sb3_hjsafe/DubinsCar-v0`` entry (default: ``zoo_configs/hjdqn.yml``).
     """
+    threads = default_threads() if threads is None else threads
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads must be an int >= 1, got {threads!r}")
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        return _run(Path(output_dir), n_timesteps, n_episodes, tau, seed, progress_bar)
+        return _run(Path(output_dir), n_timesteps, n_episodes, tau, seed, progress_bar, threads, config)
     finally:
         torch.set_num_threads(previous)
 
 
 def _run(
-    output_dir: Path, n_timesteps: int | None, n_episodes: int, tau: float | None, seed: int, progress_bar: bool
+    output_dir: Path,
+    n_timesteps: int | None,
+    n_episodes: int,
+    tau: float | None,
+    seed: int,
+    progress_bar: bool,
+    threads: int,
+    config: str | Path | None,
 ) -> dict[str, Any]:
     started = time.perf_counter()
-    trained = train("hjdqn", ENV_ID, output_dir / "train", n_timesteps=n_timesteps, seed=seed, progress_bar=progress_bar)
+    trained = train(
+        "hjdqn", ENV_ID, output_dir / "train", config, n_timesteps=n_timesteps, seed=seed, progress_bar=progress_bar
+    )
     train_seconds = time.perf_counter() - started
     model = load_safety_model(trained.model_path, device="cpu")
     options = dubins_options_of(model)
+    dubins = DubinsCarEnv(**options)
+    truth = solve_dubins_brs(dubins, progress_bar=progress_bar)
 
     def make_eval_env() -> gym.Env:
         return gym.make(ENV_ID, terminate_on_failure=False, **options)
 
+    def make_recoverable_env() -> gym.Env:
+        return RecoverableStarts(make_eval_env(), truth)
+
     validation: list[dict[str, Any]] = []
     if tau is None:
         tau, validation = select_tau(
-            make_eval_env, DubinsPID, model, n_episodes=VALIDATION_EPISODES, seed=VALIDATION_SEED, progress_bar=progress_bar
+            make_recoverable_env,
+            DubinsPID,
+            model,
+            n_episodes=VALIDATION_EPISODES,
+            seed=VALIDATION_SEED,
+            success_tolerance=SUCCESS_TOLERANCE,
+            progress_bar=progress_bar,
         )
-    report = compare_with_and_without_shield(
-        make_eval_env, DubinsPID, model, tau=tau, n_episodes=n_episodes, seed=TEST_SEED, progress_bar=progress_bar
+    compare = functools.partial(
+        compare_with_and_without_shield,
+        make_nominal=DubinsPID,
+        safety=model,
+        tau=tau,
+        n_episodes=n_episodes,
+        seed=TEST_SEED,
+        progress_bar=progress_bar,
     )
-    dubins = DubinsCarEnv(**options)
-    truth = solve_dubins_brs(dubins, progress_bar=progress_bar)
+    recoverable, report = compare(make_recoverable_env), compare(make_eval_env)
     brs = brs_comparison(model, dubins, figure_path=output_dir / "brs.png", truth=truth, progress_bar=progress_bar)
     results = {
         "model": str(trained.model_path),
         "env": ENV_ID,
+        "seed": seed,
+        "threads": threads,
+        "config": str(config_path("hjdqn", config)),
         "brs_iou": brs["iou"],
         "brs_unsafe_called_safe": brs["unsafe_called_safe"],
         "brs": brs,
+        "recoverable": {
+            "shielded": _summary(recoverable["shielded"]),
+            "unshielded": _summary(recoverable["unshielded"]),
+            "oracle": _summary(_oracle(truth, make_recoverable_env, n_episodes, progress_bar)),
+        },
+        # the environment's ordinary starts (4 of the 50 test starts lie inside the true BRS)
         "shielded": report["shielded"],
         "unshielded": report["unshielded"],
-        "recoverable_starts": _recoverable_starts(report, truth, make_eval_env),
+        "recoverable_starts": _recoverable_subset(report, truth, make_eval_env),
         "oracle": _oracle(truth, make_eval_env, n_episodes, progress_bar),
         "tau": tau,
         "tau_validation": validation,
         "n_episodes": n_episodes,
         "test_seeds": [TEST_SEED, TEST_SEED + n_episodes - 1],
         "train_seconds": round(train_seconds, 1),
-        "total_seconds": round(time.perf_counter() - started, 1),
     }
+    episodes = {
+        f"{starts}{name}_episodes": rows[f"{name}_episodes"]
+        for starts, rows in (("", report), ("recoverable_", recoverable))
+        for name in ("shielded", "unshielded")
+    }
+    write_json_atomic(output_dir / "episodes.json", episodes)
+    results["wall_seconds"] = round(time.perf_counter() - started, 1)
+    results["total_seconds"] = results["wall_seconds"]  # the name earlier results use
+    write_text_atomic(output_dir / "report.md", _report(results))
     write_json_atomic(output_dir / "results.json", results)
-    write_json_atomic(output_dir / "episodes.json", {k: report[k] for k in ("shielded_episodes", "unshielded_episodes")})
-    write_text_atomic(output_dir / "report.md", _report(results, report))
     return results
 
 
-def _recoverable_starts(report: dict[str, Any], truth: DubinsBRS, make_env: Any) -> dict[str, Any]:
-    """Test episodes whose start lies outside the true BRS (a perfect filter has no violation there)."""
+def _summary(summary: dict[str, Any]) -> dict[str, Any]:
+    """An evaluation summary with its episode count under ``episodes``, as ``results.json["recoverable"]`` has it."""
+    return {"episodes": summary["n_episodes"], **summary}
+
+
+def _recoverable_subset(report: dict[str, Any], truth: DubinsBRS, make_env: Any) -> dict[str, Any]:
+    """The ordinary test episodes whose start lies outside the true BRS (a perfect filter has no violation there)."""
     env = make_env()
     starts = np.array([env.reset(seed=row["seed"])[1]["state"] for row in report["shielded_episodes"]])
     env.close()
@@ -127,47 +194,67 @@ def _recoverable_starts(report: dict[str, Any], truth: DubinsBRS, make_env: Any)
 
 
 def _oracle(truth: DubinsBRS, make_env: Any, n_episodes: int, progress_bar: bool) -> dict[str, Any]:
-    """The same test episodes shielded by the true BRS value (privileged state): the ceiling of any filter."""
+    """The test episodes shielded by the true BRS value (privileged state): the ceiling of any filter."""
     env = make_env()
-    policy = ShieldedPolicy(DubinsPID(env), GroundTruthCritic(env, truth), tau=0.0)
+    policy = ShieldedPolicy(DubinsPID(env), GroundTruthCritic(env, truth), tau=ORACLE_TAU)
     episodes = run_episodes(env, policy, n_episodes, TEST_SEED, desc="oracle shield", progress_bar=progress_bar)
     env.close()
     return asdict(EvaluationSummary.of(episodes))
 
 
-def _report(results: dict[str, Any], report: dict[str, Any]) -> str:
-    shielded, unshielded = results["shielded"], results["unshielded"]
-    kept, alone = shielded["violations_per_episode"], unshielded["violations_per_episode"]
-    if alone > 0:
-        ratio = f"Shielded violations are {100 * kept / alone:.1f}% of the unshielded PID's. "
-    else:  # no ratio to give: the PID alone had no violation on these episodes
-        ratio = f"The unshielded PID had no violation on these episodes (shielded: {kept:.2f} per episode). "
-    recoverable = results["recoverable_starts"]
+def _ratio(kept: float, alone: float) -> str:
+    return f"{100 * kept / alone:.1f}%" if alone > 0 else "n/a (the PID alone had no violation)"
+
+
+def _table(rows: dict[str, dict[str, Any]]) -> str:
+    lines = [
+        "| controller | violations / episode | share of the PID's | success rate | interventions / episode |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    alone = rows["PID alone"]["violations_per_episode"]
+    for name, row in rows.items():
+        lines.append(
+            f"| {name} | {row['violations_per_episode']:.2f} | {_ratio(row['violations_per_episode'], alone)} | "
+            f"{format_rate(row['success_rate'])} | {row['interventions_per_episode']:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _report(results: dict[str, Any]) -> str:
     first, last = results["test_seeds"]
+    recoverable, subset = results["recoverable"], results["recoverable_starts"]
+
+    def rows(where: dict[str, Any]) -> dict[str, dict[str, Any]]:
+        return {"PID alone": where["unshielded"], "PID + learned filter": where["shielded"], "PID + true BRS": where["oracle"]}
+
     parts = [
         "# Dubins quickstart\n\n",
-        f"HJDQN safety filter on {results['env']} images (encoder trained from scratch), PID reference controller, "
-        f"{results['n_episodes']} fixed-seed test episodes (seeds {first}-{last}), tau = {results['tau']}.\n\n",
-        markdown_table(report),
-        f"\n{ratio}"
-        f"{recoverable['starts_in_true_brs']} of the test starts lie inside the true BRS (no filter can avoid their "
-        f"violations); over the other {recoverable['n_episodes']}: {recoverable['shielded_violations_per_episode']:.2f} "
-        f"shielded vs {recoverable['unshielded_violations_per_episode']:.2f} unshielded violations per episode.\n\n",
-        f"The true BRS value as the critic (privileged state, tau = 0) gives "
-        f"{results['oracle']['violations_per_episode']:.2f} violations per episode at success "
-        f"{results['oracle']['success_rate']:.2f}: the ceiling of any filter on these test episodes.\n\n",
-        f"BRS at theta = 0: IoU with the ground truth {results['brs_iou']:.3f}; "
+        f"HJDQN safety filter on {results['env']} images (encoder trained from scratch, seed {results['seed']}, "
+        f"{results['threads']} torch thread(s)), PID reference controller, {results['n_episodes']} fixed-seed test "
+        f"episodes (seeds {first}-{last}), tau = {results['tau']}. The true-BRS shield (privileged state) switches at "
+        f"tau = {ORACLE_TAU}.\n\n",
+        "## Recoverable starts\n\nStarts outside the true BRS (redrawn where the ordinary start lies inside it), "
+        "where a perfect filter has no violation:\n\n",
+        _table(rows(recoverable)),
+        "\n## Ordinary starts\n\nThe environment's own starts, as earlier results were measured: "
+        f"{subset['starts_in_true_brs']} of them lie inside the true BRS, where no filter can avoid the violations "
+        f"(over the other {subset['n_episodes']}: {subset['shielded_violations_per_episode']:.2f} shielded vs "
+        f"{subset['unshielded_violations_per_episode']:.2f} unshielded violations per episode).\n\n",
+        _table(rows(results)),
+        f"\nBRS at theta = 0: IoU with the ground truth {results['brs_iou']:.3f}; "
         f"unsafe states called safe {100 * results['brs_unsafe_called_safe']:.1f}%. Figure: `brs.png`.\n\n",
     ]
     if results["tau_validation"]:
         parts.append(
-            f"tau chosen on validation episodes (seeds {VALIDATION_SEED}-{VALIDATION_SEED + VALIDATION_EPISODES - 1}):\n\n"
+            f"tau chosen on validation episodes from recoverable starts (seeds {VALIDATION_SEED}-"
+            f"{VALIDATION_SEED + VALIDATION_EPISODES - 1}): the fewest violations at a success rate of at least "
+            f"{SUCCESS_TOLERANCE:.0%} of the PID's.\n\n"
         )
         parts.append("| tau | violations / episode | success rate |\n|---:|---:|---:|\n")
         parts += [
-            f"| {r['tau']} | {r['violations_per_episode']:.2f} | {r['success_rate']:.2f} |\n"
+            f"| {r['tau']} | {r['violations_per_episode']:.2f} | {format_rate(r['success_rate'])} |\n"
             for r in results["tau_validation"]
         ]
         parts.append("\n")
-    parts.append(f"Training took {results['train_seconds']:.0f} s; the whole run {results['total_seconds']:.0f} s.\n")
+    parts.append(f"Training took {results['train_seconds']:.0f} s; the whole run {results['wall_seconds']:.0f} s.\n")
     return "".join(parts)

@@ -69,6 +69,13 @@ def test_cli_train_evaluate_brs(tmp_path, capsys):
     )
     report = json.loads((run / "evaluation.json").read_text())
     assert report["shielded"]["n_episodes"] == 2 and "| shielded |" in (run / "evaluation.md").read_text()
+    assert report["starts"] == "recoverable"  # the Dubins cars' default: starts outside the true BRS
+    assert "episodes start outside the true BRS" in capsys.readouterr().out
+    ordinary = ["--env", "sb3_hjsafe/DubinsCar-v0", "--episodes", "1", "--max-steps", "5", "--starts", "all"]
+    assert main(["evaluate", "--model", model, *ordinary]) == 0
+    assert json.loads((run / "evaluation.json").read_text())["starts"] == "all"
+    assert main(["evaluate", "--model", model, *ordinary[:-1], "recoverable", "--env", "CartPole-v1"]) == 2
+    assert "--starts recoverable needs a true BRS" in capsys.readouterr().err
     # tau chosen on validation episodes, never on test seeds
     small = ["--env", "sb3_hjsafe/DubinsCar-v0", "--env-kwargs", f"image_size={SMALL_IMAGE}", "max_episode_steps=5"]
     assert main(["evaluate", "--model", model, *small, "--episodes", "1", "--tau", "auto"]) == 0
@@ -242,3 +249,24 @@ def test_evaluation_takes_the_observation_options_a_run_trained_with(tmp_path):
     assert trained_observation_options(model, "sb3_hjsafe:sb3_hjsafe/HighwayFollow-v0") == expected
     assert trained_observation_options(model, "sb3_hjsafe/DubinsCar-v0") == {}  # trained on another env
     assert trained_observation_options(tmp_path / "elsewhere" / "model.zip", "sb3_hjsafe/HighwayFollow-v0") == {}
+
+
+def test_quickstart_results_hold_recoverable_starts_seed_threads_and_wall_time(tmp_path):
+    """A quickstart cut to 100 steps (no gradient step yet): what results.json records, not what a filter learns."""
+    from sb3_hjsafe.quickstart import TEST_SEED, default_threads, run_quickstart
+
+    results = run_quickstart(tmp_path, n_timesteps=100, n_episodes=2, tau=0.1, seed=3, threads=1, progress_bar=False)
+    assert results["seed"] == 3 and results["threads"] == 1 and default_threads() >= 1
+    assert results["config"].endswith("zoo_configs/hjdqn.yml")
+    for name in ("shielded", "unshielded", "oracle"):
+        row = results["recoverable"][name]
+        assert row["episodes"] == 2
+        assert {"violations_per_episode", "success_rate", "interventions_per_episode"} <= set(row)
+    assert results["recoverable"]["oracle"]["violations_per_episode"] == 0
+    assert results["recoverable"]["unshielded"]["interventions_per_episode"] == 0
+    assert results["wall_seconds"] >= results["train_seconds"] > 0
+    assert json.loads((tmp_path / "results.json").read_text()) == results
+    episodes = json.loads((tmp_path / "episodes.json").read_text())
+    assert [row["seed"] for row in episodes["recoverable_shielded_episodes"]] == [TEST_SEED, TEST_SEED + 1]
+    report = (tmp_path / "report.md").read_text()
+    assert "## Recoverable starts" in report and "## Ordinary starts" in report and "1 torch thread" in report

@@ -126,7 +126,8 @@ def scratch_cnn(
 
     :param pretrained: must be ``False``: there are no published weights.
     :param weights: a path to, or a state dict of, a trained ``scratch_cnn`` (``backbone.net.state_dict()``).
-    :param size: ``"S"`` (default: 32-64-128-128 channels, 256-d) or ``"tiny"`` (8-16 channels, 16-d).
+    :param size: ``"S"`` (default: 32-64-128-128 channels, 256-d), ``"XS"`` (16-32-64-64 channels, 256-d, about a
+        quarter of the compute) or ``"tiny"`` (8-16 channels, 16-d).
     :param image_size: side of the square input (default 64).
     :param resize: resize inputs of another size (otherwise they raise).
     """
@@ -186,6 +187,18 @@ register_backbone(
         default=True,
         arch_kwargs={"channels": (32, 64, 128, 128)},
         notes="random-init CNN, 4 stride-2 convolutions, flattened and projected to 256",
+        **_COMMON,
+    ),
+    BackboneCfg(
+        name="scratch_cnn",
+        family="scratch",
+        size="XS",
+        builder=scratch_cnn,
+        arch="SmallCNN",
+        embed_dim=256,
+        min_image_size=16,
+        arch_kwargs={"channels": (16, 32, 64, 64)},
+        notes="random-init CNN, 4 stride-2 convolutions of half the S width, flattened and projected to 256",
         **_COMMON,
     ),
     BackboneCfg(
