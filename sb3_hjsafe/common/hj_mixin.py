@@ -27,6 +27,7 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
+from sb3_hjsafe.common.augmentation import Samples, image_keys, shift_samples
 from sb3_hjsafe.common.buffers import MarginDictReplayBuffer, MarginReplayBuffer, MarginReplayBufferSamples, MarginStorage
 from sb3_hjsafe.common.compact_buffers import CompactMarginDictReplayBuffer, CompactMarginReplayBuffer, CompactStorage
 from sb3_hjsafe.common.margins import (
@@ -76,9 +77,13 @@ class HJMixin:
         gamma_schedule: GammaSchedule | dict | None,
         ignore_done: bool,
         margin_scale: float,
+        random_shift: int = 0,
     ) -> None:
         if not (isinstance(margin_scale, int | float) and math.isfinite(margin_scale) and margin_scale > 0):
             raise ValueError(f"margin_scale must be a positive finite number, got {margin_scale!r}")
+        if isinstance(random_shift, bool) or not isinstance(random_shift, int) or random_shift < 0:
+            raise ValueError(f"random_shift must be an int >= 0 (pixels), got {random_shift!r}")
+        self.random_shift = random_shift
         self.margin_source = make_margin_source(margin, margin_key)
         self._record_margin()
         self.gamma_schedule = GammaSchedule.from_spec(gamma_schedule)
@@ -128,6 +133,17 @@ class HJMixin:
                 "frozen or fully fine-tuned backbone"
             )
         self.margin_source.bind(self)  # a failure classifier checks it was trained on this model's backbone
+        self._shift_keys = image_keys(self.observation_space) if self.random_shift else []
+        if self.random_shift and (self._caches_latents() or not self._shift_keys):
+            held = "latents of a frozen backbone" if self._caches_latents() else f"no image ({self.observation_space})"
+            raise ValueError(
+                f"random_shift={self.random_shift} shifts the images of a gradient step, but the replay buffer holds "
+                f"{held}; use it with images in the buffer (finetune=True, or SB3's own CNN), or random_shift=0"
+            )
+
+    def _augmented(self, data: Samples) -> Samples:
+        """The sampled batch with its images randomly shifted (``random_shift``, DrQ), else as it is."""
+        return shift_samples(data, self._shift_keys, self.random_shift) if self.random_shift else data
 
     # ------------------------------------------------------------------ the margin, saved or not
     def _record_margin(self) -> None:

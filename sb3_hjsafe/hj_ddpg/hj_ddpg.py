@@ -50,6 +50,8 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
         ``None`` keeps ``gamma`` fixed.
     :param ignore_done: bootstrap through terminal states (the paper's reference code) instead of using ``h(s')``.
     :param margin_scale: multiply margins by this factor (Q-values are in scaled units).
+    :param random_shift: shift the images of each gradient step's batch by up to this many pixels (DrQ's random
+        shift: edges repeated, observations and next observations independently); needs images in the replay buffer.
     :param backbone: a registry backbone name or a module from :func:`~sb3_hjsafe.backbones.make_backbone`;
         ``None`` keeps SB3's feature extractors. Head options (``pool``, ``proprio_dim``, ...) go in
         ``policy_kwargs["features_extractor_kwargs"]``; a Dict observation holds ``"image"`` and ``"proprio"``.
@@ -78,6 +80,7 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
         gamma_schedule: GammaSchedule | dict | None = None,
         ignore_done: bool = False,
         margin_scale: float = 1.0,
+        random_shift: int = 0,
         backbone: str | Backbone | None = None,
         finetune: bool = False,
         finetune_blocks: int | None = None,
@@ -86,7 +89,7 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
         latent_dtype: str = "auto",
         **kwargs: Any,
     ) -> None:
-        self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale)
+        self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale, random_shift)
         self._init_backbone(backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype, finetune_blocks)
         if kwargs.get("policy_kwargs") is not None:
             # DDPG writes n_critics into policy_kwargs: a copy keeps the caller's dict (often reused) unchanged, and
@@ -117,6 +120,7 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
             self._n_updates += 1
             # The margin buffers return margins beside the transitions (see common/buffers.py).
             data = cast(MarginReplayBufferSamples, self.replay_buffer.sample(batch_size, env=self._vec_normalize_env))  # type: ignore[union-attr]
+            data = self._augmented(data)
             with th.no_grad():
                 noise = (
                     data.actions.clone()
