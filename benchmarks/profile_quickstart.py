@@ -97,7 +97,8 @@ def markdown(result: dict[str, Any]) -> str:
         f"\nCPU: {cpu_model()} ({', '.join(cpu_flags())}); torch threads: {result['threads']}. One iteration: "
         f"{result['n_envs']} env steps, {result['gradient_steps_per_iteration']:g} gradient step(s). "
         f"Wall time per iteration under the profiler: {result['wall_ms_per_iteration']:.1f} ms (cProfile adds some).\n",
-        "Times are cumulative per function (an indented row is part of the row above it).\n",
+        "Times are cumulative per function (an indented row is part of the row above it). What was done about "
+        "them, with the timings of the variants side by side: `docs/notes/quickstart_speed.md`.\n",
         "| part | ms / iteration |",
         "|---|---:|",
     ]
