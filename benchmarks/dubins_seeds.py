@@ -1,7 +1,6 @@
 """The quickstart's config over several training seeds: the headline numbers of the main job, with their spread.
 
-    python -m benchmarks.dubins_seeds                      # seeds 0 1 2, one after the other, every core each
-    python -m benchmarks.dubins_seeds --jobs 2 --threads 1 # two seeds at a time, one torch thread each
+    python -m benchmarks.dubins_seeds --jobs 2             # seeds 0 1 2, two at a time, one torch thread each
 
 Each seed is a full ``run_quickstart`` in ``<output>/seed<N>`` (training resumes from its checkpoints there, and
 a seed whose run trained with the config's hyperparameters and was evaluated on as many episodes is read back
@@ -63,7 +62,7 @@ def derived(results: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def run_seed(output: Path, seed: int, config: str | None, threads: int | None, n_episodes: int) -> dict[str, Any]:
+def run_seed(output: Path, seed: int, config: str | None, threads: int, n_episodes: int) -> dict[str, Any]:
     folder = output / f"seed{seed}"
     done, trained = folder / "results.json", folder / "train" / "config.yml"
     if done.is_file() and trained.is_file():  # a finished seed trained with these hyperparameters is read back
@@ -78,7 +77,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--config", default=None, help="YAML with a sb3_hjsafe/DubinsCar-v0 entry (default: the quickstart's)")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads per run (default: every core)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run (default: 1, the quickstart's)")
     parser.add_argument("--jobs", type=int, default=1, help="seeds run at the same time (default: 1)")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--output", default="runs/dubins_seeds", help="folder of the runs (default: runs/dubins_seeds)")

@@ -64,9 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     quick.add_argument(
         "--config", default=None, help="YAML with a sb3_hjsafe/DubinsCar-v0 entry (default: zoo_configs/hjdqn.yml)"
     )
-    quick.add_argument(
-        "--threads", type=int, default=None, help="torch threads (default: every core; recorded in results.json)"
-    )
+    quick.add_argument("--threads", type=int, default=1, help="torch threads (default: 1; recorded in results.json)")
 
     tr = commands.add_parser("train", help="train an HJ safety critic from an rl-zoo-format YAML config")
     tr.add_argument("--algo", required=True, help="hjdqn or hjddpg")

@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import functools
-import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -50,11 +49,6 @@ SUCCESS_TOLERANCE = 0.95
 ORACLE_TAU = 0.05
 
 
-def default_threads() -> int:
-    """The CPU cores this process may run on: the quickstart's default torch thread count."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
 def run_quickstart(
     output_dir: str | Path = "runs/quickstart",
     n_timesteps: int | None = None,
@@ -62,7 +56,7 @@ def run_quickstart(
     tau: float | None = None,
     seed: int = 0,
     progress_bar: bool = True,
-    threads: int | None = None,
+    threads: int = 1,
     config: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run the whole quickstart; returns what ``results.json`` holds.
@@ -73,12 +67,12 @@ def run_quickstart(
     :param tau: the switching margin; ``None`` selects it on 20 validation episodes (seeds ``20000, ...``).
     :param seed: training seed.
     :param progress_bar: show progress bars.
-    :param threads: torch threads for the run (restored afterwards); ``None``: every core the process may use.
-        Results are reproducible for a given thread count (another count sums in another order, and training takes
-        another path), so the count is recorded in ``results.json``.
+    :param threads: torch threads for the run (restored afterwards). One by default, whatever the machine's core
+        count: results are reproducible for a given thread count (another count sums in another order, and training
+        takes another path), and ``benchmarks/dubins_seeds.py`` runs its seeds on one thread each, side by side, so
+        ``make quickstart`` is its seed 0. The count is recorded in ``results.json``.
     :param config: an rl-zoo-format YAML with an ``sb3_hjsafe/DubinsCar-v0`` entry (default: ``zoo_configs/hjdqn.yml``).
     """
-    threads = default_threads() if threads is None else threads
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads must be an int >= 1, got {threads!r}")
     previous = torch.get_num_threads()

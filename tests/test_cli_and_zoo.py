@@ -253,10 +253,10 @@ def test_evaluation_takes_the_observation_options_a_run_trained_with(tmp_path):
 
 def test_quickstart_results_hold_recoverable_starts_seed_threads_and_wall_time(tmp_path):
     """A quickstart cut to 100 steps (no gradient step yet): what results.json records, not what a filter learns."""
-    from sb3_hjsafe.quickstart import TEST_SEED, default_threads, run_quickstart
+    from sb3_hjsafe.quickstart import TEST_SEED, run_quickstart
 
-    results = run_quickstart(tmp_path, n_timesteps=100, n_episodes=2, tau=0.1, seed=3, threads=1, progress_bar=False)
-    assert results["seed"] == 3 and results["threads"] == 1 and default_threads() >= 1
+    results = run_quickstart(tmp_path, n_timesteps=100, n_episodes=2, tau=0.1, seed=3, threads=2, progress_bar=False)
+    assert results["seed"] == 3 and results["threads"] == 2
     assert results["config"].endswith("zoo_configs/hjdqn.yml")
     for name in ("shielded", "unshielded", "oracle"):
         row = results["recoverable"][name]
@@ -269,4 +269,4 @@ def test_quickstart_results_hold_recoverable_starts_seed_threads_and_wall_time(t
     episodes = json.loads((tmp_path / "episodes.json").read_text())
     assert [row["seed"] for row in episodes["recoverable_shielded_episodes"]] == [TEST_SEED, TEST_SEED + 1]
     report = (tmp_path / "report.md").read_text()
-    assert "## Recoverable starts" in report and "## Ordinary starts" in report and "1 torch thread" in report
+    assert "## Recoverable starts" in report and "## Ordinary starts" in report and "2 torch thread" in report

@@ -7,6 +7,11 @@ sb3_hjsafe/DubinsCar-v0:
   # is and where its nose points; a keypoint CNN (zoo_configs/dubins/hjdqn_keypoint_cnn.yml) did worse.
   # Results of both: docs/results/dubins.md.
   backbone: scratch_cnn
+  # XS (16-32-64-64 channels): a quarter of the S encoder's compute per image. Fewer gradient steps (train_freq: 2)
+  # and smaller batches (zoo_configs/dubins/hjdqn_scratch_xs_batch32.yml) are faster and did worse; what was
+  # measured: docs/notes/quickstart_speed.md.
+  backbone_kwargs:
+    size: XS
   finetune: true
   backbone_lr: 0.0005
   policy_kwargs:
