@@ -27,9 +27,12 @@ ENV_ID = "sb3_hjsafe/DubinsCar-v0"
 VARIANTS: dict[str, tuple[int, dict[str, Any]]] = {
     "scratch_cnn S, batch 64, 1 thread (the earlier quickstart)": (1, {"backbone_kwargs": {}, "batch_size": 64}),
     "scratch_cnn S, batch 64, 2 threads": (2, {"backbone_kwargs": {}, "batch_size": 64}),
-    "scratch_cnn XS, batch 64, 1 thread": (1, {"backbone_kwargs": {"size": "XS"}, "batch_size": 64}),
-    "scratch_cnn XS, batch 32, 1 thread (the quickstart)": (1, {"backbone_kwargs": {"size": "XS"}, "batch_size": 32}),
-    "scratch_cnn XS, batch 32, 2 threads": (2, {"backbone_kwargs": {"size": "XS"}, "batch_size": 32}),
+    "scratch_cnn XS, batch 64, 1 thread (the quickstart)": (1, {"backbone_kwargs": {"size": "XS"}, "batch_size": 64}),
+    "scratch_cnn XS, batch 64, 2 threads": (2, {"backbone_kwargs": {"size": "XS"}, "batch_size": 64}),
+    "scratch_cnn XS, batch 32, 1 thread (hjdqn_scratch_xs_batch32.yml)": (
+        1,
+        {"backbone_kwargs": {"size": "XS"}, "batch_size": 32},
+    ),
 }
 
 
