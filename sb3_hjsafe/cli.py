@@ -358,7 +358,9 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         print("episodes start outside the true BRS (--starts recoverable): solving it on a grid first")
         ordinary_env = make_env
-        truth = RecoverableStarts(ordinary_env()).truth  # solved once, for the validation and the test episodes
+        probe = RecoverableStarts(ordinary_env())  # solves the BRS once, for the validation and the test episodes
+        truth = probe.truth
+        probe.close()
 
         def make_env() -> gym.Env:
             return RecoverableStarts(ordinary_env(), truth)
@@ -411,16 +413,18 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 #: the start sets of ``evaluate --starts``
 STARTS = ("auto", "all", "recoverable")
-DUBINS_IDS = ("sb3_hjsafe/DubinsCar-v0", "sb3_hjsafe/DubinsCarContinuous-v0")
 
 
 def _starts(starts: str, env_id: str) -> str:
     """The start set an evaluation uses: recoverable starts exist where the true BRS can be solved (the Dubins cars)."""
+    import gymnasium as gym
+
+    dubins = gym.spec(env_id).entry_point == "sb3_hjsafe.envs.dubins:DubinsCarEnv"  # both Dubins ids, no other
     if starts == "auto":
-        return "recoverable" if env_id in DUBINS_IDS else "all"
-    if starts == "recoverable" and env_id not in DUBINS_IDS:
+        return "recoverable" if dubins else "all"
+    if starts == "recoverable" and not dubins:
         raise ValueError(
-            f"--starts recoverable needs a true BRS, solved for the Dubins cars {list(DUBINS_IDS)} only; "
+            f"--starts recoverable needs a true BRS, solved for the sb3_hjsafe Dubins cars only; "
             f"evaluate {env_id} with --starts all"
         )
     return starts
