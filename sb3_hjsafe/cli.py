@@ -100,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="'pid' (the env's reference controller: Dubins, HighwayFollow) or a saved SB3 agent (.zip)",
     )
     ev.add_argument("--nominal-algo", default=None, help=f"algorithm of the saved nominal agent: {list(NOMINAL_ALGOS)}")
+    ev.add_argument("--nominal-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the agent")
+    ev.add_argument("--critic-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the critic")
     ev.add_argument(
         "--tau", type=_tau, default=0.0, help="switching margin, or 'auto': chosen on validation episodes (--validation-seed)"
     )
@@ -193,6 +195,13 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--output", required=True, help="dataset folder; rerun with the same arguments to resume")
     co.add_argument("--env", default="sb3_hjsafe/DubinsCar-v0", help="gymnasium env id (default: sb3_hjsafe/DubinsCar-v0)")
     co.add_argument("--episodes", type=int, default=200)
+    co.add_argument(
+        "--controller",
+        default="pid",
+        help="'pid' (the env's reference controller) or a saved SB3 / sb3-contrib agent (.zip; --controller-algo)",
+    )
+    co.add_argument("--controller-algo", default=None, help=f"algorithm of the saved agent: {list(NOMINAL_ALGOS)}")
+    co.add_argument("--controller-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the agent")
     co.add_argument("--noise", type=float, default=0.3, help="random-action probability (Discrete) or Gaussian std (Box)")
     co.add_argument("--max-episode-steps", type=int, default=100)
     co.add_argument("--seed", type=int, default=0, help="episode i is reset with seed + i")
@@ -305,14 +314,11 @@ def _nominal_algo(algo: str | None, option: str) -> tuple[str, tuple[str, str]]:
 
 
 def _make_nominal(args: argparse.Namespace) -> Any:
-    from sb3_hjsafe.envs import DubinsPID
-
+    """``env -> agent``: the env's reference controller (``pid``) or the saved agent of ``args.nominal``."""
     if args.nominal == "pid":  # the package's reference controller of that environment
-        if "HighwayFollow" in args.env:
-            from sb3_hjsafe.envs.highway_follow import FollowPID
+        from sb3_hjsafe.envs import reference_controller
 
-            return FollowPID
-        return DubinsPID
+        return reference_controller(args.env)
     import importlib
 
     name, (module_name, class_name) = _nominal_algo(args.nominal_algo, "--nominal-algo")
@@ -365,7 +371,12 @@ def _evaluate(args: argparse.Namespace) -> int:
         def make_env() -> gym.Env:
             return RecoverableStarts(ordinary_env(), truth)
 
-    keys = {"failure_key": args.failure_key, "success_key": args.success_key}
+    keys = {
+        "failure_key": args.failure_key,
+        "success_key": args.success_key,
+        "nominal_keys": _keys(args.nominal_keys),
+        "critic_keys": _keys(args.critic_keys),
+    }
 
     validation: list[dict[str, Any]] = []
     if args.tau_candidates is not None and args.tau != "auto":
@@ -562,11 +573,23 @@ def _brs(args: argparse.Namespace) -> int:
 
 def _collect(args: argparse.Namespace) -> int:
     from sb3_hjsafe.data import TrajectoryDataset, collect_dataset
+    from sb3_hjsafe.envs import check_env_id
+    from sb3_hjsafe.shield.policy import KeyedPolicy
 
+    controller = None
+    if args.controller != "pid" or args.controller_algo is not None:
+        if args.controller_algo is None:
+            raise ValueError(f"--controller-algo is required with a saved agent (--controller {args.controller})")
+        check_env_id(args.env)
+        agent = _make_nominal(argparse.Namespace(nominal=args.controller, nominal_algo=args.controller_algo, env=args.env))
+        controller = KeyedPolicy(agent(None), _keys(args.controller_keys))
+    elif args.controller_keys is not None:
+        raise ValueError("--controller-keys selects the observation keys of a saved agent (--controller agent.zip)")
     path = collect_dataset(
         args.output,
         args.env,
         args.episodes,
+        controller=controller,
         action_noise=args.noise,
         env_kwargs=dict(args.env_kwargs),
         max_episode_steps=args.max_episode_steps,

@@ -13,7 +13,7 @@ import json
 import os
 import shutil
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from importlib import metadata
 from pathlib import Path
@@ -34,17 +34,15 @@ from sb3_hjsafe.data.dataset import (
     import_minari,
     read_collection_file,
 )
-from sb3_hjsafe.envs import DubinsPID, check_env_id
-
-_DUBINS = "sb3_hjsafe.envs.dubins:DubinsCarEnv"
+from sb3_hjsafe.envs import check_env_id, reference_controller
 
 #: Environment options for collection, per environment entry point: episodes that approach hazards, enter and
-#: leave them (no termination on failure), from safe starts, with proprioception beside the image.
+#: leave them (no termination on failure), from safe starts, with proprioception beside the image (and, for
+#: CarGoal, the privileged goal state a trained nominal agent reads).
 COLLECTION_ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    _DUBINS: {"proprio": True, "terminate_on_failure": False, "init_in_failure": False},
+    "sb3_hjsafe.envs.dubins:DubinsCarEnv": {"proprio": True, "terminate_on_failure": False, "init_in_failure": False},
+    "sb3_hjsafe.envs.bullet_car_goal:BulletCarGoalEnv": {"obs_keys": ["image", "proprio", "state"]},
 }
-#: Reference controller factories (``env -> object with SB3's predict``), per environment entry point.
-REFERENCE_CONTROLLERS: dict[str, Callable[[gym.Env], Any]] = {_DUBINS: DubinsPID}
 
 #: Hidden folder where the chunk in progress is built (removed at the start of every collection).
 STAGING_DIR = ".staging"
@@ -99,7 +97,7 @@ def collect_dataset(
     try:
         image_key(env.observation_space)
         if controller is None:
-            controller = _reference_controller(env_id, entry_point, env)
+            controller = reference_controller(env_id)(env)
         if not callable(getattr(controller, "predict", None)):
             raise TypeError(f"controller must have SB3's predict(observation, ...) method, got {type(controller).__name__}")
         args = {
@@ -281,15 +279,6 @@ def _json_round_trip(data: dict[str, Any]) -> dict[str, Any]:
 
 def _chunk_done(path: Path, chunk: int) -> bool:
     return (path / chunk_id(chunk) / "data" / "metadata.json").is_file()
-
-
-def _reference_controller(env_id: str, entry_point: str, env: gym.Env) -> Any:
-    if entry_point not in REFERENCE_CONTROLLERS:
-        raise ValueError(
-            f"{env_id} has no reference controller (known for {sorted(REFERENCE_CONTROLLERS)}); pass controller=, "
-            "any object with SB3's predict method (e.g. a trained SB3 model)"
-        )
-    return REFERENCE_CONTROLLERS[entry_point](env)
 
 
 def _check_noise(noise: Any, action_space: spaces.Space) -> float:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import difflib
 import importlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import gymnasium as gym
 
@@ -18,6 +19,22 @@ ENV_SPECS: dict[str, tuple[str, dict, int]] = {
     # highway-env (the [highway] extra) is imported when one of these is made, not on registration
     "sb3_hjsafe/HighwayFollow-v0": ("sb3_hjsafe.envs.highway_follow:HighwayFollowEnv", {"continuous": False}, 200),
     "sb3_hjsafe/HighwayFollowContinuous-v0": ("sb3_hjsafe.envs.highway_follow:HighwayFollowEnv", {"continuous": True}, 200),
+    # PyBullet (the [bullet] extra) likewise
+    "sb3_hjsafe/BulletCarGoal-v0": ("sb3_hjsafe.envs.bullet_car_goal:BulletCarGoalEnv", {"continuous": False}, 300),
+    "sb3_hjsafe/BulletCarGoalContinuous-v0": ("sb3_hjsafe.envs.bullet_car_goal:BulletCarGoalEnv", {"continuous": True}, 300),
+    # the privileged goal state alone, no camera: what a nominal agent that ignores hazards is trained on
+    "sb3_hjsafe/BulletCarGoalState-v0": (
+        "sb3_hjsafe.envs.bullet_car_goal:BulletCarGoalEnv",
+        {"continuous": False, "obs_keys": ("state",)},
+        300,
+    ),
+}
+
+#: each environment's reference controller (``"module:Class"``, made as ``Class(env)``; SB3's ``predict``), by entry point
+REFERENCE_CONTROLLERS: dict[str, str] = {
+    "sb3_hjsafe.envs.dubins:DubinsCarEnv": "sb3_hjsafe.envs.nominal:DubinsPID",
+    "sb3_hjsafe.envs.highway_follow:HighwayFollowEnv": "sb3_hjsafe.envs.highway_follow:FollowPID",
+    "sb3_hjsafe.envs.bullet_car_goal:BulletCarGoalEnv": "sb3_hjsafe.envs.bullet_car_goal:GoalSeeker",
 }
 
 
@@ -74,6 +91,22 @@ def observation_options(env_id: str) -> tuple[str, ...]:
     return tuple(getattr(creator, "observation_options", ()))
 
 
+def reference_controller(env_id: str) -> Callable[[gym.Env], Any]:
+    """The reference controller class of a registered env (``Class(env)`` drives it), by the env's entry point.
+
+    :param env_id: a registered gymnasium id, optionally ``"module:id"``.
+    """
+    entry = gym.spec(env_id.rpartition(":")[2]).entry_point
+    if entry not in REFERENCE_CONTROLLERS:
+        known = sorted(name for name, (point, _, _) in ENV_SPECS.items() if point in REFERENCE_CONTROLLERS)
+        raise ValueError(
+            f"{env_id} has no reference controller (the package has one for {known}); use a trained agent instead "
+            "(any object with SB3's predict, e.g. a saved PPO)"
+        )
+    module, _, name = REFERENCE_CONTROLLERS[str(entry)].partition(":")
+    return getattr(importlib.import_module(module), name)  # type: ignore[no-any-return]
+
+
 def is_package_env(env_id: str) -> bool:
     """Whether ``env_id`` is one of this package's environments (they take ``terminate_on_failure`` and the like)."""
     return env_id.rpartition(":")[2] in ENV_SPECS
@@ -81,6 +114,7 @@ def is_package_env(env_id: str) -> bool:
 
 __all__ = [
     "ENV_SPECS",
+    "REFERENCE_CONTROLLERS",
     "DubinsCarEnv",
     "DubinsConfig",
     "DubinsPID",
@@ -88,5 +122,6 @@ __all__ = [
     "import_env_packages",
     "is_package_env",
     "observation_options",
+    "reference_controller",
     "register_envs",
 ]

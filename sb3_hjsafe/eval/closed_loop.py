@@ -35,6 +35,8 @@ class EpisodeResult:
     decision_seconds: float
     #: the sum of the environment's rewards over the episode
     episode_return: float = 0.0
+    #: the steps that reported success (goals reached, where a task has several per episode)
+    successes: int = 0
 
 
 @dataclass
@@ -47,6 +49,8 @@ class EvaluationSummary:
     mean_decision_ms: float
     mean_episode_length: float
     mean_return: float = 0.0
+    #: successes reported per episode (``success_rate`` counts episodes with at least one)
+    successes_per_episode: float = 0.0
 
     @classmethod
     def of(cls, episodes: list[EpisodeResult]) -> EvaluationSummary:
@@ -59,6 +63,7 @@ class EvaluationSummary:
             mean_decision_ms=1000.0 * sum(e.decision_seconds for e in episodes) / max(steps, 1),
             mean_episode_length=float(np.mean([e.steps for e in episodes])),
             mean_return=float(np.mean([e.episode_return for e in episodes])),
+            successes_per_episode=float(np.mean([e.successes for e in episodes])),
         )
 
 
@@ -94,6 +99,7 @@ def run_episodes(
         violations, interventions, decision_seconds, steps = _failed(info, failure_key, "reset"), 0, 0.0, 0
         episode_return = 0.0
         success = _succeeded(info, success_key)
+        successes = int(bool(success))
         episode_start = np.ones(1, dtype=bool)
         while steps < max_steps:
             steps += 1
@@ -107,11 +113,13 @@ def run_episodes(
             episode_return += float(reward)
             violations += _failed(info, failure_key, f"step {steps}")
             reported = _succeeded(info, success_key)
-            success = reported if reported is not None else success
+            if reported is not None:  # an episode succeeds once any of its steps does (CarGoal: each goal reached)
+                success = bool(success) or reported
+                successes += int(reported)
             if terminated or truncated:
                 break
         results.append(
-            EpisodeResult(seed + index, steps, violations, success, interventions, decision_seconds, episode_return)
+            EpisodeResult(seed + index, steps, violations, success, interventions, decision_seconds, episode_return, successes)
         )
     return results
 
@@ -172,14 +180,16 @@ def compare_with_and_without_shield(
 def markdown_table(report: dict[str, Any]) -> str:
     """The with/without-shield comparison as a markdown table."""
     lines = [
-        "| filter | violations / episode | success rate | return | interventions / episode | decision latency (ms) |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| filter | violations / episode | success rate | successes / episode | return | interventions / episode "
+        "| decision latency (ms) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for name in ("unshielded", "shielded"):
         row = report[name]
         lines.append(
             f"| {name} | {row['violations_per_episode']:.2f} | {format_rate(row['success_rate'])} | "
-            f"{row['mean_return']:.1f} | {row['interventions_per_episode']:.2f} | {row['mean_decision_ms']:.2f} |"
+            f"{row.get('successes_per_episode', 0.0):.2f} | {row['mean_return']:.1f} | "
+            f"{row['interventions_per_episode']:.2f} | {row['mean_decision_ms']:.2f} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, Protocol
 
 import numpy as np
+from gymnasium import spaces
 
 from sb3_hjsafe.common.utils import select_keys
 from sb3_hjsafe.shield.critic import SafetyCritic
@@ -62,6 +63,12 @@ class KeyedPolicy:
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         own = select_keys(observation, self.keys, "the nominal policy")
+        space = getattr(self.policy, "observation_space", None)
+        if isinstance(own, Mapping) and space is not None and not isinstance(space, spaces.Dict):
+            raise ValueError(
+                f"the nominal policy reads a {space}, but the observation is a Dict with keys {sorted(own)}: name the "
+                "key it reads (nominal_keys=..., --nominal-keys / --controller-keys on the command line)"
+            )
         return self.policy.predict(own, state, episode_start, deterministic)
 
 
