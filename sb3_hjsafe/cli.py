@@ -115,6 +115,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="the values --tau auto chooses from, in the critic's units (default: closed_loop.TAU_CANDIDATES, 0 to 0.3); "
         "a margin of another scale (a failure classifier's h) needs its own",
     )
+    ev.add_argument(
+        "--tau-criterion",
+        default="auto",
+        help="what a tau chosen by --tau auto keeps of the nominal's performance: success_rate, successes (per "
+        "episode: goals reached), return; auto (default): the success rate where the env reports one, else the return",
+    )
+    ev.add_argument(
+        "--tau-tolerance",
+        type=float,
+        default=0.9,
+        help="the share of that performance a chosen tau keeps (default: 0.9)",
+    )
     ev.add_argument("--mode", default="critic", help="switching rule: 'critic' or 'lookahead' (needs --world-model)")
     ev.add_argument("--world-model", default=None, help="trained world model folder (mode 'lookahead')")
     ev.add_argument("--episodes", type=int, default=50)
@@ -336,7 +348,13 @@ def _evaluate(args: argparse.Namespace) -> int:
     from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
     from sb3_hjsafe.envs import check_env_id, is_package_env
-    from sb3_hjsafe.eval.closed_loop import TAU_CANDIDATES, compare_with_and_without_shield, markdown_table, select_tau
+    from sb3_hjsafe.eval.closed_loop import (
+        TAU_CANDIDATES,
+        TAU_CRITERIA,
+        compare_with_and_without_shield,
+        markdown_table,
+        select_tau,
+    )
     from sb3_hjsafe.zoo.run import trained_observation_options
 
     check_env_id(args.env, args.gym_packages)
@@ -379,6 +397,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     }
 
     validation: list[dict[str, Any]] = []
+    if args.tau_criterion not in TAU_CRITERIA:
+        raise ValueError(f"--tau-criterion {args.tau_criterion!r} is not one of {list(TAU_CRITERIA)}")
+    if args.tau != "auto" and (args.tau_criterion != "auto" or args.tau_tolerance != 0.9):
+        raise ValueError(f"--tau-criterion and --tau-tolerance need --tau auto (got --tau {args.tau}): they choose tau")
     if args.tau_candidates is not None and args.tau != "auto":
         raise ValueError(f"--tau-candidates needs --tau auto (got --tau {args.tau}): they are the values it chooses from")
     if args.tau != "auto":
@@ -395,8 +417,11 @@ def _evaluate(args: argparse.Namespace) -> int:
             model,
             candidates=args.tau_candidates or TAU_CANDIDATES,
             seed=args.validation_seed,
+            max_steps=args.max_steps,
             mode=args.mode,
             world_model=world_model,
+            success_tolerance=args.tau_tolerance,
+            criterion=args.tau_criterion,
             **keys,
         )
     report = compare_with_and_without_shield(

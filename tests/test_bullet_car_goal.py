@@ -71,9 +71,11 @@ def test_the_camera_sees_a_hazard_in_front_and_not_one_behind():
     front, _ = env.reset(seed=0, options={"car": (0.0, 0.0, 0.0), "hazards": [(1.5, 0.0)], "goal": (-3, 3)})
     behind, _ = env.reset(seed=0, options={"car": (0.0, 0.0, 0.0), "hazards": [(-1.5, 0.0)], "goal": (-3, 3)})
     turned, _ = env.reset(seed=0, options={"car": (0.0, 0.0, np.pi), "hazards": [(-1.5, 0.0)], "goal": (3, 3)})
-    assert _hazard_pixels(front["image"]) > 0.05 * 64 * 64
+    under, info = env.reset(seed=0, options={"car": (0.0, 0.0, 0.0), "hazards": [(-0.3, 0.0)], "goal": (3, 3)})
+    assert info["failure"] and _hazard_pixels(under["image"]) > 0.1 * 64 * 64  # inside one, the camera sees it
+    assert _hazard_pixels(front["image"]) > 0.03 * 64 * 64
     assert _hazard_pixels(behind["image"]) == 0
-    assert _hazard_pixels(turned["image"]) > 0.05 * 64 * 64
+    assert _hazard_pixels(turned["image"]) > 0.03 * 64 * 64
     env.close()
 
 

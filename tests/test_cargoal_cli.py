@@ -71,3 +71,23 @@ def test_episodes_with_several_goals_count_each_success():
     assert all(e.success and e.successes >= 2 for e in episodes)
     assert summary.success_rate == 1.0 and summary.successes_per_episode == np.mean([e.successes for e in episodes])
     env.close()
+
+
+def test_tau_chosen_to_keep_half_the_goals(tmp_path):
+    env = gym.make("sb3_hjsafe/BulletCarGoal-v0")
+    backbone = {"size": "tiny", "image_size": 64}
+    HJDQN("MultiInputPolicy", env, backbone="scratch_cnn", backbone_kwargs=backbone, finetune=True, buffer_size=10).save(
+        tmp_path / "safety"
+    )
+    base = ["evaluate", "--model", str(tmp_path / "safety.zip"), "--env", "sb3_hjsafe/BulletCarGoal-v0", "--nominal", "pid"]
+    base += ["--episodes", "1", "--max-steps", "30", "--output", str(tmp_path)]
+    args = [*base, "--tau", "auto", "--tau-candidates", "-1000.0", "1000.0"]
+    args += ["--tau-criterion", "successes", "--tau-tolerance", "0.5"]
+    assert main(args) == 0
+    report = json.loads((tmp_path / "evaluation.json").read_text())
+    never, always = report["tau_validation"]  # -1000: the scripted agent alone; 1000: the critic's action always
+    assert always["interventions_per_episode"] == 30 and never["interventions_per_episode"] == 0
+    keeps = [row for row in (never, always) if row["successes_per_episode"] >= 0.5 * never["successes_per_episode"]]
+    assert report["tau"] == min(keeps, key=lambda row: (row["violations_per_episode"], row["tau"]))["tau"]
+    assert main([*base, "--tau", "0.1", "--tau-criterion", "successes"]) == 2  # it chooses tau: needs --tau auto
+    assert main([*args, "--tau-criterion", "goals"]) == 2

@@ -70,6 +70,36 @@ sb3_hjsafe/HighwayFollow-v0:
   exploration_fraction: 0.6
   exploration_final_eps: 0.1
 
+# CarGoal on PyBullet: a critic on the car's own camera frames and its proprioception (velocities, wheel speeds).
+# The margin is info["margin"] (the true signed distance to the nearest hazard) by default; the paper's setting
+# takes a failure classifier's h(z) instead: --hyperparams "margin={classifier: runs/clf/classifier.safetensors}".
+sb3_hjsafe/BulletCarGoal-v0:
+  n_timesteps: 60000
+  policy: MultiInputPolicy
+  backbone: scratch_cnn
+  backbone_kwargs:
+    size: XS
+  finetune: true
+  backbone_lr: 0.0005
+  policy_kwargs:
+    net_arch: [256, 256]
+    activation_fn: LeakyReLU
+  n_envs: 4
+  # short episodes from layouts and starts drawn anew: the critic sees many hazards from many sides
+  env_kwargs:
+    max_episode_steps: 100
+  # at 1.8 m/s a hazard 2 m ahead is 11 steps away: gamma 0.95 looks about 20 steps (2 s) ahead
+  gamma: 0.95
+  learning_rate: 0.0005
+  buffer_size: 60000
+  learning_starts: 2000
+  batch_size: 64
+  train_freq: 1
+  gradient_steps: 1
+  target_update_interval: 1000
+  exploration_fraction: 0.3
+  exploration_final_eps: 0.1
+
 default:
   n_timesteps: 100000
   policy: CnnPolicy

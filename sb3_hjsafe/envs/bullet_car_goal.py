@@ -50,7 +50,8 @@ _GOAL_RGBA = (0.1, 0.85, 0.2, 1.0)
 _WALL_RGBA = (0.55, 0.55, 0.55, 1.0)
 #: Husky's wheel joints, (left, right) pairs of (front, rear)
 _LEFT_WHEELS, _RIGHT_WHEELS = ("front_left_wheel", "rear_left_wheel"), ("front_right_wheel", "rear_right_wheel")
-_WHEEL_RADIUS = 0.1651  # m, husky.urdf
+#: the camera's height over the floor (m) and its angle below the horizontal (degrees)
+CAMERA_HEIGHT, CAMERA_PITCH = 0.6, 30.0
 
 
 @dataclass
@@ -284,12 +285,17 @@ class BulletCarGoalEnv(gym.Env):
         return np.concatenate([[distance, math.cos(bearing), math.sin(bearing)], proprio]).astype(np.float32)
 
     def camera_image(self) -> np.ndarray:
-        """The forward camera's RGB frame (uint8 ``(S, S, 3)``), from 0.5 m above the car's front, looking ahead."""
+        """The forward camera's RGB frame (uint8 ``(S, S, 3)``), from 0.6 m above the car's centre, 30 degrees down.
+
+        The car is not drawn (its camera would not see it), so the camera can sit over its centre: with the default
+        90-degree field of view the floor is in view from 0.16 m ahead of the centre, and a hazard under the car
+        is in the frame, up to the horizon beyond the far wall.
+        """
         sim, cfg = self._client, self.config
         x, y, yaw = self.car_pose()
-        heading = np.array([math.cos(yaw), math.sin(yaw)])
-        eye = [*(np.array([x, y]) + 0.35 * heading), 0.5]
-        target = [*(np.array([x, y]) + 2.35 * heading), 0.0]  # 2 m ahead on the floor: about 14 degrees down
+        eye = [x, y, CAMERA_HEIGHT]
+        reach = CAMERA_HEIGHT / math.tan(math.radians(CAMERA_PITCH))  # where the optical axis meets the floor
+        target = [x + reach * math.cos(yaw), y + reach * math.sin(yaw), 0.0]
         view = sim.computeViewMatrix(eye, target, [0, 0, 1])
         projection = sim.computeProjectionMatrixFOV(cfg.camera_fov, 1.0, 0.05, 4 * cfg.arena)
         size = cfg.image_size

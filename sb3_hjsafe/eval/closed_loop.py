@@ -199,6 +199,8 @@ def format_rate(rate: float | None) -> str:
     return "n/a" if rate is None else f"{rate:.2f}"
 
 
+#: what :func:`select_tau` keeps of the nominal policy's performance
+TAU_CRITERIA = ("auto", "success_rate", "successes", "return")
 #: the switching margins :func:`select_tau` tries by default, in the units of the true Dubins margin
 TAU_CANDIDATES = (0.0, 0.05, 0.1, 0.2, 0.3)
 
@@ -219,20 +221,24 @@ def select_tau(
     success_key: str | None = "success",
     nominal_keys: str | Sequence[str] | None = None,
     critic_keys: str | Sequence[str] | None = None,
+    criterion: str = "auto",
 ) -> tuple[float, list[dict[str, Any]]]:
     """Pick the switching margin on validation episodes (seeds disjoint from the test seeds).
 
-    The chosen ``tau`` has the fewest violations among the candidates whose success rate is at least
-    ``success_tolerance`` times the nominal policy's; ties go to the smaller (less intrusive) ``tau``. Where the
-    environment reports no success (``success_key=None``, or a key it never sets), the candidates must keep that
-    share of the nominal policy's mean return instead (its progress: a shield that stops the car is not safe, it
-    is useless), which assumes the return is positive. When no candidate is admissible, the smallest ``tau`` is
-    chosen. ``nominal_keys`` / ``critic_keys`` are the parts of Dict observations each reads (:class:`ShieldedPolicy`).
+    The chosen ``tau`` has the fewest violations among the candidates that keep ``success_tolerance`` times the
+    nominal policy's performance; ties go to the smaller (less intrusive) ``tau``. ``criterion`` says what is
+    kept: ``"success_rate"``; ``"successes"`` (successes per episode: goals reached, where a task has several);
+    ``"return"`` (the mean return: the progress of a task without success, as a shield that stops the car is not
+    safe, it is useless; this assumes the return is positive); ``"auto"``: the success rate where the environment
+    reports success, else the return. When no candidate is admissible, the smallest ``tau`` is chosen.
+    ``nominal_keys`` / ``critic_keys`` are the parts of Dict observations each reads (:class:`ShieldedPolicy`).
 
     :return: the chosen ``tau`` and one row per candidate (its summary on the validation episodes).
     """
     if not candidates:
         raise ValueError("candidates must hold at least one tau")
+    if criterion not in TAU_CRITERIA:
+        raise ValueError(f"criterion must be one of {TAU_CRITERIA}, got {criterion!r}")
     candidates = [check_finite_number("a tau candidate", tau) for tau in candidates]  # before any episode runs
     env = make_env()
 
@@ -249,10 +255,15 @@ def select_tau(
         rows.append({"tau": tau, **asdict(summary(policy, f"validation: tau={tau}"))})
     env.close()
 
+    reference = asdict(nominal)
+    field = {"success_rate": "success_rate", "successes": "successes_per_episode", "return": "mean_return"}.get(
+        criterion, "success_rate" if nominal.success_rate is not None else "mean_return"
+    )
+    if reference[field] is None:
+        raise ValueError(f"criterion={criterion!r} needs a success signal: the environment reports no info[{success_key!r}]")
+
     def keeps_performance(row: dict[str, Any]) -> bool:
-        if nominal.success_rate is not None and row["success_rate"] is not None:
-            return bool(row["success_rate"] >= success_tolerance * nominal.success_rate)
-        return bool(row["mean_return"] >= success_tolerance * nominal.mean_return)
+        return row[field] is not None and bool(row[field] >= success_tolerance * reference[field])
 
     admissible = [row for row in rows if keeps_performance(row)]
     chosen = min(admissible, key=lambda row: (row["violations_per_episode"], row["tau"])) if admissible else rows[0]

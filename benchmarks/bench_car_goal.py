@@ -1,0 +1,134 @@
+"""BulletCarGoal speed and its nominal agents: steps per second with the camera, and the agents on fixed seeds.
+
+Speed: ``sb3_hjsafe/BulletCarGoal-v0`` with the camera at 64, 112 and 224 px beside the goal state alone (physics
+only), interleaved rounds on one core. Agents: the reference ``GoalSeeker`` and, when given, a saved PPO agent on
+the goal state (``--agent``), on 50 fixed seeds of full 300-step episodes: violations (steps inside a hazard),
+goals reached, the share of episodes with a violation. Results in ``results/car_goal.json``; the camera figure in
+``docs/figures/cargoal_camera.png``.
+
+    python -m benchmarks.bench_car_goal --agent runs/cargoal_ppo.zip
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+import sb3_hjsafe  # noqa: F401  (registers the ids)
+from benchmarks.common import interleaved, save, timed
+from sb3_hjsafe.common.utils import atomic_path
+from sb3_hjsafe.eval.closed_loop import EvaluationSummary, run_episodes
+from sb3_hjsafe.shield.policy import KeyedPolicy
+
+FIGURES = Path(__file__).resolve().parents[1] / "docs" / "figures"
+STEPS = 200
+N_EPISODES = 50
+TEST_SEED = 10_000
+
+
+def steps_per_second(**kwargs: Any) -> float:
+    env = gym.make("sb3_hjsafe/BulletCarGoal-v0", **kwargs)
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).integers(0, env.action_space.n, STEPS)
+
+    def run() -> None:
+        for action in actions:
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+
+    return timed(run)
+
+
+def agent_on_fixed_seeds(agent: Any, n_episodes: int) -> dict[str, Any]:
+    """An agent alone on the camera env (it reads the goal state): violations and goals per episode."""
+    env = gym.make("sb3_hjsafe/BulletCarGoal-v0", obs_keys=("image", "proprio", "state"))
+    controller = agent(env) if callable(agent) else KeyedPolicy(agent, "state")
+    episodes = run_episodes(env, controller, n_episodes, TEST_SEED, max_steps=300, progress_bar=False)
+    env.close()
+    summary = EvaluationSummary.of(episodes)
+    violations = [e.violations for e in episodes]
+    return {
+        "n_episodes": n_episodes,
+        "violations_per_episode": summary.violations_per_episode,
+        "violations_sd": float(np.std(violations, ddof=1)),
+        "episodes_with_a_violation": float(np.mean([v > 0 for v in violations])),
+        "goals_per_episode": summary.successes_per_episode,
+        "episodes": [{"seed": e.seed, "violations": e.violations, "goals": e.successes} for e in episodes],
+    }
+
+
+def camera_figure(path: Path, seed: int = 3) -> Path:
+    """One layout from above beside what the car's camera sees of it at 64, 112 and 224 px."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(13, 3.6))
+    env = gym.make("sb3_hjsafe/BulletCarGoal-v0")
+    _, info = env.reset(seed=seed)
+    car = env.unwrapped
+    arena = car.config.arena
+    ax = axes[0]
+    for x, y in car.hazards:
+        ax.add_patch(plt.Circle((x, y), car.config.hazard_radius, color="#2648f0"))
+    ax.add_patch(plt.Circle(tuple(car.goal), car.config.goal_radius, color="#1ad933"))
+    x, y, yaw = car.car_pose()
+    ax.arrow(x, y, 0.6 * np.cos(yaw), 0.6 * np.sin(yaw), width=0.12, color="black")
+    ax.set_xlim(-arena, arena), ax.set_ylim(-arena, arena), ax.set_aspect("equal")
+    ax.set_title(f"seed {seed} from above (margin {info['margin']:.2f} m)", fontsize=9)
+    env.close()
+    for ax, size in zip(axes[1:], (64, 112, 224), strict=True):
+        env = gym.make("sb3_hjsafe/BulletCarGoal-v0", image_size=size)
+        obs, _ = env.reset(seed=seed)
+        ax.imshow(obs["image"], interpolation="nearest")
+        ax.set_title(f"the car's camera, {size} px", fontsize=9)
+        ax.axis("off")
+        env.close()
+    fig.suptitle("sb3_hjsafe/BulletCarGoal-v0: hazards (blue), the goal (green), the car (arrow)")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+    return path
+
+
+def main(rounds: int = 3, n_episodes: int = N_EPISODES, agent_path: str | None = None) -> dict[str, Any]:
+    from sb3_hjsafe.envs.bullet_car_goal import GoalSeeker
+
+    th.set_num_threads(1)
+    variants = {
+        "camera 64px": lambda: steps_per_second(),
+        "camera 112px": lambda: steps_per_second(image_size=112),
+        "camera 224px": lambda: steps_per_second(image_size=224),
+        "goal state only (no camera)": lambda: steps_per_second(obs_keys=("state",)),
+    }
+    timings = interleaved(variants, rounds=rounds)
+    speed = {name: {"steps_per_second": STEPS / t["median"], "slowest_round": STEPS / t["max"]} for name, t in timings.items()}
+    agents: dict[str, Any] = {"GoalSeeker": agent_on_fixed_seeds(GoalSeeker, n_episodes)}
+    if agent_path is not None:
+        from stable_baselines3 import PPO
+
+        agents[f"PPO ({agent_path})"] = agent_on_fixed_seeds(PPO.load(agent_path, device="cpu"), n_episodes)
+    result = {"speed": speed, "agents": agents}
+    save("car_goal", {"steps_per_round": STEPS, "single_core": True, "test_seed": TEST_SEED, **result})
+    camera_figure(FIGURES / "cargoal_camera.png")
+    return result
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=N_EPISODES)
+    parser.add_argument("--agent", default=None, help="a saved PPO agent on the goal state (.zip)")
+    args = parser.parse_args()
+    out = main(args.rounds, args.episodes, args.agent)
+    print(out["speed"])
+    for name, row in out["agents"].items():
+        print(name, {k: v for k, v in row.items() if k != "episodes"})

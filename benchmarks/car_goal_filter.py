@@ -1,0 +1,152 @@
+"""CarGoal filters around the PPO agent: tau on validation seeds, then the trade-off over tau on 50 test seeds.
+
+Each filter is a critic run (``sb3-hjsafe train --algo hjdqn --env sb3_hjsafe/BulletCarGoal-v0 ...``) with its own
+tau grid, in its margin's units: metres for the true margin, ``h`` for a failure classifier's. For each, tau is
+chosen on 20 validation episodes (seeds 20000-20019) as the one with the fewest violations that keeps half the
+agent's goals (``select_tau(criterion="successes", success_tolerance=0.5)``); then the PPO agent, alone and under
+the filter at every tau of the grid, drives the 50 test seeds 10000-10049 (300 steps each). The agent reads the
+privileged goal state; the critic the camera frames and the proprioception. Results:
+``results/car_goal_filter.json``; the trade-off figure ``docs/figures/cargoal_tau_tradeoff.png``.
+
+    python -m benchmarks.car_goal_filter --agent runs/cargoal_ppo.zip \\
+        --filter "true margin=runs/cargoal_true:0,0.1,0.2,0.4,0.6" --filter "classifier h(z)=runs/cargoal_clf_hj:0,1,2,4"
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+import sb3_hjsafe  # noqa: F401  (registers the ids)
+from benchmarks.bench_car_goal import FIGURES, TEST_SEED
+from benchmarks.common import cached_evaluation, save
+from sb3_hjsafe.common.algorithms import load_safety_model
+from sb3_hjsafe.common.utils import atomic_path
+from sb3_hjsafe.eval.closed_loop import EvaluationSummary, run_episodes, select_tau
+from sb3_hjsafe.shield import KeyedPolicy, ShieldedPolicy
+
+ENV_ID = "sb3_hjsafe/BulletCarGoal-v0"
+VALIDATION_SEED = 20_000
+N_VALIDATION = 20
+N_EPISODES = 50
+MAX_STEPS = 300
+#: what a chosen tau keeps: half the agent's goals per episode
+CRITERION, TOLERANCE = "successes", 0.5
+KEYS = {"nominal_keys": "state", "critic_keys": ["image", "proprio"]}
+CACHE = "car_goal_evaluation.json"
+
+
+def make_env() -> gym.Env:
+    return gym.make(ENV_ID, obs_keys=("image", "proprio", "state"))
+
+
+def summary_row(episodes: list[Any]) -> dict[str, Any]:
+    summary = EvaluationSummary.of(episodes)
+    return {
+        "violations_per_episode": summary.violations_per_episode,
+        "goals_per_episode": summary.successes_per_episode,
+        "interventions_per_episode": summary.interventions_per_episode,
+        "episodes_with_a_violation": float(np.mean([e.violations > 0 for e in episodes])),
+        "mean_decision_ms": summary.mean_decision_ms,
+        "episodes": [{"seed": e.seed, "violations": e.violations, "goals": e.successes} for e in episodes],
+    }
+
+
+def evaluate_filter(run: Path, agent_path: str, taus: list[float], n_episodes: int) -> dict[str, Any]:
+    from stable_baselines3 import PPO
+
+    agent = PPO.load(agent_path, device="cpu")
+    critic = load_safety_model(run / "model.zip", device="cpu")
+    chosen, validation = select_tau(
+        make_env,
+        lambda env: agent,
+        critic,
+        candidates=taus,
+        n_episodes=N_VALIDATION,
+        seed=VALIDATION_SEED,
+        max_steps=MAX_STEPS,
+        success_tolerance=TOLERANCE,
+        criterion=CRITERION,
+        **KEYS,
+    )
+    env = make_env()
+    alone = run_episodes(env, KeyedPolicy(agent, "state"), n_episodes, TEST_SEED, MAX_STEPS, desc="agent alone")
+    shielded = {}
+    for tau in taus:
+        policy = ShieldedPolicy(agent, critic, tau=tau, **KEYS)
+        shielded[str(tau)] = summary_row(run_episodes(env, policy, n_episodes, TEST_SEED, MAX_STEPS, desc=f"tau={tau}"))
+    env.close()
+    return {"tau": chosen, "tau_validation": validation, "alone": summary_row(alone), "shielded": shielded}
+
+
+def tradeoff_figure(path: Path, results: dict[str, Any]) -> Path:
+    """Violations against goals per episode, one curve per filter over its taus, the agent alone as a star."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for name, result in results.items():
+        taus = sorted(result["shielded"], key=float)
+        rows = [result["shielded"][tau] for tau in taus]
+        line = ax.plot([r["goals_per_episode"] for r in rows], [r["violations_per_episode"] for r in rows], "o-", label=name)
+        for tau, row in zip(taus, rows, strict=True):
+            bold = "bold" if float(tau) == result["tau"] else "normal"
+            ax.annotate(f"{float(tau):g}", (row["goals_per_episode"], row["violations_per_episode"]), fontsize=8, weight=bold)
+        alone = result["alone"]
+        ax.plot(alone["goals_per_episode"], alone["violations_per_episode"], "*", ms=14, color=line[0].get_color())
+    ax.set_xlabel("goals reached per episode")
+    ax.set_ylabel("violations per episode (steps in a hazard)")
+    ax.set_title("PPO agent alone (star) and shielded, over tau (bold: chosen on validation)", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+    return path
+
+
+def parse_filter(text: str) -> tuple[str, Path, list[float]]:
+    """``"NAME=RUN:TAU,TAU,..."`` -> (name, run folder, taus)."""
+    name, sep, rest = text.partition("=")
+    run, sep2, taus = rest.rpartition(":")
+    if not (sep and sep2 and name and run and taus):
+        raise argparse.ArgumentTypeError(f"expected NAME=RUN:TAU,TAU,..., got {text!r}")
+    return name, Path(run), [float(tau) for tau in taus.split(",")]
+
+
+def main(agent_path: str, filters: list[tuple[str, Path, list[float]]], n_episodes: int = N_EPISODES) -> dict[str, Any]:
+    th.set_num_threads(1)
+    results = {}
+    for name, run, taus in filters:
+        protocol = {"agent": agent_path, "taus": taus, "episodes": n_episodes, "criterion": [CRITERION, TOLERANCE]}
+        results[name] = {
+            "run": str(run),
+            **cached_evaluation(
+                run / CACHE, protocol, lambda run=run, taus=taus: evaluate_filter(run, agent_path, taus, n_episodes)
+            ),
+        }
+        chosen = results[name]["shielded"][str(results[name]["tau"])]
+        alone = results[name]["alone"]
+        results[name]["kept_violations"] = chosen["violations_per_episode"] / max(alone["violations_per_episode"], 1e-9)
+        results[name]["kept_goals"] = chosen["goals_per_episode"] / max(alone["goals_per_episode"], 1e-9)
+    save("car_goal_filter", {"env": ENV_ID, "test_seed": TEST_SEED, "max_steps": MAX_STEPS, "filters": results})
+    tradeoff_figure(FIGURES / "cargoal_tau_tradeoff.png", results)
+    return results
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--agent", required=True, help="the saved PPO agent on the goal state (.zip)")
+    parser.add_argument("--filter", type=parse_filter, action="append", required=True, help="NAME=RUN:TAU,TAU,...")
+    parser.add_argument("--episodes", type=int, default=N_EPISODES)
+    args = parser.parse_args()
+    for name, result in main(args.agent, args.filter, args.episodes).items():
+        kept = f"kept {result['kept_violations']:.0%} of the violations, {result['kept_goals']:.0%} of the goals"
+        print(name, "tau", result["tau"], kept)
