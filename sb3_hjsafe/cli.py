@@ -575,7 +575,10 @@ def _probe_report(args: argparse.Namespace) -> int:
     for run in map(Path, args.runs):
         if not (run / METRICS_FILE).is_file():
             raise FileNotFoundError(f"no {METRICS_FILE} in {run}: pass the output folders of train-classifier runs")
-        results.append(json.loads((run / METRICS_FILE).read_text()))
+        result = json.loads((run / METRICS_FILE).read_text())
+        if "backbone_kwargs" not in result and (run / "config.yml").is_file():  # a run from before metrics kept them
+            result["backbone_kwargs"] = (yaml.safe_load((run / "config.yml").read_text()) or {}).get("backbone_kwargs")
+        results.append(result)
     output = Path(args.output)
     table = probe_table(results)
     write_text_atomic(output / "probe_table.md", table + "\n")

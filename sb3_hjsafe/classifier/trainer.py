@@ -481,6 +481,7 @@ def _final_metrics(
     return {
         "env": env_id,
         "backbone": cfg.backbone,
+        "backbone_kwargs": dict(cfg.backbone_kwargs),  # (written with to_jsonable for numpy values)
         "finetune": cfg.finetune,
         "finetune_blocks": cfg.finetune_blocks,
         **metrics,

@@ -156,9 +156,12 @@ class BulletCarGoalEnv(gym.Env):
     # ------------------------------------------------------------------ the simulation
     def _connect(self) -> None:
         """Start the DIRECT-mode simulation and build the arena once; resets only move bodies."""
-        import pybullet
-        import pybullet_data
-        from pybullet_utils.bullet_client import BulletClient
+        try:
+            import pybullet
+            import pybullet_data
+            from pybullet_utils.bullet_client import BulletClient
+        except ImportError as error:
+            raise ImportError(f"BulletCarGoal needs PyBullet: pip install 'sb3_hjsafe[bullet]' ({error})") from error
 
         cfg = self.config
         sim = BulletClient(connection_mode=pybullet.DIRECT)
