@@ -189,6 +189,10 @@ def test_an_agent_and_a_critic_that_read_different_observations():
         ShieldedPolicy(ReadsState(), SafetyFilter(LineCritic()), critic_keys="image")
     alone = KeyedPolicy(ReadsState(), "proprio")  # the same agent without the shield reads the same key
     assert alone.predict(obs)[0] == ReadsState().predict(obs["proprio"])[0] == 2
+    trained_on_a_box = ReadsState()
+    trained_on_a_box.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,))  # as an SB3 model has one
+    with pytest.raises(ValueError, match=r"reads a Box.*Dict with keys \['image', 'proprio'\]: name the key it reads"):
+        KeyedPolicy(trained_on_a_box).predict(obs)
     for make in (lambda: ShieldedPolicy(object(), LineCritic()), lambda: KeyedPolicy(object(), "proprio")):
         with pytest.raises(TypeError, match=r"the nominal policy must have SB3's predict\(observation, \.\.\.\); got object"):
             make()
