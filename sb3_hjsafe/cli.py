@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--nominal",
         default="pid",
-        help="'pid' (the env's reference controller: Dubins, HighwayFollow) or a saved SB3 agent (.zip)",
+        help="'pid' (the env's reference controller: Dubins, HighwayFollow, CarGoal) or a saved SB3 agent (.zip)",
     )
     ev.add_argument("--nominal-algo", default=None, help=f"algorithm of the saved nominal agent: {list(NOMINAL_ALGOS)}")
     ev.add_argument("--nominal-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the agent")
