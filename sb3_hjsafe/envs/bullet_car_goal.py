@@ -292,7 +292,7 @@ class BulletCarGoalEnv(gym.Env):
 
         The car is not drawn (its camera would not see it), so the camera can sit over its centre: with the default
         90-degree field of view the floor is in view from 0.16 m ahead of the centre, and a hazard under the car
-        is in the frame, up to the horizon beyond the far wall.
+        is in the frame; the view reaches the far walls.
         """
         sim, cfg = self._client, self.config
         x, y, yaw = self.car_pose()
