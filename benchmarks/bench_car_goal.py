@@ -20,7 +20,7 @@ import numpy as np
 import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
-from benchmarks.common import interleaved, save, timed
+from benchmarks.common import interleaved, random_steps_seconds, save, step_rates
 from sb3_hjsafe.common.utils import atomic_path
 from sb3_hjsafe.eval.closed_loop import EvaluationSummary, run_episodes
 from sb3_hjsafe.shield.policy import KeyedPolicy
@@ -31,18 +31,8 @@ N_EPISODES = 50
 TEST_SEED = 10_000
 
 
-def steps_per_second(**kwargs: Any) -> float:
-    env = gym.make("sb3_hjsafe/BulletCarGoal-v0", **kwargs)
-    env.reset(seed=0)
-    actions = np.random.default_rng(0).integers(0, env.action_space.n, STEPS)
-
-    def run() -> None:
-        for action in actions:
-            _, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                env.reset()
-
-    return timed(run)
+def seconds_per_round(**kwargs: Any) -> float:
+    return random_steps_seconds(gym.make("sb3_hjsafe/BulletCarGoal-v0", **kwargs), STEPS)
 
 
 def agent_on_fixed_seeds(agent: Any, n_episodes: int) -> dict[str, Any]:
@@ -104,13 +94,13 @@ def main(rounds: int = 3, n_episodes: int = N_EPISODES, agent_path: str | None =
 
     th.set_num_threads(1)
     variants = {
-        "camera 64px": lambda: steps_per_second(),
-        "camera 112px": lambda: steps_per_second(image_size=112),
-        "camera 224px": lambda: steps_per_second(image_size=224),
-        "goal state only (no camera)": lambda: steps_per_second(obs_keys=("state",)),
+        "camera 64px": lambda: seconds_per_round(),
+        "camera 112px": lambda: seconds_per_round(image_size=112),
+        "camera 224px": lambda: seconds_per_round(image_size=224),
+        "goal state only (no camera)": lambda: seconds_per_round(obs_keys=("state",)),
     }
     timings = interleaved(variants, rounds=rounds)
-    speed = {name: {"steps_per_second": STEPS / t["median"], "slowest_round": STEPS / t["max"]} for name, t in timings.items()}
+    speed = step_rates(timings, STEPS)
     agents: dict[str, Any] = {"GoalSeeker": agent_on_fixed_seeds(GoalSeeker, n_episodes)}
     if agent_path is not None:
         from stable_baselines3 import PPO

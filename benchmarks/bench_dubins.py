@@ -2,36 +2,23 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch as th
 
-from benchmarks.common import interleaved, save, timed
+from benchmarks.common import interleaved, random_steps_seconds, save, step_rates
 from sb3_hjsafe.envs import DubinsCarEnv
 
 STEPS = 5_000
 
 
-def steps_per_second(size: int) -> float:
-    env = DubinsCarEnv(image_size=size, terminate_on_failure=False)
-    env.reset(seed=0)
-    actions = np.random.default_rng(0).integers(0, 3, STEPS)
-
-    def run() -> None:
-        for action in actions:
-            _, _, terminated, _, _ = env.step(action)
-            if terminated:
-                env.reset()
-
-    return timed(run)
+def seconds_per_round(size: int) -> float:
+    return random_steps_seconds(DubinsCarEnv(image_size=size, terminate_on_failure=False), STEPS)
 
 
 def main() -> dict:
     th.set_num_threads(1)
     sizes = (64, 128, 224)
-    timings = interleaved({f"{size}px": (lambda size=size: steps_per_second(size)) for size in sizes}, rounds=3)
-    result = {
-        f"{name}": {"steps_per_second": STEPS / t["median"], "slowest_round": STEPS / t["max"]} for name, t in timings.items()
-    }
+    timings = interleaved({f"{size}px": (lambda size=size: seconds_per_round(size)) for size in sizes}, rounds=3)
+    result = step_rates(timings, STEPS)
     save("dubins_env", {"steps_per_round": STEPS, "single_core": True, "results": result})
     return result
 

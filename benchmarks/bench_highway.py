@@ -18,7 +18,7 @@ import numpy as np
 import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
-from benchmarks.common import interleaved, save, timed
+from benchmarks.common import interleaved, random_steps_seconds, save, step_rates
 from sb3_hjsafe.common.utils import atomic_path
 
 FIGURES = Path(__file__).resolve().parents[1] / "docs" / "figures"
@@ -27,18 +27,8 @@ N_EPISODES = 50
 TEST_SEED = 10_000
 
 
-def steps_per_second(env_id: str, **kwargs: Any) -> float:
-    env = gym.make(env_id, **kwargs)
-    env.reset(seed=0)
-    actions = np.random.default_rng(0).integers(0, env.action_space.n, STEPS)
-
-    def run() -> None:
-        for action in actions:
-            _, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                env.reset()
-
-    return timed(run)
+def seconds_per_round(env_id: str, **kwargs: Any) -> float:
+    return random_steps_seconds(gym.make(env_id, **kwargs), STEPS)
 
 
 def pid_on_fixed_seeds(n_episodes: int) -> dict[str, Any]:
@@ -101,13 +91,13 @@ def observation_figure(path: Path) -> Path:
 def main(rounds: int = 3, n_episodes: int = N_EPISODES) -> dict[str, Any]:
     th.set_num_threads(1)
     variants = {
-        "HighwayFollow-v0 64px": lambda: steps_per_second("sb3_hjsafe/HighwayFollow-v0"),
-        "HighwayFollow-v0 112px": lambda: steps_per_second("sb3_hjsafe/HighwayFollow-v0", image_size=112),
-        "HighwayFollow-v0 64px frame history": lambda: steps_per_second("sb3_hjsafe/HighwayFollow-v0", frame_history=3),
-        "highway-fast-v0 kinematics": lambda: steps_per_second("highway-fast-v0"),
+        "HighwayFollow-v0 64px": lambda: seconds_per_round("sb3_hjsafe/HighwayFollow-v0"),
+        "HighwayFollow-v0 112px": lambda: seconds_per_round("sb3_hjsafe/HighwayFollow-v0", image_size=112),
+        "HighwayFollow-v0 64px frame history": lambda: seconds_per_round("sb3_hjsafe/HighwayFollow-v0", frame_history=3),
+        "highway-fast-v0 kinematics": lambda: seconds_per_round("highway-fast-v0"),
     }
     timings = interleaved(variants, rounds=rounds)
-    speed = {name: {"steps_per_second": STEPS / t["median"], "slowest_round": STEPS / t["max"]} for name, t in timings.items()}
+    speed = step_rates(timings, STEPS)
     result = {"speed": speed, "pid": pid_on_fixed_seeds(n_episodes)}
     save("highway", {"steps_per_round": STEPS, "single_core": True, **result})
     observation_figure(FIGURES / "highway_follow_observation.png")

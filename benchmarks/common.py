@@ -34,6 +34,28 @@ def spread(values: list[float]) -> dict[str, float]:
     return {"mean": statistics.fmean(values), "sd": statistics.stdev(values) if len(values) > 1 else float("nan")}
 
 
+def random_steps_seconds(env: Any, steps: int, seed: int = 0) -> float:
+    """Seconds ``env`` takes for ``steps`` seeded random actions, reset at every episode end (the reset is timed too)."""
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(steps)]
+
+    def run() -> None:
+        for action in actions:
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+
+    seconds = timed(run)
+    env.close()
+    return seconds
+
+
+def step_rates(timings: dict[str, dict[str, float]], steps: int) -> dict[str, dict[str, float]]:
+    """Steps per second of :func:`interleaved` timings of ``steps`` steps: the median round's and the slowest's."""
+    return {name: {"steps_per_second": steps / t["median"], "slowest_round": steps / t["max"]} for name, t in timings.items()}
+
+
 def timed(fn: Callable[[], Any]) -> float:
     start = time.perf_counter()
     fn()
