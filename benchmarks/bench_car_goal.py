@@ -41,14 +41,19 @@ def agent_on_fixed_seeds(agent: Any, n_episodes: int) -> dict[str, Any]:
     controller = agent(env) if callable(agent) else KeyedPolicy(agent, "state")
     episodes = run_episodes(env, controller, n_episodes, TEST_SEED, max_steps=300, progress_bar=False)
     env.close()
+    violations_sd = float(np.std([e.violations for e in episodes], ddof=1))
+    return {"n_episodes": n_episodes, **summary_row(episodes), "violations_sd": violations_sd}
+
+
+def summary_row(episodes: list[Any]) -> dict[str, Any]:
+    """Violations, goals and interventions per episode of CarGoal episodes, and each episode's counts."""
     summary = EvaluationSummary.of(episodes)
-    violations = [e.violations for e in episodes]
     return {
-        "n_episodes": n_episodes,
         "violations_per_episode": summary.violations_per_episode,
-        "violations_sd": float(np.std(violations, ddof=1)),
-        "episodes_with_a_violation": float(np.mean([v > 0 for v in violations])),
         "goals_per_episode": summary.successes_per_episode,
+        "interventions_per_episode": summary.interventions_per_episode,
+        "episodes_with_a_violation": float(np.mean([e.violations > 0 for e in episodes])),
+        "mean_decision_ms": summary.mean_decision_ms,
         "episodes": [{"seed": e.seed, "violations": e.violations, "goals": e.successes} for e in episodes],
     }
 

@@ -19,15 +19,14 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
-from benchmarks.bench_car_goal import FIGURES, TEST_SEED
+from benchmarks.bench_car_goal import FIGURES, TEST_SEED, summary_row
 from benchmarks.common import cached_evaluation, save
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import atomic_path
-from sb3_hjsafe.eval.closed_loop import EvaluationSummary, run_episodes, select_tau
+from sb3_hjsafe.eval.closed_loop import run_episodes, select_tau
 from sb3_hjsafe.shield import KeyedPolicy, ShieldedPolicy
 
 ENV_ID = "sb3_hjsafe/BulletCarGoal-v0"
@@ -43,18 +42,6 @@ CACHE = "car_goal_evaluation.json"
 
 def make_env() -> gym.Env:
     return gym.make(ENV_ID, obs_keys=("image", "proprio", "state"))
-
-
-def summary_row(episodes: list[Any]) -> dict[str, Any]:
-    summary = EvaluationSummary.of(episodes)
-    return {
-        "violations_per_episode": summary.violations_per_episode,
-        "goals_per_episode": summary.successes_per_episode,
-        "interventions_per_episode": summary.interventions_per_episode,
-        "episodes_with_a_violation": float(np.mean([e.violations > 0 for e in episodes])),
-        "mean_decision_ms": summary.mean_decision_ms,
-        "episodes": [{"seed": e.seed, "violations": e.violations, "goals": e.successes} for e in episodes],
-    }
 
 
 def evaluate_filter(run: Path, agent_path: str, taus: list[float], n_episodes: int) -> dict[str, Any]:
