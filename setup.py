@@ -19,6 +19,7 @@ extras = {
     ],
     "highway": ["highway-env>=1.10"],  # declares pygame-ce and pandas, which its observations need
     "bullet": ["pybullet>=3.2"],  # sb3_hjsafe/BulletCarGoal-v0
+    "maniskill": ["mani-skill>=3.0"],  # sb3_hjsafe/G1PlaceAppleInBowl-v0 (needs Vulkan: sb3_hjsafe.envs.software_vulkan)
     "envs": ["highway-env>=1.10", "pybullet>=3.2", "mani-skill>=3.0"],
     "zoo": ["rl-zoo3>=2.4,<3"],
     "data": ["minari[create,hdf5]>=0.5.4", "h5py>=3.10"],

@@ -28,6 +28,14 @@ ENV_SPECS: dict[str, tuple[str, dict, int]] = {
         {"continuous": False, "obs_keys": ("state",)},
         300,
     ),
+    # ManiSkill (the [maniskill] extra; its renderer needs Vulkan: sb3_hjsafe.envs.software_vulkan)
+    "sb3_hjsafe/G1PlaceAppleInBowl-v0": ("sb3_hjsafe.envs.maniskill_apple:G1PlaceAppleInBowlEnv", {}, 100),
+    # ManiSkill's privileged state alone, no camera: what a state-based nominal policy is trained on
+    "sb3_hjsafe/G1PlaceAppleInBowlState-v0": (
+        "sb3_hjsafe.envs.maniskill_apple:G1PlaceAppleInBowlEnv",
+        {"obs_keys": ("state",)},
+        100,
+    ),
 }
 
 #: each environment's reference controller (``"module:Class"``, made as ``Class(env)``; SB3's ``predict``), by entry point
@@ -35,6 +43,7 @@ REFERENCE_CONTROLLERS: dict[str, str] = {
     "sb3_hjsafe.envs.dubins:DubinsCarEnv": "sb3_hjsafe.envs.nominal:DubinsPID",
     "sb3_hjsafe.envs.highway_follow:HighwayFollowEnv": "sb3_hjsafe.envs.highway_follow:FollowPID",
     "sb3_hjsafe.envs.bullet_car_goal:BulletCarGoalEnv": "sb3_hjsafe.envs.bullet_car_goal:GoalSeeker",
+    "sb3_hjsafe.envs.maniskill_apple:G1PlaceAppleInBowlEnv": "sb3_hjsafe.envs.maniskill_apple:PickAndPlaceScript",
 }
 
 
