@@ -317,3 +317,15 @@ def test_cli_collect(tmp_path, capsys):
     assert f"dataset in {output}" in printed and "2 episodes, 12 frames" in printed and "failure frames" in printed
     assert main([*argv[:-1], "image_size=24"]) == 2
     assert "env_kwargs=" in capsys.readouterr().err
+
+
+def test_safety_info_of_label_only_envs_records_a_nan_margin():
+    from sb3_hjsafe.data.collect import safety_info
+
+    recorded = safety_info({"failure": True, "success": False, "hand_bowl_force": 2.0})
+    assert np.isnan(recorded["margin"]) and recorded["failure"] is True and recorded["success"] is False
+    assert safety_info({"margin": -0.5}) == {"margin": np.float32(-0.5), "failure": True, "success": False}
+    with pytest.raises(ValueError, match=r"neither info\['margin'\] nor info\['failure'\].*\['speed'\]"):
+        safety_info({"speed": 1.0})
+    with pytest.raises(ValueError, match="non-finite info"):
+        safety_info({"margin": float("nan"), "failure": False})

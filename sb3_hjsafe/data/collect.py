@@ -75,7 +75,8 @@ def collect_dataset(
     (101, 64, 64, 3)
 
     :param path: dataset folder (created if needed; a Minari datasets root, see :mod:`sb3_hjsafe.data.dataset`).
-    :param env_id: gymnasium id of an environment with an image observation and ``info["margin"]``.
+    :param env_id: gymnasium id of an environment with an image observation and ``info["margin"]`` (or, where the
+        simulator labels failures only, ``info["failure"]``: the margin is then recorded as NaN).
     :param n_episodes: number of episodes.
     :param controller: any object with SB3's ``predict(obs, state, episode_start, deterministic)``; default: the
         environment's reference controller (``DubinsPID`` for the Dubins car).
@@ -215,12 +216,18 @@ class SafetyInfoCallback:
 
 
 def safety_info(info: dict[str, Any]) -> dict[str, Any]:
-    """``margin``, ``failure`` and ``success`` of an env's ``info``, checked; a clear error when there is no margin."""
+    """``margin``, ``failure`` and ``success`` of an env's ``info``, checked.
+
+    An env that labels failures only (``info["failure"]``, no true distance, as ManiSkill's contacts) records a NaN
+    margin: the failure classifier learns one from the labels. An env with neither gets a clear error.
+    """
     if "margin" not in info:
-        raise ValueError(
-            f"the environment returned no info['margin'] (its info keys: {sorted(info)}); datasets record the "
-            "safety margin of every frame: use an environment that reports it"
-        )
+        if "failure" not in info:
+            raise ValueError(
+                f"the environment returned neither info['margin'] nor info['failure'] (its info keys: {sorted(info)}); "
+                "datasets record the safety signal of every frame: wrap the env to report one of them"
+            )
+        return {"margin": np.float32(np.nan), "failure": bool(info["failure"]), "success": bool(info.get("success", False))}
     margin = float(info["margin"])
     if not np.isfinite(margin):
         raise ValueError(f"the environment returned a non-finite info['margin'] = {margin!r}")
