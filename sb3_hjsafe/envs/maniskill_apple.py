@@ -109,6 +109,8 @@ class G1PlaceAppleInBowlEnv(gym.Env):
             control_mode="pd_joint_delta_pos",
             robot_init_qpos_noise=robot_init_qpos_noise,
             sim_backend=sim_backend,
+            # SAPIEN renders on the CPU's Vulkan device (software or not) where torch sees no CUDA device
+            render_backend="gpu" if _cuda_available() else "cpu",
             num_envs=1,
         )
         parts: dict[str, spaces.Space] = {
@@ -198,6 +200,12 @@ class G1PlaceAppleInBowlEnv(gym.Env):
             "terminate_on_failure": self.terminate_on_failure,
             "contact_force": self.contact_force,
         }
+
+
+def _cuda_available() -> bool:
+    import torch
+
+    return bool(torch.cuda.is_available())
 
 
 def _numpy(value: Any) -> np.ndarray:
