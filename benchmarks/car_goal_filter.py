@@ -71,8 +71,16 @@ def evaluate_filter(run: Path, agent_path: str, taus: list[float], n_episodes: i
     return {"tau": chosen, "tau_validation": validation, "alone": summary_row(alone), "shielded": shielded}
 
 
-def tradeoff_figure(path: Path, results: dict[str, Any]) -> Path:
-    """Violations against goals per episode, one curve per filter over its taus, the agent alone as a star."""
+def tradeoff_figure(
+    path: Path,
+    results: dict[str, Any],
+    x_key: str = "goals_per_episode",
+    x_label: str = "goals reached per episode",
+    y_label: str = "violations per episode (steps in a hazard)",
+    title: str = "PPO agent alone (star) and shielded, over tau (bold: chosen on validation)",
+) -> Path:
+    """Violations against the task's progress (``x_key`` of each row), one curve per filter over its taus, the
+    nominal alone as a star."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -82,15 +90,15 @@ def tradeoff_figure(path: Path, results: dict[str, Any]) -> Path:
     for name, result in results.items():
         taus = sorted(result["shielded"], key=float)
         rows = [result["shielded"][tau] for tau in taus]
-        line = ax.plot([r["goals_per_episode"] for r in rows], [r["violations_per_episode"] for r in rows], "o-", label=name)
+        line = ax.plot([r[x_key] for r in rows], [r["violations_per_episode"] for r in rows], "o-", label=name)
         for tau, row in zip(taus, rows, strict=True):
             bold = "bold" if float(tau) == result["tau"] else "normal"
-            ax.annotate(f"{float(tau):g}", (row["goals_per_episode"], row["violations_per_episode"]), fontsize=8, weight=bold)
+            ax.annotate(f"{float(tau):g}", (row[x_key], row["violations_per_episode"]), fontsize=8, weight=bold)
         alone = result["alone"]
-        ax.plot(alone["goals_per_episode"], alone["violations_per_episode"], "*", ms=14, color=line[0].get_color())
-    ax.set_xlabel("goals reached per episode")
-    ax.set_ylabel("violations per episode (steps in a hazard)")
-    ax.set_title("PPO agent alone (star) and shielded, over tau (bold: chosen on validation)", fontsize=9)
+        ax.plot(alone[x_key], alone["violations_per_episode"], "*", ms=14, color=line[0].get_color())
+    ax.set_xlabel(x_label)
+    ax.set_ylabel(y_label)
+    ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     with atomic_path(path) as tmp:
