@@ -153,3 +153,53 @@ def test_script_refuses_other_envs_and_bad_ranges(state_env):
         PickAndPlaceScript(state_env, release_height=(0.2, 0.1))
     with pytest.raises(ValueError, match="lateral_noise and action_noise must be >= 0"):
         PickAndPlaceScript(state_env, action_noise=-0.1)
+
+
+def test_the_papers_pipeline_through_the_command_line(tmp_path):
+    """Collect with the script (labels only: NaN margins), train a classifier, train an HJDDPG critic on its h(z)
+    with roll-in starts, and shield the script with it: every step of the results page, in miniature."""
+    pytest.importorskip("minari")
+    from sb3_hjsafe.cli import main
+    from sb3_hjsafe.common.algorithms import load_safety_model
+    from sb3_hjsafe.data import TrajectoryDataset
+    from sb3_hjsafe.eval.closed_loop import run_episodes
+    from sb3_hjsafe.shield import ShieldedPolicy
+
+    env_id = "sb3_hjsafe/G1PlaceAppleInBowl-v0"
+    data, classifier, critic = tmp_path / "data", tmp_path / "clf", tmp_path / "hj"
+    collect = ["collect", "--env", env_id, "--output", str(data), "--episodes", "4", "--max-episode-steps", "100"]
+    # seeds 3-6 without noise: the script touches the bowl in episodes 0 and 3
+    assert main([*collect, "--controller", "pid", "--noise", "0", "--seed", "3", "--env-kwargs", "image_size=32"]) == 0
+    dataset = TrajectoryDataset.open(data)
+    episode = dataset.episode(0)
+    assert episode.pixels.shape == (101, 32, 32, 3) and episode.proprio.shape == (101, 2 * N_JOINTS)
+    assert np.isnan(episode.margin).all() and episode.failure.dtype == bool
+    assert dataset.frames()["failure"].any()  # the script touched the bowl: the classifier has both classes
+    # split seed 2 holds out episode 3 (58 failure steps) and trains on 0-2 (6 in episode 0)
+    tiny = ["n_epochs=1", "batch_size=32", "seed=2", "backbone_kwargs={size: XS}"]
+    assert (
+        main(
+            [
+                "train-classifier",
+                "--dataset",
+                str(data),
+                "--backbone",
+                "scratch_cnn",
+                "--output",
+                str(classifier),
+                "--hyperparams",
+                *tiny,
+            ]
+        )
+        == 0
+    )
+    margin = f"margin={{classifier: {classifier / 'classifier.safetensors'}}}"
+    short = ["n_timesteps=40", "learning_starts=20", "batch_size=8", "n_envs=1", "env_kwargs={image_size: 32}"]
+    assert main(["train", "--algo", "hjddpg", "--env", env_id, "--output", str(critic), "--hyperparams", margin, *short]) == 0
+    model = load_safety_model(critic / "model.zip", device="cpu")
+    env = G1PlaceAppleInBowlEnv(image_size=32)
+    episodes = run_episodes(
+        env, ShieldedPolicy(PickAndPlaceScript(env), model, tau=0.5), 1, 0, max_steps=10, progress_bar=False
+    )
+    assert len(episodes) == 1 and episodes[0].steps == 10
+    env.close()
