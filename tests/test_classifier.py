@@ -322,6 +322,11 @@ def test_proprioception_is_optional(tmp_path):
     assert auto.classifier.options["proprio_size"] == 3
     images_only = train_classifier(dataset, {**FAST, "use_proprio": False}, tmp_path / "off", progress_bar=False)
     assert images_only.classifier.options["proprio_size"] is None
+    # the two are told apart in metrics and tables ("auto" resolved)
+    assert auto.metrics["use_proprio"] is True and images_only.metrics["use_proprio"] is False
+    from sb3_hjsafe.classifier.metrics import backbone_label
+
+    assert backbone_label(auto.metrics).endswith(" + proprio") and not backbone_label(images_only.metrics).endswith("proprio")
     frames = dataset.frames()
     h = auto.classifier.predict_margin({"image": frames["pixels"][:5], "proprio": frames["proprio"][:5]})
     assert h.shape == (5,)

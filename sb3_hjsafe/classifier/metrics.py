@@ -186,18 +186,21 @@ def _cell(value: float | None, best: bool) -> str:
 
 def backbone_label(result: Mapping[str, Any]) -> str:
     """A result's backbone as tables and figures name it: with its size and image size where its options give them,
-    and ``(last 2 blocks)`` when partially fine-tuned.
+    ``(last 2 blocks)`` when partially fine-tuned, and ``+ proprio`` when the classifier read proprioception too.
 
     >>> backbone_label({"backbone": "dinov2_cls", "finetune": True, "finetune_blocks": 2})
     'dinov2_cls (last 2 blocks)'
     >>> backbone_label({"backbone": "scratch_cnn", "backbone_kwargs": {"size": "XS", "image_size": 64}})
     'scratch_cnn XS 64 px'
+    >>> backbone_label({"backbone": "scratch_cnn", "backbone_kwargs": {"size": "XS"}, "use_proprio": True})
+    'scratch_cnn XS + proprio'
     """
     options = result.get("backbone_kwargs") or {}
     details = [str(options["size"])] if "size" in options else []
     details += [f"{options['image_size']} px"] if "image_size" in options else []
     blocks = result.get("finetune_blocks")
-    return " ".join([str(result["backbone"]), *details]) + (f" (last {blocks} blocks)" if blocks else "")
+    label = " ".join([str(result["backbone"]), *details]) + (f" (last {blocks} blocks)" if blocks else "")
+    return label + (" + proprio" if result.get("use_proprio") else "")
 
 
 def probe_table(results: Iterable[Mapping[str, Any]]) -> str:

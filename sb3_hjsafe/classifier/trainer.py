@@ -484,6 +484,7 @@ def _final_metrics(
         "backbone_kwargs": dict(cfg.backbone_kwargs),  # (written with to_jsonable for numpy values)
         "finetune": cfg.finetune,
         "finetune_blocks": cfg.finetune_blocks,
+        "use_proprio": frames.proprio is not None,  # as resolved from "auto"
         **metrics,
         "split": "validation episodes",
         "best_epoch": state.best_epoch,
