@@ -97,7 +97,7 @@ def test_train_wm_train_classifier_and_probe_report_read_and_write_relative_path
         p.name for p in (cwd / "runs/classifier").iterdir()
     }
     assert main(["probe-report", "runs/classifier", "--output", "reports/probe"]) == 0
-    assert "| scratch_cnn tiny 32 px |" in (cwd / "reports/probe/probe_table.md").read_text()
+    assert "| scratch_cnn tiny 32 px + proprio |" in (cwd / "reports/probe/probe_table.md").read_text()
     assert (cwd / "reports/probe/accuracy.png").is_file()
 
 
