@@ -462,7 +462,8 @@ def test_cli_trains_on_a_collected_dataset(tmp_path, capsys):
     # the paper's table and figure of the runs
     assert main(["probe-report", str(tmp_path / "run"), "--output", str(tmp_path / "report")]) == 0
     table = (tmp_path / "report" / "probe_table.md").read_text()
-    assert "| scratch_cnn tiny 32 px + proprio |" in table and f"{metrics['correlation']:.3f}" in table and "DubinsCar-v0 FT" in table
+    assert "| scratch_cnn tiny 32 px + proprio |" in table and "DubinsCar-v0 FT" in table
+    assert f"{metrics['correlation']:.3f}" in table
     assert (tmp_path / "report" / "accuracy.png").stat().st_size > 10_000
     capsys.readouterr()
     assert main(["probe-report", str(tmp_path / "run"), str(tmp_path / "data"), "--output", str(tmp_path / "r2")]) == 2
