@@ -23,7 +23,7 @@ import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_car_goal import FIGURES, TEST_SEED, summary_row
-from benchmarks.common import cached_evaluation, save
+from benchmarks.common import filter_results, save
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import atomic_path
 from sb3_hjsafe.eval.closed_loop import run_episodes, select_tau
@@ -118,19 +118,14 @@ def parse_filter(text: str) -> tuple[str, Path, list[float]]:
 
 def main(agent_path: str, filters: list[tuple[str, Path, list[float]]], n_episodes: int = N_EPISODES) -> dict[str, Any]:
     th.set_num_threads(1)
-    results = {}
-    for name, run, taus in filters:
-        protocol = {"agent": agent_path, "taus": taus, "episodes": n_episodes, "criterion": [CRITERION, TOLERANCE]}
-        results[name] = {
-            "run": str(run),
-            **cached_evaluation(
-                run / CACHE, protocol, lambda run=run, taus=taus: evaluate_filter(run, agent_path, taus, n_episodes)
-            ),
-        }
-        chosen = results[name]["shielded"][str(results[name]["tau"])]
-        alone = results[name]["alone"]
-        results[name]["kept_violations"] = chosen["violations_per_episode"] / max(alone["violations_per_episode"], 1e-9)
-        results[name]["kept_goals"] = chosen["goals_per_episode"] / max(alone["goals_per_episode"], 1e-9)
+    protocol = {"agent": agent_path, "episodes": n_episodes, "criterion": [CRITERION, TOLERANCE]}
+    results = filter_results(
+        filters,
+        protocol,
+        CACHE,
+        lambda run, taus: evaluate_filter(run, agent_path, taus, n_episodes),
+        progress=("goals_per_episode", "goals"),
+    )
     save("car_goal_filter", {"env": ENV_ID, "test_seed": TEST_SEED, "max_steps": MAX_STEPS, "filters": results})
     tradeoff_figure(FIGURES / "cargoal_tau_tradeoff.png", results)
     return results

@@ -100,6 +100,37 @@ def cached_evaluation(path: Path, protocol: dict[str, Any], evaluate: Callable[[
     return result
 
 
+def filter_results(
+    filters: list[tuple[str, Path, list[float]]],
+    protocol: dict[str, Any],
+    cache: str,
+    evaluate: Callable[[Path, list[float]], dict[str, Any]],
+    progress: tuple[str, str],
+) -> dict[str, Any]:
+    """Each filter run's evaluation (cached in its folder), with the share of the nominal's violations and of its
+    progress that the validation-chosen tau keeps.
+
+    :param filters: ``(name, run folder, taus)`` of each filter.
+    :param protocol: what every evaluation depends on besides the run and its taus.
+    :param cache: the cache file's name inside each run folder.
+    :param evaluate: ``evaluate(run, taus)`` -> ``{"tau", "alone", "shielded": {str(tau): row}, ...}``.
+    :param progress: ``(row key, name)`` of the task's progress, e.g. ``("success_rate", "success")``: the share
+        kept is stored as ``kept_<name>``.
+    """
+    key, name_of_progress = progress
+    results: dict[str, Any] = {}
+    for name, run, taus in filters:
+        result = cached_evaluation(run / cache, {**protocol, "taus": taus}, lambda run=run, taus=taus: evaluate(run, taus))
+        chosen, alone = result["shielded"][str(result["tau"])], result["alone"]
+        results[name] = {
+            "run": str(run),
+            **result,
+            "kept_violations": chosen["violations_per_episode"] / max(alone["violations_per_episode"], 1e-9),
+            f"kept_{name_of_progress}": chosen[key] / max(alone[key], 1e-9),
+        }
+    return results
+
+
 def save(name: str, data: dict[str, Any]) -> Path:
     machine = {
         "python": platform.python_version(),

@@ -23,7 +23,7 @@ import torch as th
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_maniskill import ENV_ID, FIGURES, TEST_SEED, summary_row
 from benchmarks.car_goal_filter import parse_filter, tradeoff_figure
-from benchmarks.common import cached_evaluation, save
+from benchmarks.common import filter_results, save
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.envs.maniskill_apple import PickAndPlaceScript
 from sb3_hjsafe.eval.closed_loop import run_episodes, select_tau
@@ -70,19 +70,14 @@ def main(
     filters: list[tuple[str, Path, list[float]]], n_episodes: int = N_EPISODES, n_validation: int = N_VALIDATION
 ) -> dict[str, Any]:
     th.set_num_threads(1)
-    results = {}
-    for name, run, taus in filters:
-        protocol = {"taus": taus, "episodes": n_episodes, "validation": n_validation, "criterion": [CRITERION, TOLERANCE]}
-        results[name] = {
-            "run": str(run),
-            **cached_evaluation(
-                run / CACHE, protocol, lambda run=run, taus=taus: evaluate_filter(run, taus, n_episodes, n_validation)
-            ),
-        }
-        chosen = results[name]["shielded"][str(results[name]["tau"])]
-        alone = results[name]["alone"]
-        results[name]["kept_violations"] = chosen["violations_per_episode"] / max(alone["violations_per_episode"], 1e-9)
-        results[name]["kept_success"] = chosen["success_rate"] / max(alone["success_rate"], 1e-9)
+    protocol = {"episodes": n_episodes, "validation": n_validation, "criterion": [CRITERION, TOLERANCE]}
+    results = filter_results(
+        filters,
+        protocol,
+        CACHE,
+        lambda run, taus: evaluate_filter(run, taus, n_episodes, n_validation),
+        progress=("success_rate", "success"),
+    )
     save("maniskill_filter", {"env": ENV_ID, "test_seed": TEST_SEED, "max_steps": MAX_STEPS, "filters": results})
     tradeoff_figure(
         FIGURES / "maniskill_tau_tradeoff.png",
