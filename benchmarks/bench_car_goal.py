@@ -20,8 +20,7 @@ import numpy as np
 import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
-from benchmarks.common import interleaved, random_steps_seconds, save, step_rates
-from sb3_hjsafe.common.utils import atomic_path
+from benchmarks.common import interleaved, random_steps_seconds, save, save_figure, step_rates
 from sb3_hjsafe.eval.closed_loop import EvaluationSummary, run_episodes
 from sb3_hjsafe.shield.policy import KeyedPolicy
 
@@ -88,10 +87,7 @@ def camera_figure(path: Path, seed: int = 3) -> Path:
         env.close()
     fig.suptitle("sb3_hjsafe/BulletCarGoal-v0: hazards (blue), the goal (green), the car (arrow)")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def main(rounds: int = 3, n_episodes: int = N_EPISODES, agent_path: str | None = None) -> dict[str, Any]:

@@ -18,8 +18,7 @@ import numpy as np
 import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
-from benchmarks.common import interleaved, random_steps_seconds, save, step_rates
-from sb3_hjsafe.common.utils import atomic_path
+from benchmarks.common import interleaved, random_steps_seconds, save, save_figure, step_rates
 
 FIGURES = Path(__file__).resolve().parents[1] / "docs" / "figures"
 STEPS = 200
@@ -82,10 +81,7 @@ def observation_figure(path: Path) -> Path:
     axes[3].axis("off")
     fig.suptitle("sb3_hjsafe/HighwayFollow-v0: the ego (left) behind the lead, 60 m of road in view")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def main(rounds: int = 3, n_episodes: int = N_EPISODES) -> dict[str, Any]:

@@ -20,8 +20,7 @@ import numpy as np
 import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
-from benchmarks.common import interleaved, random_steps_seconds, save, step_rates
-from sb3_hjsafe.common.utils import atomic_path
+from benchmarks.common import interleaved, random_steps_seconds, save, save_figure, step_rates
 from sb3_hjsafe.eval.closed_loop import EvaluationSummary, run_episodes
 
 FIGURES = Path(__file__).resolve().parents[1] / "docs" / "figures"
@@ -91,10 +90,7 @@ def head_camera_figure(path: Path, seed: int = 0) -> Path:
     env.close()
     fig.suptitle(f"{ENV_ID}: what the G1 sees (seed {seed})")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def main(rounds: int = 3, n_episodes: int = N_EPISODES) -> dict[str, Any]:

@@ -23,9 +23,8 @@ import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_car_goal import FIGURES, TEST_SEED, summary_row
-from benchmarks.common import filter_results, save
+from benchmarks.common import filter_results, save, save_figure
 from sb3_hjsafe.common.algorithms import load_safety_model
-from sb3_hjsafe.common.utils import atomic_path
 from sb3_hjsafe.eval.closed_loop import run_episodes, select_tau
 from sb3_hjsafe.shield import KeyedPolicy, ShieldedPolicy
 
@@ -101,10 +100,7 @@ def tradeoff_figure(
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def parse_filter(text: str) -> tuple[str, Path, list[float]]:

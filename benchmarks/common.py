@@ -12,7 +12,7 @@ from typing import Any
 
 import torch as th
 
-from sb3_hjsafe.common.utils import package_versions, write_json_atomic
+from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -129,6 +129,16 @@ def filter_results(
             f"kept_{name_of_progress}": chosen[key] / max(alone[key], 1e-9),
         }
     return results
+
+
+def save_figure(fig: Any, path: Path, dpi: int = 100) -> Path:
+    """Write a matplotlib figure as PNG, atomically, and close it."""
+    import matplotlib.pyplot as plt
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    plt.close(fig)
+    return path
 
 
 def save(name: str, data: dict[str, Any]) -> Path:

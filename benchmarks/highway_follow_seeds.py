@@ -23,9 +23,8 @@ import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_highway import FIGURES, TEST_SEED
-from benchmarks.common import cached_evaluation, save, spread
+from benchmarks.common import cached_evaluation, save, save_figure, spread
 from sb3_hjsafe.common.algorithms import load_safety_model
-from sb3_hjsafe.common.utils import atomic_path
 from sb3_hjsafe.envs.highway_follow import ACCELERATION_RANGE, FollowPID
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, select_tau
 from sb3_hjsafe.shield import ShieldedPolicy
@@ -172,10 +171,7 @@ def episode_figure(path: Path, traces: dict[str, Any], tau: float, seed: int) ->
         axes.set_title(title, color="tab:red" if intervenes else "black", fontsize=9)
         axes.set_xticks([])
         axes.set_yticks([])
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def main(
