@@ -11,6 +11,7 @@ with open("README.md") as file_handler:
 extras = {
     "tests": ["pytest>=8", "pytest-timeout", "ruff>=0.6", "mypy>=1.10", "types-PyYAML", "onnxruntime>=1.17"],
     "video": ["imageio>=2.28", "imageio-ffmpeg>=0.4.9"],  # sb3-hjsafe shield --video
+    "export": ["onnx>=1.15", "onnxscript>=0.5", "onnxruntime>=1.17"],  # sb3-hjsafe export, SafetyFilter(backend=...)
     "pvr": [
         "transformers>=4.40",
         "onnx>=1.15",

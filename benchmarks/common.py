@@ -12,6 +12,7 @@ from typing import Any
 
 import torch as th
 
+from sb3_hjsafe.common.cpu import cpu_flags, cpu_model
 from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -60,25 +61,6 @@ def timed(fn: Callable[[], Any]) -> float:
     start = time.perf_counter()
     fn()
     return time.perf_counter() - start
-
-
-def cpu_flags() -> list[str]:
-    """The CPU extensions that decide which precisions run fast here (recorded beside every number)."""
-    flags = _cpuinfo("flags").split()
-    return sorted(flag for flag in flags if flag in ("avx2", "avx512f", "avx512_bf16", "avx512_vnni", "amx_bf16"))
-
-
-def cpu_model() -> str:
-    """The CPU's model name, as ``/proc/cpuinfo`` gives it (``platform.processor()`` where there is none)."""
-    return _cpuinfo("model name") or platform.processor()
-
-
-def _cpuinfo(field: str) -> str:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return ""
-    return next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.split(":")[0].strip() == field), "")
 
 
 def cached_evaluation(path: Path, protocol: dict[str, Any], evaluate: Callable[[], dict[str, Any]]) -> dict[str, Any]:

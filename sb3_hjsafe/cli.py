@@ -188,6 +188,18 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--fps", type=int, default=20, help="frame rate of the video (default: 20)")
     sh.add_argument("--video", required=True, help="the video to write: .mp4 (imageio-ffmpeg) or .gif (imageio)")
 
+    ex = commands.add_parser("export", help="the whole shield decision as one ONNX graph, for onnxruntime (OnnxShield)")
+    ex.add_argument(
+        "--filter",
+        required=True,
+        help="a saved HJDQN/HJDDPG critic (.zip, with --tau) or a filter bundle folder (its tau and mode by default)",
+    )
+    ex.add_argument("--tau", type=float, default=None, help="switching margin stored in the graph (required with a zip)")
+    ex.add_argument("--mode", choices=("critic", "lookahead"), default=None, help="switching rule (see shield --mode)")
+    ex.add_argument("--world-model", default=None, help="trained world model folder (lookahead; a bundle has its own)")
+    ex.add_argument("--int8", action="store_true", help="int8 weights (onnxruntime dynamic quantization)")
+    ex.add_argument("--output", required=True, help="the .onnx file to write")
+
     rep = commands.add_parser("report", help="the closed-loop table of several evaluated training runs")
     rep.add_argument("runs", nargs="+", help="training output folders holding evaluation.json files")
     rep.add_argument("--output", default=None, help="markdown file to write (default: print only)")
@@ -266,6 +278,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "train": _train,
         "evaluate": _evaluate,
         "shield": _shield,
+        "export": _export,
         "brs": _brs,
         "report": _report,
         "probe-report": _probe_report,
@@ -552,6 +565,22 @@ def _shield(args: argparse.Namespace) -> int:
         critic_keys=critic_keys,
     )
     print(summary.table())
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from sb3_hjsafe.shield.export import export_decision
+
+    args.env = None  # the graph does not depend on the environment
+    critic, _, tau, mode, world_model, _ = _shield_critic(args)
+    if mode == "lookahead" and world_model is None:
+        raise ValueError("--mode lookahead needs --world-model (a trained world model folder)")
+    data = export_decision(critic, args.output, tau=tau, mode=mode, world_model=world_model, int8=args.int8)
+    precision = "int8 weights" if args.int8 else "float32"
+    print(
+        f"wrote {args.output} ({len(data) / 1e6:.1f} MB, {mode} mode, {precision}, tau={tau}); run it with "
+        "sb3_hjsafe.shield.onnx_shield.OnnxShield or SafetyFilter(..., backend='onnxruntime')"
+    )
     return 0
 
 

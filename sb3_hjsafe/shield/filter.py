@@ -7,15 +7,21 @@ Both faces of the shield call :meth:`SafetyFilter.decide`: :class:`~sb3_hjsafe.w
 from __future__ import annotations
 
 import contextlib
+import importlib.util
+import statistics
+import time
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-from sb3_hjsafe.common.utils import check_finite_number, observation_batch, select_keys
+from sb3_hjsafe.common.cpu import has_native_bf16
+from sb3_hjsafe.common.utils import check_finite_number, select_keys
 from sb3_hjsafe.shield.critic import SafetyCritic, check_safety_critic
+from sb3_hjsafe.shield.decision import decision_batch, decision_result
 from sb3_hjsafe.shield.lookahead import Lookahead
+from sb3_hjsafe.shield.onnx_shield import OnnxShield
 
 #: Switching rules: ``"critic"`` compares ``Q(z, a_nom)`` with ``tau`` (the paper's critic-only mode);
 #: ``"lookahead"`` compares ``max_a Q(z_hat, a)`` with ``tau``, ``z_hat`` the world model's prediction of the next
@@ -23,6 +29,13 @@ from sb3_hjsafe.shield.lookahead import Lookahead
 MODES = ("critic", "lookahead")
 #: What ``encoder_dtype`` accepts: the frozen backbone runs in float32, or under ``torch.autocast`` in bfloat16.
 ENCODER_DTYPES = ("float32", "bfloat16")
+#: What runs the decision: ``"torch"`` (the model itself); ``"onnxruntime"``: the whole decision exported as one
+#: ONNX graph (:func:`~sb3_hjsafe.shield.export.export_decision`) in float32; ``"onnxruntime_int8"``: that graph
+#: with int8 weights; ``"auto"``: the fastest of those this machine runs (and of torch with a bfloat16 encoder
+#: where the CPU has native bf16), timed on sampled observations when the filter is built.
+BACKENDS = ("torch", "onnxruntime", "onnxruntime_int8", "auto")
+#: ``backend="auto"``: sampled observations, untimed rounds and timed rounds per variant
+AUTO_PROBES, AUTO_WARMUP, AUTO_ROUNDS = 4, 3, 15
 
 
 class SafetyFilter:
@@ -63,6 +76,11 @@ class SafetyFilter:
         with native bf16 (avx512_bf16 or AMX; see the latency results in ``docs/results/``), much slower where
         bf16 is emulated, and ``Q`` moves by a few percent of its spread across states, which can flip decisions
         that close to ``tau``. Models without a frozen backbone are unaffected.
+    :param critic_keys: the keys of Dict observations the critic reads (``None``: the whole observation).
+    :param backend: one of :data:`BACKENDS`. The onnxruntime ones export the decision when the filter is built
+        (seconds; about 20 s for DINOv2-S) and give the same decisions as torch, up to float rounding, in float32;
+        int8 weights move ``Q`` slightly, which can flip decisions close to ``tau``. After ``"auto"``,
+        :attr:`backend` names the variant chosen and :attr:`backend_timings` what each one took.
     """
 
     def __init__(
@@ -73,6 +91,7 @@ class SafetyFilter:
         world_model: Any | None = None,
         encoder_dtype: str = "float32",
         critic_keys: str | Sequence[str] | None = None,
+        backend: str = "torch",
     ) -> None:
         self.safety_model = check_safety_critic(safety_model)
         self.critic_keys = critic_keys
@@ -80,17 +99,36 @@ class SafetyFilter:
             raise ValueError(f"unknown shield mode {mode!r}; valid modes: {list(MODES)}")
         if encoder_dtype not in ENCODER_DTYPES:
             raise ValueError(f"unknown encoder_dtype {encoder_dtype!r}; valid dtypes: {list(ENCODER_DTYPES)}")
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; valid backends: {list(BACKENDS)}")
+        if backend != "torch" and encoder_dtype != "float32":
+            raise ValueError(
+                f"encoder_dtype={encoder_dtype!r} applies to backend='torch' only (got backend={backend!r}); "
+                "backend='auto' tries bfloat16 itself where the CPU has it natively"
+            )
         if world_model is not None and mode != "lookahead":
             raise ValueError(f"a world model is used by mode='lookahead' only; got mode={mode!r}")
         self.encoder_dtype = encoder_dtype
         self.tau = check_finite_number("tau", tau)
         self.mode = mode
+        self.world_model = world_model
         self.lookahead = Lookahead(safety_model, world_model) if mode == "lookahead" else None
+        self.onnx_shield: OnnxShield | None = None
+        #: median seconds per decision of each variant ``backend="auto"`` timed (``None`` for other backends)
+        self.backend_timings: dict[str, float] | None = None
+        if backend == "auto":
+            backend = self._choose_fastest()
+        elif backend != "torch":
+            self.onnx_shield = self._onnx_shield(int8=backend == "onnxruntime_int8")
+        #: the backend that runs the decision: ``"torch"``, ``"onnxruntime"`` or ``"onnxruntime_int8"``
+        self.backend = backend
 
     def reset(self) -> None:
         """Forget the lookahead history (a new episode starts in every environment)."""
         if self.lookahead is not None:
             self.lookahead.reset()
+        if self.onnx_shield is not None:
+            self.onnx_shield.reset()
 
     def decide(
         self, observation: Any, nominal_action: Any, episode_start: np.ndarray | None = None
@@ -105,34 +143,74 @@ class SafetyFilter:
         :return: the action to execute and ``{"intervened", "value", "nominal_action"}`` (scalars for a single
             observation, arrays for a batch).
         """
-        critic = self.safety_model
         observation = select_keys(observation, self.critic_keys, "the critic")
-        batch, vectorized = observation_batch(observation, critic.observation_space)
-        n = len(next(iter(batch.values()))) if isinstance(batch, dict) else len(batch)
-        nominal = np.asarray(nominal_action)
-        nominal_batch = nominal if vectorized else nominal.reshape(1, *nominal.shape)
-        if len(nominal_batch) != n:
-            raise ValueError(f"got {len(nominal_batch)} nominal action(s) for {n} observation(s)")
+        batch, nominal, vectorized = decision_batch(observation, nominal_action, self.safety_model.observation_space)
+        if self.onnx_shield is not None:
+            action, intervened, value = self.onnx_shield.run(batch, nominal, episode_start, self.tau)
+        else:
+            action, intervened, value = self._torch_decision(batch, nominal, episode_start)
+        return decision_result(action, intervened, value, nominal, vectorized)
 
+    def _torch_decision(
+        self, batch: Any, nominal: np.ndarray, episode_start: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        critic = self.safety_model
         with self._encoder_autocast():
             latents = critic.encode_batch(batch)  # the frozen backbone, if any, runs here and only here
         if self.lookahead is None:
-            value = critic.latent_q_value(latents, nominal_batch)
+            value = critic.latent_q_value(latents, nominal)
         else:
-            value = self.lookahead.predicted_value(latents, nominal_batch, episode_start)
+            value = self.lookahead.predicted_value(latents, nominal, episode_start)
         intervened = value < self.tau
-        action = nominal_batch.copy()
+        action = nominal.copy()
         if intervened.any():
-            safe = np.asarray(critic.latent_safe_action(latents)).reshape(nominal_batch.shape).astype(nominal_batch.dtype)
+            safe = np.asarray(critic.latent_safe_action(latents)).reshape(nominal.shape).astype(nominal.dtype)
             action[intervened] = safe[intervened]
         if self.lookahead is not None:
             self.lookahead.record(action)
-        if vectorized:
-            return action, {"intervened": intervened, "value": value, "nominal_action": nominal_batch}
-        return action[0], {"intervened": bool(intervened[0]), "value": float(value[0]), "nominal_action": nominal_batch[0]}
+        return action, intervened, value
 
     def _encoder_autocast(self) -> contextlib.AbstractContextManager:
         if self.encoder_dtype == "float32":
             return contextlib.nullcontext()
         device = torch.device(getattr(self.safety_model, "device", "cpu"))
         return torch.autocast(device.type, dtype=torch.bfloat16)
+
+    # ------------------------------------------------------------------ backends
+    def _onnx_shield(self, int8: bool, exported: bytes | None = None) -> OnnxShield:
+        """The decision exported (or ``exported``, the float32 export, quantized) and opened with onnxruntime."""
+        from sb3_hjsafe.shield.export import export_decision, quantize_decision
+
+        if exported is None:
+            exported = export_decision(self.safety_model, tau=self.tau, mode=self.mode, world_model=self.world_model)
+        return OnnxShield(quantize_decision(exported) if int8 else exported, threads=torch.get_num_threads())
+
+    def _candidates(self) -> dict[str, tuple[OnnxShield | None, str]]:
+        """The variants this machine can run: each one's ONNX shield (``None``: torch) and encoder dtype."""
+        candidates: dict[str, tuple[OnnxShield | None, str]] = {"torch": (None, "float32")}
+        if self.safety_model.latent_encoder is not None and has_native_bf16():
+            candidates["torch_bfloat16"] = (None, "bfloat16")
+        if all(importlib.util.find_spec(name) for name in ("onnxruntime", "onnxscript", "onnx")):
+            fp32 = self._onnx_shield(int8=False)
+            candidates["onnxruntime"] = (fp32, "float32")
+            candidates["onnxruntime_int8"] = (self._onnx_shield(int8=True, exported=fp32.data), "float32")
+        return candidates
+
+    def _choose_fastest(self) -> str:
+        """Time every candidate variant on sampled observations, alternating, and keep the fastest."""
+        space = self.safety_model.observation_space
+        probe, nominal = [space.sample() for _ in range(AUTO_PROBES)], self.safety_model.action_space.sample()
+        candidates = self._candidates()
+        samples: dict[str, list[float]] = {name: [] for name in candidates}
+        for round_index in range(AUTO_WARMUP + AUTO_ROUNDS):
+            for name, (shield, dtype) in candidates.items():
+                self.onnx_shield, self.encoder_dtype = shield, dtype
+                start = time.perf_counter()
+                self.decide(probe[round_index % AUTO_PROBES], nominal)
+                if round_index >= AUTO_WARMUP:
+                    samples[name].append(time.perf_counter() - start)
+        self.backend_timings = {name: statistics.median(times) for name, times in samples.items()}
+        fastest = min(self.backend_timings, key=self.backend_timings.__getitem__)
+        self.onnx_shield, self.encoder_dtype = candidates[fastest]
+        self.reset()
+        return fastest.replace("torch_bfloat16", "torch")
