@@ -200,6 +200,15 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--int8", action="store_true", help="int8 weights (onnxruntime dynamic quantization)")
     ex.add_argument("--output", required=True, help="the .onnx file to write")
 
+    gr = commands.add_parser("grid", help="the paper's experiment grid from one YAML file, here or on a Ray cluster")
+    gr.add_argument("grid", help="grid file (zoo_configs/grids/*.yml; fields: docs/guide/grid.md)")
+    gr.add_argument("--output", default=None, help="grid folder (default: runs/grid/<grid file name>); re-run to resume")
+    gr.add_argument(
+        "--backend", choices=("local", "ray"), default="local", help="run the steps here (default) or as Ray tasks"
+    )
+    gr.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray; default: start a local one)")
+    gr.add_argument("--dry-run", action="store_true", help="list the steps, done or not, with their commands; run nothing")
+
     rep = commands.add_parser("report", help="the closed-loop table of several evaluated training runs")
     rep.add_argument("runs", nargs="+", help="training output folders holding evaluation.json files")
     rep.add_argument("--output", default=None, help="markdown file to write (default: print only)")
@@ -279,6 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "evaluate": _evaluate,
         "shield": _shield,
         "export": _export,
+        "grid": _grid,
         "brs": _brs,
         "report": _report,
         "probe-report": _probe_report,
@@ -324,6 +334,8 @@ def _train(args: argparse.Namespace) -> int:
         overrides=dict(args.hyperparams),
         gym_packages=args.gym_packages,
     )
+    if result.resumed_from is not None:
+        print(f"resumed from {result.resumed_from}")
     print(f"saved {result.model_path}")
     return 0
 
@@ -581,6 +593,32 @@ def _export(args: argparse.Namespace) -> int:
         f"wrote {args.output} ({len(data) / 1e6:.1f} MB, {mode} mode, {precision}, tau={tau}); run it with "
         "sb3_hjsafe.shield.onnx_shield.OnnxShield or SafetyFilter(..., backend='onnxruntime')"
     )
+    return 0
+
+
+def _grid(args: argparse.Namespace) -> int:
+    from sb3_hjsafe.grid import grid_status, load_grid, run_grid
+
+    spec = load_grid(args.grid)
+    output = Path(args.output or Path("runs/grid") / Path(args.grid).stem)
+    if args.dry_run:
+        status = grid_status(spec, output)
+        for step in status["steps"]:
+            print(f"[{'done' if step['done'] else '    '}] {step['name']}: {step['command']}")
+        for reason in status["left_out"]:
+            print(f"left out: {reason}")
+        return 0
+    from sb3_hjsafe.grid import GridStepError
+
+    try:
+        plan = run_grid(spec, output, backend=args.backend, address=args.address)
+    except GridStepError as error:
+        print(
+            f"sb3-hjsafe grid: {error}\nfix the cause and run the same command again: finished steps are skipped",
+            file=sys.stderr,
+        )
+        return 1
+    print(f"grid done: {len(plan.cells())} cells in {output}; its table: sb3-hjsafe report {output}")
     return 0
 
 

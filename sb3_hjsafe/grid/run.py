@@ -1,0 +1,171 @@
+"""Run a grid's steps: in this process's machine one after another, or as Ray tasks on a local or remote cluster.
+
+Every step is an ``sb3-hjsafe`` command run in a child process (``python -m sb3_hjsafe ...``), its output in
+``logs/<step>.log``. A step that finished leaves ``.done/<step>.json``; a re-run skips it. A step that was
+interrupted runs again, and resumes: training from its newest checkpoint, collection from the episodes on disk.
+With Ray, steps whose needs are met run at once as tasks, each declaring the grid's ``resources`` (CPUs, GPUs).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
+from sb3_hjsafe.grid.plan import Plan, Step, plan_grid
+from sb3_hjsafe.grid.spec import GridSpec
+
+BACKENDS = ("local", "ray")
+
+
+class GridStepError(RuntimeError):
+    """A step's command failed: the message names the step, its command and its log."""
+
+
+def done_file(output: Path, step: Step) -> Path:
+    return output / ".done" / f"{step.name.replace('/', '__')}.json"
+
+
+def log_file(output: Path, step: Step) -> Path:
+    return output / "logs" / f"{step.name.replace('/', '__')}.log"
+
+
+def run_step(argv: Sequence[str], log: str, done: str, cell: dict[str, Any] | None, folder: str) -> float:
+    """Run one ``sb3-hjsafe`` command in a child process; mark it done when it succeeds.
+
+    A module-level function so that Ray can ship it to a worker. Returns the seconds it took.
+    """
+    start = time.time()
+    Path(log).parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as handle:
+        handle.write("sb3-hjsafe " + " ".join(argv) + "\n")
+        handle.flush()
+        result = subprocess.run([sys.executable, "-m", "sb3_hjsafe", *argv], stdout=handle, stderr=subprocess.STDOUT)
+    if result.returncode != 0:
+        tail = Path(log).read_text().splitlines()[-5:]
+        raise GridStepError(
+            f"step failed (exit {result.returncode}): sb3-hjsafe {' '.join(argv)}\nlog {log}:\n" + "\n".join(tail)
+        )
+    seconds = time.time() - start
+    if cell is not None and folder:
+        write_json_atomic(Path(folder) / "cell.json", {key: value for key, value in cell.items() if key != "mode"})
+    write_json_atomic(done, {"argv": list(argv), "seconds": seconds, "finished": time.strftime("%Y-%m-%d %H:%M:%S")})
+    return seconds
+
+
+def run_grid(
+    spec: GridSpec,
+    output: str | Path,
+    backend: str = "local",
+    address: str | None = None,
+    progress_bar: bool = True,
+    echo: Callable[[str], None] = print,
+) -> Plan:
+    """Run every step of the grid not yet done, in dependency order.
+
+    :param spec: the checked grid (:func:`~sb3_hjsafe.grid.spec.load_grid`).
+    :param output: the grid's folder (a copy of the grid file is kept there as ``grid.yml``).
+    :param backend: ``"local"`` (steps one after another here) or ``"ray"``.
+    :param address: with ``"ray"``: the cluster to join (``ray.init(address=...)``); ``None`` starts a local one.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown grid backend {backend!r}; valid backends: {list(BACKENDS)}")
+    if address is not None and backend != "ray":
+        raise ValueError("--address names a Ray cluster: it needs --backend ray")
+    output = Path(output)
+    plan = plan_grid(spec, output)
+    _keep_grid_file(spec, output)
+    for reason in plan.skipped:
+        echo(f"left out: {reason}")
+    pending = [step for step in plan.steps if not done_file(output, step).is_file()]
+    if len(pending) < len(plan.steps):
+        echo(f"{len(plan.steps) - len(pending)} of {len(plan.steps)} steps already done: skipped")
+    bar = tqdm(total=len(pending), desc="grid steps", unit="step", disable=not progress_bar or not pending)
+    try:
+        if backend == "local":
+            for step in pending:
+                bar.set_postfix_str(step.name)
+                run_step(*_arguments(step, output))
+                bar.update()
+        else:
+            _run_ray(pending, output, spec.resources, address, bar)
+    finally:
+        bar.close()
+    return plan
+
+
+def _arguments(step: Step, output: Path) -> tuple[Any, ...]:
+    return step.argv, str(log_file(output, step)), str(done_file(output, step)), step.cell, step.folder
+
+
+def _run_ray(pending: list[Step], output: Path, resources: dict[str, float], address: str | None, bar: tqdm) -> None:
+    try:
+        import ray
+    except ImportError as error:
+        raise ImportError("the Ray backend needs ray: pip install 'sb3_hjsafe[dist]'") from error
+    started_here = not ray.is_initialized()
+    if started_here:
+        # Workers must import this package as this process does: from its source folder too.
+        source = str(Path(__file__).resolve().parents[2])
+        runtime_env = {"env_vars": {"PYTHONPATH": os.pathsep.join(filter(None, [source, os.environ.get("PYTHONPATH")]))}}
+        ray.init(address=address, runtime_env=runtime_env, include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(run_step).options(num_cpus=resources["cpus"], num_gpus=resources["gpus"], max_retries=0)
+    done: set[str] = set()  # steps finished in this run; those done before are not pending
+    waiting = {step.name: step for step in pending}
+    pending_names = set(waiting)
+    running: dict[Any, Step] = {}
+    try:
+        while waiting or running:
+            ready = [s for s in waiting.values() if all(n in done or n not in pending_names for n in s.needs)]
+            for step in ready:
+                running[remote.remote(*_arguments(step, output))] = step
+                del waiting[step.name]
+            if not running:
+                raise GridStepError(f"steps wait for steps that never run: {sorted(waiting)}")
+            finished, _ = ray.wait(list(running), num_returns=1)
+            step = running.pop(finished[0])
+            try:
+                ray.get(finished[0])
+            except ray.exceptions.RayTaskError as error:
+                raise GridStepError(str(error.cause) if error.cause is not None else str(error)) from error
+            done.add(step.name)
+            bar.set_postfix_str(step.name)
+            bar.update()
+    finally:
+        for ref in running:
+            ray.cancel(ref, force=True)
+        if started_here:
+            ray.shutdown()
+
+
+def _keep_grid_file(spec: GridSpec, output: Path) -> None:
+    """A copy of the grid beside its results, so that ``report`` knows what was asked; another grid is refused."""
+    import yaml
+
+    copy = output / "grid.yml"
+    text = yaml.safe_dump(spec.raw, sort_keys=False)
+    if copy.is_file() and yaml.safe_load(copy.read_text()) != spec.raw:
+        raise ValueError(
+            f"{output} holds another grid ({copy} differs from {spec.source}): use another --output, or remove the folder"
+        )
+    write_text_atomic(copy, text)
+
+
+def grid_status(spec: GridSpec, output: str | Path) -> dict[str, Any]:
+    """Which steps are done, for ``sb3-hjsafe grid --dry-run``."""
+    output = Path(output)
+    plan = plan_grid(spec, output)
+    return {
+        "steps": [
+            {"name": s.name, "done": done_file(output, s).is_file(), "command": "sb3-hjsafe " + " ".join(s.argv)}
+            for s in plan.steps
+        ],
+        "left_out": plan.skipped,
+    }

@@ -1,0 +1,258 @@
+"""``sb3-hjsafe grid``: a grid file checked field by field, planned into steps, run, skipped when done, resumed.
+
+The runs are tiny (a 32 px Dubins car, a tiny Scratch CNN, 48 training steps, 2 evaluation episodes of 10 steps),
+each step a real ``sb3-hjsafe`` command in a child process.
+"""
+
+import copy
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+
+from sb3_hjsafe.cli import main
+from sb3_hjsafe.grid import GridError, GridStepError, load_grid, parse_grid, plan_grid, run_grid
+from sb3_hjsafe.grid.run import done_file, log_file
+
+TINY_GRID = {
+    "env": "sb3_hjsafe/DubinsCar-v0",
+    "algo": "hjdqn",
+    "seeds": [0, 1],
+    "n_timesteps": 48,
+    "training": ["finetuned"],
+    "hyperparams": {
+        "n_envs": 1,
+        "buffer_size": 200,
+        "learning_starts": 16,
+        "batch_size": 8,
+        "env_kwargs": {"image_size": 32, "terminate_on_failure": False},
+        "policy_kwargs": {"net_arch": [16]},
+    },
+    "backbones": {"scratch_cnn": {"hyperparams": {"backbone_kwargs": {"size": "tiny", "image_size": 32}}}},
+    "evaluate": {"episodes": 2, "max_steps": 10, "tau": 0.0, "starts": "all"},
+}
+SHIPPED = sorted(Path(__file__).resolve().parents[1].glob("zoo_configs/grids/*.yml"))
+
+
+def write_grid(folder: Path, grid: dict, name: str = "tiny.yml") -> Path:
+    path = folder / name
+    path.write_text(yaml.safe_dump(grid))
+    return path
+
+
+def quiet(message: str) -> None:
+    pass
+
+
+# ---------------------------------------------------------------------------------------------- the file
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
+def test_shipped_grids_read_and_plan(path, tmp_path):
+    spec = load_grid(path)
+    plan = plan_grid(spec, tmp_path)
+    assert plan.cells(), f"{path.name} has no cell"
+    names = [step.name for step in plan.steps]
+    assert len(names) == len(set(names))
+    for step in plan.steps:  # every step comes after what it needs
+        assert all(names.index(need) < names.index(step.name) for need in step.needs), step.name
+
+
+def test_plan_of_the_paper_grid_shape(tmp_path):
+    grid = {
+        **copy.deepcopy(TINY_GRID),
+        "training": ["frozen", "partial", "finetuned"],
+        "modes": ["critic", "lookahead"],
+        "partial_blocks": 2,
+        "backbones": {
+            "dinov2_cls": {"world_model": {"config": "zoo_configs/world_model.yml"}, "hyperparams": {"lr": 1}},
+            "scratch_cnn": {"training": ["finetuned"]},
+        },
+        "dataset": {"episodes": 10, "noise": 0.3, "env_kwargs": {"image_size": 32}},
+    }
+    plan = plan_grid(parse_grid(grid), tmp_path)
+    names = [step.name for step in plan.steps]
+    # 1 dataset + 1 world model + (3 + 1 trainings) x 2 seeds + evaluations: 6 critic-only + 2 lookahead (frozen only)
+    assert names[:2] == ["dataset", "world_model/dinov2_cls"]
+    assert len([n for n in names if n.startswith("train/")]) == 8
+    assert len([n for n in names if n.endswith("/lookahead")]) == 2
+    assert plan.skipped == [
+        f"{cell}-seed{seed} x lookahead: the lookahead predicts a frozen backbone's latents"
+        for cell in ("dinov2_cls-partial", "dinov2_cls-finetuned", "scratch_cnn-finetuned")
+        for seed in (0, 1)
+    ]
+    steps = {step.name: step for step in plan.steps}
+    partial = " ".join(steps["train/dinov2_cls-partial-seed1"].argv)
+    assert "--seed 1" in partial and "backbone=dinov2_cls" in partial
+    assert "finetune=true" in partial and "finetune_blocks=2" in partial and "lr=1" in partial
+    assert "finetune=false" in " ".join(steps["train/dinov2_cls-frozen-seed0"].argv)
+    lookahead = steps["evaluate/dinov2_cls-frozen-seed0/lookahead"]
+    assert set(lookahead.needs) == {"train/dinov2_cls-frozen-seed0", "world_model/dinov2_cls"}
+    assert lookahead.argv[-4:] == ("--mode", "lookahead", "--world-model", str(tmp_path / "world_models/dinov2_cls/model"))
+    assert "--env-kwargs image_size=32" in " ".join(steps["dataset"].argv)
+
+
+def test_world_model_placeholder_makes_the_training_wait(tmp_path):
+    grid = copy.deepcopy(TINY_GRID)
+    grid["backbones"] = {
+        "wmr": {
+            "world_model": {"config": "zoo_configs/dubins/world_model_wmr.yml"},
+            "hyperparams": {"backbone_kwargs": {"weights": "{world_model}"}},
+        }
+    }
+    grid["training"], grid["dataset"] = ["frozen"], {"episodes": 5}
+    steps = {step.name: step for step in plan_grid(parse_grid(grid), tmp_path).steps}
+    train = steps["train/wmr-frozen-seed0"]
+    assert train.needs == ("world_model/wmr",)
+    assert f"backbone_kwargs={{weights: {tmp_path / 'world_models/wmr/model'}}}" in train.argv
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"backbone": "x"}, r"tiny.yml: backbone: unknown field; valid fields: \["),
+        ({"env": None}, "env: must be a non-empty string"),
+        ({"algo": "ppo"}, r"algo: unknown value 'ppo'; valid: \['hjdqn', 'hjddpg'\]"),
+        ({"seeds": [0, "1"]}, "seeds: must be a list of integers"),
+        ({"seeds": [0, 0]}, "seeds: lists a seed twice"),
+        ({"seeds": None}, r"seeds: is required"),
+        ({"training": ["half"]}, r"training: unknown value 'half'; valid: \['frozen', 'partial', 'finetuned'\]"),
+        ({"modes": ["oracle"]}, r"modes: unknown value 'oracle'"),
+        ({"partial_blocks": 0}, "partial_blocks: must be an integer >= 1"),
+        ({"n_timesteps": "many"}, "n_timesteps: must be an integer >= 1"),
+        ({"backbones": {}}, "backbones: at least one backbone is needed"),
+        ({"backbones": {"dino": None}}, r"backbones.dino: unknown backbone 'dino'; valid: \["),
+        ({"backbones": {"scratch_cnn": {"lr": 1}}}, r"backbones.scratch_cnn.lr: unknown field"),
+        ({"modes": ["lookahead"], "training": ["frozen"]}, r"backbones.scratch_cnn.world_model: the lookahead mode needs"),
+        ({"evaluate": {"tau_auto": 1}}, r"evaluate.tau_auto: unknown field"),
+        ({"resources": {"cpus": -1}}, r"resources.cpus: must be a number >= 0"),
+        ({"resources": {"memory": 1}}, r"resources.memory: unknown field"),
+    ],
+)
+def test_a_malformed_grid_names_the_bad_field(change, message, tmp_path):
+    grid = {**copy.deepcopy(TINY_GRID), **change}
+    with pytest.raises(GridError, match=message):
+        load_grid(write_grid(tmp_path, grid))
+
+
+def test_a_world_model_without_a_dataset_is_refused(tmp_path):
+    grid = {**copy.deepcopy(TINY_GRID), "modes": ["lookahead"], "training": ["frozen"]}
+    grid["backbones"] = {"scratch_cnn": {"world_model": {"config": "zoo_configs/world_model.yml"}}}
+    with pytest.raises(GridError, match=r"dataset: world models and the failure classifier are trained on a collected"):
+        parse_grid(grid, "g.yml")
+
+
+def test_unreadable_or_missing_grid_files(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no grid file at"):
+        load_grid(tmp_path / "none.yml")
+    (tmp_path / "bad.yml").write_text("env: [unclosed")
+    with pytest.raises(GridError, match="is not valid YAML"):
+        load_grid(tmp_path / "bad.yml")
+    (tmp_path / "list.yml").write_text("- 1\n")
+    with pytest.raises(GridError, match="the file: must be a mapping"):
+        load_grid(tmp_path / "list.yml")
+
+
+# ---------------------------------------------------------------------------------------------- running it
+@pytest.fixture(scope="module")
+def finished_grid(tmp_path_factory):
+    """The tiny grid run once to the end, here: 2 cells, each trained and evaluated critic-only."""
+    folder = tmp_path_factory.mktemp("grid")
+    spec = load_grid(write_grid(folder, TINY_GRID))
+    run_grid(spec, folder / "out", progress_bar=False, echo=quiet)
+    return spec, folder / "out"
+
+
+def test_every_cell_writes_its_config_seed_model_and_metrics(finished_grid):
+    spec, out = finished_grid
+    for seed in (0, 1):
+        cell = out / "cells" / f"scratch_cnn-finetuned-seed{seed}"
+        assert {"config.yml", "args.yml", "model.zip", "evaluation.json", "cell.json"} <= {p.name for p in cell.iterdir()}
+        assert yaml.safe_load((cell / "args.yml").read_text())["seed"] == seed
+        assert yaml.safe_load((cell / "config.yml").read_text())["finetune"] is True
+        assert json.loads((cell / "cell.json").read_text()) == {
+            "backbone": "scratch_cnn",
+            "training": "finetuned",
+            "seed": seed,
+            "env": spec.env,
+            "algo": "hjdqn",
+        }
+        evaluation = json.loads((cell / "evaluation.json").read_text())
+        assert evaluation["tau"] == 0.0 and evaluation["shielded"]["n_episodes"] == 2
+    assert yaml.safe_load((out / "grid.yml").read_text()) == TINY_GRID
+
+
+def test_a_rerun_skips_finished_steps(finished_grid, monkeypatch):
+    spec, out = finished_grid
+    stamps = {path: path.stat().st_mtime_ns for path in (out / ".done").iterdir()}
+    assert len(stamps) == 4
+    ran = []
+    monkeypatch.setattr("sb3_hjsafe.grid.run.run_step", lambda *args: ran.append(args))
+    messages = []
+    run_grid(spec, out, progress_bar=False, echo=messages.append)
+    assert ran == [] and "4 of 4 steps already done: skipped" in messages
+    assert {path: path.stat().st_mtime_ns for path in (out / ".done").iterdir()} == stamps
+
+
+def test_an_interrupted_training_resumes_from_its_checkpoint(finished_grid, tmp_path):
+    """What a training stopped after a checkpoint leaves: a checkpoint, no model, no done mark; the re-run resumes."""
+    spec, finished = finished_grid
+    out = tmp_path / "out"
+    shutil.copytree(finished, out)
+    plan = plan_grid(spec, out)
+    train = next(step for step in plan.cells() if step.cell["seed"] == 1)
+    evaluate = next(step for step in plan.steps if step.needs == (train.name,))
+    cell = Path(train.folder)
+    # 24 of the 48 steps: train the same cell for 24 steps, and keep that model as its checkpoint
+    argv = [*train.argv]
+    argv[argv.index("--output") + 1] = str(tmp_path / "half")
+    assert main([*argv, "--n-timesteps", "24"]) == 0
+    (cell / "checkpoints").mkdir(exist_ok=True)
+    shutil.move(tmp_path / "half" / "model.zip", cell / "checkpoints" / "checkpoint_24_steps.zip")
+    for path in (cell / "model.zip", cell / "evaluation.json", done_file(out, train), done_file(out, evaluate)):
+        path.unlink()
+    messages = []
+    run_grid(spec, out, progress_bar=False, echo=messages.append)
+    assert "2 of 4 steps already done: skipped" in messages
+    assert f"resumed from {cell / 'checkpoints' / 'checkpoint_24_steps.zip'}" in log_file(out, train).read_text()
+    assert (cell / "model.zip").is_file() and (cell / "evaluation.json").is_file()
+    assert done_file(out, train).is_file() and done_file(out, evaluate).is_file()
+
+
+def test_a_failing_step_is_named_and_marks_nothing(tmp_path):
+    grid = copy.deepcopy(TINY_GRID)
+    grid["seeds"] = [0]
+    grid["hyperparams"]["batch_size"] = "eight"  # SB3 fails on it inside the training command
+    spec = load_grid(write_grid(tmp_path, grid))
+    with pytest.raises(GridStepError, match=r"step failed \(exit 2\): sb3-hjsafe train --algo hjdqn"):
+        run_grid(spec, tmp_path / "out", progress_bar=False, echo=quiet)
+    assert not (tmp_path / "out" / ".done").exists()
+
+
+def test_another_grid_in_the_same_folder_is_refused(finished_grid, tmp_path):
+    _, out = finished_grid
+    other = load_grid(write_grid(tmp_path, {**TINY_GRID, "seeds": [5]}, "other.yml"))
+    with pytest.raises(ValueError, match="holds another grid"):
+        run_grid(other, out, progress_bar=False, echo=quiet)
+
+
+def test_the_grid_command(finished_grid, capsys):
+    spec, out = finished_grid
+    assert main(["grid", spec.source, "--output", str(out), "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert text.count("[done]") == 4 and "sb3-hjsafe evaluate --model" in text
+    assert main(["grid", spec.source, "--output", str(out)]) == 0
+    assert "grid done: 2 cells" in capsys.readouterr().out
+    assert main(["grid", spec.source, "--output", str(out), "--address", "ray://x:1"]) == 2
+    assert "it needs --backend ray" in capsys.readouterr().err
+
+
+def test_ray_backend_runs_two_cells(tmp_path):
+    """Two cells as Ray tasks on a local Ray, each declaring one CPU; the marks and files are those of a local run."""
+    pytest.importorskip("ray")
+    grid = {**copy.deepcopy(TINY_GRID), "evaluate": {**TINY_GRID["evaluate"], "episodes": 1}}
+    spec = load_grid(write_grid(tmp_path, grid))
+    run_grid(spec, tmp_path / "out", backend="ray", progress_bar=False, echo=quiet)
+    for seed in (0, 1):
+        assert (tmp_path / "out" / "cells" / f"scratch_cnn-finetuned-seed{seed}" / "evaluation.json").is_file()
+    assert len(list((tmp_path / "out" / ".done").iterdir())) == 4

@@ -1,0 +1,28 @@
+# The ManiSkill humanoid apple-in-bowl task (sb3_hjsafe/G1PlaceAppleInBowl-v0, a software Vulkan driver where there
+# is no GPU): the margin is a failure classifier's h(z) on the head camera and the joints; HJDDPG critics,
+# critic-only around the env's pick-and-place script; three seeds. Budget: about 40 min per critic on one CPU core.
+#   sb3-hjsafe grid zoo_configs/grids/maniskill.yml
+env: sb3_hjsafe/G1PlaceAppleInBowl-v0
+algo: hjddpg
+seeds: [0, 1, 2]
+n_timesteps: 15000
+modes: [critic]
+dataset:
+  episodes: 240
+  noise: 0.05
+  seed: 100000
+classifier:
+  backbone: scratch_cnn
+hyperparams:
+  margin: {classifier: "{classifier}"}
+evaluate:
+  episodes: 50
+  tau: auto
+  tau_candidates: [0, 0.5, 1.0]
+  tau_criterion: success_rate
+  tau_tolerance: 0.5
+  max_steps: 100
+backbones:
+  scratch_cnn:
+    training: [finetuned]
+resources: {cpus: 1, gpus: 0}
