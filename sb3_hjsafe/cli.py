@@ -209,9 +209,15 @@ def build_parser() -> argparse.ArgumentParser:
     gr.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray; default: start a local one)")
     gr.add_argument("--dry-run", action="store_true", help="list the steps, done or not, with their commands; run nothing")
 
-    rep = commands.add_parser("report", help="the closed-loop table of several evaluated training runs")
-    rep.add_argument("runs", nargs="+", help="training output folders holding evaluation.json files")
-    rep.add_argument("--output", default=None, help="markdown file to write (default: print only)")
+    rep = commands.add_parser(
+        "report", help="a grid folder's tables and figures, or the closed-loop table of several evaluated training runs"
+    )
+    rep.add_argument("runs", nargs="+", help="a grid folder (sb3-hjsafe grid), or training folders holding evaluation.json")
+    rep.add_argument(
+        "--output",
+        default=None,
+        help="grid: the report folder (default: <grid>/report); runs: a markdown file (default: print)",
+    )
 
     pr = commands.add_parser(
         "probe-report", help="the paper's correlation table and accuracy figure of several failure-classifier runs"
@@ -626,6 +632,11 @@ def _report(args: argparse.Namespace) -> int:
     from sb3_hjsafe.common.utils import write_text_atomic
     from sb3_hjsafe.eval.report import closed_loop_table
 
+    if len(args.runs) == 1 and (Path(args.runs[0]) / "grid.yml").is_file():
+        from sb3_hjsafe.grid.report import grid_report
+
+        grid_report(args.runs[0], args.output)
+        return 0
     table = closed_loop_table(args.runs)
     if args.output:
         write_text_atomic(args.output, table)

@@ -14,6 +14,7 @@ import yaml
 
 from sb3_hjsafe.cli import main
 from sb3_hjsafe.grid import GridError, GridStepError, load_grid, parse_grid, plan_grid, run_grid
+from sb3_hjsafe.grid.report import closed_loop_markdown, closed_loop_rows
 from sb3_hjsafe.grid.run import done_file, log_file
 
 TINY_GRID = {
@@ -256,3 +257,52 @@ def test_ray_backend_runs_two_cells(tmp_path):
     for seed in (0, 1):
         assert (tmp_path / "out" / "cells" / f"scratch_cnn-finetuned-seed{seed}" / "evaluation.json").is_file()
     assert len(list((tmp_path / "out" / ".done").iterdir())) == 4
+
+
+# ---------------------------------------------------------------------------------------------- the report
+def test_report_of_a_grid_folder(finished_grid, tmp_path, capsys):
+    _, out = finished_grid
+    assert main(["report", str(out), "--output", str(tmp_path / "report")]) == 0
+    report = tmp_path / "report"
+    table = (report / "closed_loop.md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| scratch_cnn | finetuned |"))
+    evaluations = [
+        json.loads((out / "cells" / f"scratch_cnn-finetuned-seed{s}" / "evaluation.json").read_text()) for s in (0, 1)
+    ]
+    shielded = [e["shielded"]["violations_per_episode"] for e in evaluations]
+    mean, std = sum(shielded) / 2, abs(shielded[0] - shielded[1]) / 2**0.5
+    assert f"| 2 | {mean:.2f} ± {std:.2f} |" in row  # two seeds: mean and sample standard deviation
+    assert {"README.md", "closed_loop.md", "models.md", "saliency.png", "brs_scratch_cnn-finetuned-seed0.png"} <= {
+        p.name for p in report.iterdir()
+    }
+    assert "scratch_cnn-finetuned-seed0" in (report / "models.md").read_text()
+    assert "![saliency](saliency.png)" in (report / "README.md").read_text()
+
+
+def test_closed_loop_rows_over_seeds(tmp_path):
+    """Hand-made evaluations of three seeds: means, sample standard deviations and shares as computed by hand."""
+    cells = []
+    for seed, (shielded, nominal, success) in enumerate([(1.0, 4.0, 0.5), (2.0, 4.0, 0.7), (3.0, 5.0, 0.9)]):
+        folder = tmp_path / f"c{seed}"
+        folder.mkdir()
+        report = {
+            "tau": 0.1 * seed,
+            "shielded": {"violations_per_episode": shielded, "success_rate": success, "interventions_per_episode": 2.0},
+            "unshielded": {"violations_per_episode": nominal, "success_rate": 1.0},
+        }
+        (folder / "evaluation.json").write_text(json.dumps(report))
+        cells.append({"backbone": "b", "training": "frozen", "seed": seed, "folder": folder})
+    (row,) = closed_loop_rows(cells)
+    # violations 1, 2, 3: mean 2, sd 1; shares 0.25, 0.5, 0.6: mean 0.45, sd 0.18; success 0.7 +- 0.2
+    assert (row["seeds"], row["violations"], row["nominal"]) == (3, "2.00 ± 1.00", "4.33 ± 0.58")
+    assert (row["share"], row["success"], row["tau"]) == ("45% ± 18%", "0.70 ± 0.20", "0, 0.1, 0.2")
+    assert closed_loop_rows(cells[:1])[0]["violations"] == "1.00"  # one draw: no spread to show
+    expected = "| b | frozen | 3 | 2.00 ± 1.00 | 45% ± 18% | 0.70 ± 0.20 | | | | 4.33 ± 0.58 | 1.00 |"
+    assert expected in closed_loop_markdown([row])
+
+
+def test_report_of_a_folder_that_is_no_grid(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    write_grid(tmp_path / "empty", TINY_GRID, "grid.yml")
+    assert main(["report", str(tmp_path / "empty")]) == 2
+    assert "has no trained cell yet" in capsys.readouterr().err

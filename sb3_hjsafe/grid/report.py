@@ -1,0 +1,242 @@
+"""``sb3-hjsafe report <grid folder>``: the paper's tables and figures from what a grid wrote.
+
+* ``closed_loop.md``: one row per backbone and training variant, critic-only and lookahead side by side, each the
+  mean and standard deviation over the seeds of the shielded violations per episode, their share of the nominal's,
+  and the success rate; with the seeds counted, so a single draw shows as one.
+* ``classifier.md`` and ``classifier_accuracy.png``: the failure classifier's probe table and accuracy figure.
+* ``saliency.png``: occlusion saliency maps of each backbone's first-seed critic on the same evaluation frames.
+* ``brs_<cell>.png``: learned vs ground-truth BRS of each first-seed critic (Dubins cars only).
+* ``world_model_<backbone>.png``: the world models' decoded rollouts (written by ``train-wm``).
+* ``models.md``: parameters, saved size and the evaluation's decision time of each first-seed critic.
+
+The report's ``README.md`` links them all.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import statistics
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from sb3_hjsafe.common.utils import write_text_atomic
+from sb3_hjsafe.eval.closed_loop import format_rate
+
+EVALUATION_FILES = {"critic": "evaluation.json", "lookahead": "evaluation_lookahead.json"}
+SALIENCY_FRAMES = 2
+
+
+def grid_cells(folder: Path) -> list[dict[str, Any]]:
+    """Every cell of the grid folder that has finished training: its ``cell.json`` and its folder."""
+    cells = []
+    for cell_file in sorted((folder / "cells").glob("*/cell.json")):
+        cells.append({**json.loads(cell_file.read_text()), "folder": cell_file.parent})
+    return cells
+
+
+def _mean_std(values: list[float]) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.2f}"
+    return f"{statistics.mean(values):.2f} ± {statistics.stdev(values):.2f}"
+
+
+def _share(values: list[float]) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.0%}"
+    return f"{statistics.mean(values):.0%} ± {statistics.stdev(values):.0%}"
+
+
+def closed_loop_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (backbone, training, mode): the seeds' evaluations gathered."""
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for cell in cells:
+        for mode, file_name in EVALUATION_FILES.items():
+            path = Path(cell["folder"]) / file_name
+            if path.is_file():
+                groups.setdefault((cell["backbone"], cell["training"], mode), []).append(json.loads(path.read_text()))
+    rows = []
+    for (backbone, training, mode), reports in sorted(groups.items()):
+        shielded = [r["shielded"]["violations_per_episode"] for r in reports]
+        nominal = [r["unshielded"]["violations_per_episode"] for r in reports]
+        shares = [s / n for s, n in zip(shielded, nominal, strict=True) if n > 0]
+        success = [r["shielded"]["success_rate"] for r in reports if r["shielded"].get("success_rate") is not None]
+        rows.append(
+            {
+                "backbone": backbone,
+                "training": training,
+                "mode": mode,
+                "seeds": len(reports),
+                "violations": _mean_std(shielded),
+                "nominal": _mean_std(nominal),
+                "share": _share(shares) if shares else "n/a",
+                "success": _mean_std(success) if success else "n/a",
+                "nominal_success": format_rate(reports[0]["unshielded"].get("success_rate")),
+                "interventions": _mean_std([r["shielded"]["interventions_per_episode"] for r in reports]),
+                "tau": ", ".join(f"{r['tau']:g}" for r in reports),
+            }
+        )
+    return rows
+
+
+def closed_loop_markdown(rows: list[dict[str, Any]]) -> str:
+    """The paper's layout: a row per backbone and training, the two switching rules side by side."""
+    by_cell: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
+    for row in rows:
+        by_cell.setdefault((row["backbone"], row["training"]), {})[row["mode"]] = row
+    lines = [
+        "Mean ± standard deviation over the seeds (a single seed shows one number: one draw). Violations per episode "
+        "of the shielded nominal, their share of the nominal's own, and its success rate.",
+        "",
+        "| backbone | training | seeds | critic-only: violations | share | success | lookahead: violations | share | "
+        "success | nominal: violations | success |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for (backbone, training), modes in by_cell.items():
+        critic, lookahead = modes.get("critic"), modes.get("lookahead")
+        first = critic or lookahead
+        assert first is not None
+        seeds = "/".join(str(row["seeds"]) for row in (critic, lookahead) if row is not None)
+
+        def cells(row: dict[str, Any] | None) -> str:
+            return "| | |" if row is None else f"{row['violations']} | {row['share']} | {row['success']} |"
+
+        lines.append(
+            f"| {backbone} | {training} | {seeds} | {cells(critic)} {cells(lookahead)} {first['nominal']} | "
+            f"{first['nominal_success']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def model_table(cells: list[dict[str, Any]]) -> str:
+    """Parameters, saved size and decision time (from the critic-only evaluation) of each first-seed critic."""
+    from sb3_hjsafe.common.algorithms import load_safety_model
+
+    lines = ["| cell | parameters (M) | saved (MB) | decision (ms) |", "|---|---:|---:|---:|"]
+    for cell in _first_seeds(cells):
+        model_file = Path(cell["folder"]) / "model.zip"
+        model = load_safety_model(model_file, device="cpu")
+        backbone = getattr(model, "backbone", None)  # a frozen one sits outside the policy
+        tensors = {id(p): p for p in [*model.policy.parameters(), *(backbone.parameters() if backbone is not None else [])]}
+        params = sum(p.numel() for p in tensors.values())
+        evaluation = Path(cell["folder"]) / EVALUATION_FILES["critic"]
+        decision = json.loads(evaluation.read_text())["shielded"]["mean_decision_ms"] if evaluation.is_file() else None
+        ms = f"{decision:.1f}" if decision is not None else ""
+        lines.append(f"| {Path(cell['folder']).name} | {params / 1e6:.2f} | {model_file.stat().st_size / 1e6:.1f} | {ms} |")
+    return "\n".join(lines) + "\n"
+
+
+def _first_seeds(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    first: dict[tuple[str, str], dict[str, Any]] = {}
+    for cell in sorted(cells, key=lambda c: c["seed"]):
+        first.setdefault((cell["backbone"], cell["training"]), cell)
+    return list(first.values())
+
+
+def saliency_report(cells: list[dict[str, Any]], env_id: str, path: Path, seed: int = 10_000) -> Path | None:
+    """Occlusion saliency of each first-seed critic on the same frames (the first evaluation seeds' starts)."""
+    import gymnasium as gym
+
+    from sb3_hjsafe.common.algorithms import load_safety_model
+    from sb3_hjsafe.eval.saliency import occlusion_saliency, saliency_figure
+
+    firsts = _first_seeds(cells)
+    if not firsts:
+        return None
+    observations, maps, titles = [], [], []
+    for cell in firsts:
+        model = load_safety_model(Path(cell["folder"]) / "model.zip", device="cpu")
+        env = gym.make(env_id, **_observation_options(Path(cell["folder"]), env_id))
+        for index in range(SALIENCY_FRAMES):
+            observation, _ = env.reset(seed=seed + index)
+            side = min(_image_side(observation), 64)
+            observations.append(observation)
+            maps.append(occlusion_saliency(model, observation, patch=max(side // 8, 2), stride=max(side // 16, 1)))
+            titles.append(f"{Path(cell['folder']).name}\nseed {seed + index}")
+        env.close()
+    return saliency_figure(observations, maps, path, titles=titles, title="occlusion saliency: V(occluded) - V")
+
+
+def _image_side(observation: Any) -> int:
+    image = observation["image"] if isinstance(observation, dict) else observation
+    return int(min(image.shape[:2]))
+
+
+def _observation_options(run: Path, env_id: str) -> dict[str, Any]:
+    from sb3_hjsafe.zoo.run import trained_observation_options
+
+    return trained_observation_options(run / "model.zip", env_id)
+
+
+def brs_report(cells: list[dict[str, Any]], env_id: str, output: Path) -> list[Path]:
+    """Learned vs ground-truth BRS of each first-seed critic: the Dubins cars only (the grid solver's geometry)."""
+    import gymnasium as gym
+
+    from sb3_hjsafe.common.algorithms import load_safety_model
+    from sb3_hjsafe.envs.dubins import DubinsCarEnv
+    from sb3_hjsafe.eval.brs import brs_comparison, solve_dubins_brs
+
+    figures, truth = [], None
+    for cell in _first_seeds(cells):
+        env = gym.make(env_id, **_observation_options(Path(cell["folder"]), env_id)).unwrapped
+        if not isinstance(env, DubinsCarEnv):
+            return []
+        truth = truth or solve_dubins_brs(env, progress_bar=False)
+        model = load_safety_model(Path(cell["folder"]) / "model.zip", device="cpu")
+        figure = output / f"brs_{Path(cell['folder']).name}.png"
+        brs_comparison(model, env, figure, truth=truth, progress_bar=False)
+        figures.append(figure)
+    return figures
+
+
+def grid_report(folder: str | Path, output: str | Path | None = None, echo: Callable[[str], None] = print) -> Path:
+    """Write the report of a grid folder (see the module docstring) into ``output`` (default ``<folder>/report``).
+
+    :return: the report's ``README.md``.
+    """
+    import yaml
+
+    folder = Path(folder)
+    grid_file = folder / "grid.yml"
+    if not grid_file.is_file():
+        raise FileNotFoundError(f"{folder} is not a grid folder (no grid.yml; written by sb3-hjsafe grid)")
+    grid = yaml.safe_load(grid_file.read_text())
+    output = Path(output) if output is not None else folder / "report"
+    output.mkdir(parents=True, exist_ok=True)
+    cells = grid_cells(folder)
+    if not cells:
+        raise FileNotFoundError(f"{folder} has no trained cell yet: run sb3-hjsafe grid first")
+    env_id = grid["env"]
+    sections = [f"# Grid report: {env_id}", ""]
+    rows = closed_loop_rows(cells)
+    if rows:
+        write_text_atomic(output / "closed_loop.md", closed_loop_markdown(rows))
+        sections += ["## Closed loop", "", closed_loop_markdown(rows)]
+    classifier = folder / "classifier" / "metrics.json"
+    if classifier.is_file():
+        from sb3_hjsafe.classifier import accuracy_scatter, probe_table
+
+        result = json.loads(classifier.read_text())
+        write_text_atomic(output / "classifier.md", probe_table([result]))
+        accuracy_scatter([result], output / "classifier_accuracy.png")
+        sections += ["## Failure classifier", "", probe_table([result]), "![accuracy](classifier_accuracy.png)", ""]
+    echo("saliency maps ...")
+    saliency = saliency_report(cells, env_id, output / "saliency.png")
+    if saliency is not None:
+        sections += ["## Occlusion saliency", "", f"![saliency]({saliency.name})", ""]
+    echo("BRS maps ...")
+    brs_figures = brs_report(cells, env_id, output)
+    if brs_figures:
+        sections += ["## Learned vs ground-truth BRS (first seed)", ""]
+        sections += [f"![{figure.stem}]({figure.name})" for figure in brs_figures] + [""]
+    for rollouts in sorted((folder / "world_models").glob("*/rollouts.png")):
+        target = output / f"world_model_{rollouts.parent.name}.png"
+        shutil.copyfile(rollouts, target)
+        sections += [f"## World model: {rollouts.parent.name}", "", f"![rollouts]({target.name})", ""]
+    tables = model_table(cells)
+    write_text_atomic(output / "models.md", tables)
+    sections += ["## Models", "", tables]
+    readme = write_text_atomic(output / "README.md", "\n".join(sections) + "\n")
+    echo(f"wrote {readme}")
+    return readme
