@@ -168,7 +168,9 @@ def test_int8_weights_keep_most_decisions(vit_critic):
 
 def test_auto_times_the_variants_and_keeps_the_fastest(vit_critic, monkeypatch):
     monkeypatch.setattr("sb3_hjsafe.shield.filter.has_native_bf16", lambda: True)  # as on an avx512_bf16 CPU
-    chosen = SafetyFilter(vit_critic, tau=0.0, backend="auto")
+    exact = SafetyFilter(vit_critic, tau=0.0, backend="auto")  # only variants that compute the float32 decision
+    assert set(exact.backend_timings) == {"torch", "onnxruntime"} and exact.encoder_dtype == "float32"
+    chosen = SafetyFilter(vit_critic, tau=0.0, backend="auto", reduced_precision=True)
     timings = chosen.backend_timings
     assert set(timings) == {"torch", "torch_bfloat16", "onnxruntime", "onnxruntime_int8"}
     fastest = min(timings, key=timings.get)
@@ -176,7 +178,7 @@ def test_auto_times_the_variants_and_keeps_the_fastest(vit_critic, monkeypatch):
     assert chosen.encoder_dtype == ("bfloat16" if fastest == "torch_bfloat16" else "float32")
     assert (chosen.onnx_shield is not None) == fastest.startswith("onnxruntime")
     monkeypatch.setattr("sb3_hjsafe.shield.filter.has_native_bf16", lambda: False)  # AVX2 only: no bf16 candidate
-    assert "torch_bfloat16" not in SafetyFilter(vit_critic, tau=0.0, backend="auto").backend_timings
+    assert "torch_bfloat16" not in SafetyFilter(vit_critic, tau=0.0, backend="auto", reduced_precision=True).backend_timings
 
 
 def test_exported_file_runs_alone_and_describes_itself(vit_critic, tmp_path):
@@ -226,6 +228,8 @@ def test_bad_backend_and_dtype_are_named(vit_critic):
         SafetyFilter(vit_critic, backend="tensorrt")
     with pytest.raises(ValueError, match="encoder_dtype='bfloat16' applies to backend='torch' only"):
         SafetyFilter(vit_critic, backend="onnxruntime", encoder_dtype="bfloat16")
+    with pytest.raises(ValueError, match="reduced_precision=True is a choice for backend='auto'"):
+        SafetyFilter(vit_critic, backend="onnxruntime_int8", reduced_precision=True)
 
 
 def test_bad_exports_are_refused(vit_critic, tmp_path):

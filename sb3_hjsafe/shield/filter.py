@@ -31,8 +31,9 @@ MODES = ("critic", "lookahead")
 ENCODER_DTYPES = ("float32", "bfloat16")
 #: What runs the decision: ``"torch"`` (the model itself); ``"onnxruntime"``: the whole decision exported as one
 #: ONNX graph (:func:`~sb3_hjsafe.shield.export.export_decision`) in float32; ``"onnxruntime_int8"``: that graph
-#: with int8 weights; ``"auto"``: the fastest of those this machine runs (and of torch with a bfloat16 encoder
-#: where the CPU has native bf16), timed on sampled observations when the filter is built.
+#: with int8 weights; ``"auto"``: the fastest variant this machine runs, timed on sampled observations when the
+#: filter is built: among those that compute the float32 decision (torch, onnxruntime), and with
+#: ``reduced_precision=True`` also the int8 graph and (where the CPU has native bf16) torch with a bf16 encoder.
 BACKENDS = ("torch", "onnxruntime", "onnxruntime_int8", "auto")
 #: ``backend="auto"``: sampled observations, untimed rounds and timed rounds per variant
 AUTO_PROBES, AUTO_WARMUP, AUTO_ROUNDS = 4, 3, 15
@@ -81,6 +82,9 @@ class SafetyFilter:
         (seconds; about 20 s for DINOv2-S) and give the same decisions as torch, up to float rounding, in float32;
         int8 weights move ``Q`` slightly, which can flip decisions close to ``tau``. After ``"auto"``,
         :attr:`backend` names the variant chosen and :attr:`backend_timings` what each one took.
+    :param reduced_precision: with ``backend="auto"``: let it choose int8 weights or a bf16 encoder too. They are
+        the fastest variants of ViT filters on CPUs, and they change some decisions (a DINOv2-S critic's int8 graph
+        took 97% of a float32 filter's decisions on Dubins frames; ``docs/results/speed.md``): measure first.
     """
 
     def __init__(
@@ -92,6 +96,7 @@ class SafetyFilter:
         encoder_dtype: str = "float32",
         critic_keys: str | Sequence[str] | None = None,
         backend: str = "torch",
+        reduced_precision: bool = False,
     ) -> None:
         self.safety_model = check_safety_critic(safety_model)
         self.critic_keys = critic_keys
@@ -108,6 +113,9 @@ class SafetyFilter:
             )
         if world_model is not None and mode != "lookahead":
             raise ValueError(f"a world model is used by mode='lookahead' only; got mode={mode!r}")
+        if reduced_precision and backend != "auto":
+            raise ValueError(f"reduced_precision=True is a choice for backend='auto'; backend={backend!r} is fixed")
+        self.reduced_precision = reduced_precision
         self.encoder_dtype = encoder_dtype
         self.tau = check_finite_number("tau", tau)
         self.mode = mode
@@ -188,12 +196,14 @@ class SafetyFilter:
     def _candidates(self) -> dict[str, tuple[OnnxShield | None, str]]:
         """The variants this machine can run: each one's ONNX shield (``None``: torch) and encoder dtype."""
         candidates: dict[str, tuple[OnnxShield | None, str]] = {"torch": (None, "float32")}
-        if self.safety_model.latent_encoder is not None and has_native_bf16():
+        reduced = self.reduced_precision
+        if reduced and self.safety_model.latent_encoder is not None and has_native_bf16():
             candidates["torch_bfloat16"] = (None, "bfloat16")
         if all(importlib.util.find_spec(name) for name in ("onnxruntime", "onnxscript", "onnx")):
             fp32 = self._onnx_shield(int8=False)
             candidates["onnxruntime"] = (fp32, "float32")
-            candidates["onnxruntime_int8"] = (self._onnx_shield(int8=True, exported=fp32.data), "float32")
+            if reduced:
+                candidates["onnxruntime_int8"] = (self._onnx_shield(int8=True, exported=fp32.data), "float32")
         return candidates
 
     def _choose_fastest(self) -> str:
