@@ -67,6 +67,7 @@ from sb3_hjsafe import HJDQN
 from sb3_hjsafe.backbones import Backbone, WeightsUnavailableError
 from sb3_hjsafe.common.utils import write_text_atomic
 from sb3_hjsafe.shield import SafetyFilter
+from sb3_hjsafe.shield.export import quantize_int8
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
 #: name -> backbone_kwargs of HJDQN: the default size and resolution, the offline weights where they exist
@@ -170,7 +171,7 @@ def onnx_session(backbone: Backbone, threads: int, int8: bool = False) -> tuple[
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation and tracer warnings
         th.onnx.export(module, (th.zeros(1, 3, side, side),), buffer, dynamo=False, input_names=["x"], output_names=["tokens"])
     if int8:
-        buffer = io.BytesIO(quantize_onnx_int8(buffer.getvalue()))
+        buffer = io.BytesIO(quantize_int8(buffer.getvalue()))
     options = ort.SessionOptions()
     options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
     if os.environ.get("OMP_WAIT_POLICY", "").lower() == "passive":
@@ -181,20 +182,6 @@ def onnx_session(backbone: Backbone, threads: int, int8: bool = False) -> tuple[
         return th.from_numpy(session.run(None, {"x": x.numpy()})[0])
 
     return run, buffer.getbuffer().nbytes
-
-
-def quantize_onnx_int8(model_bytes: bytes) -> bytes:
-    """An ONNX model with int8 weights and dynamically quantized activations (onnxruntime's quantizer works on files)."""
-    import logging
-
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
-    with tempfile.TemporaryDirectory() as folder:
-        source, target = Path(folder, "fp32.onnx"), Path(folder, "int8.onnx")
-        source.write_bytes(model_bytes)
-        logging.getLogger().setLevel(logging.ERROR)  # its advice to run shape inference first, once per model
-        quantize_dynamic(source, target, weight_type=QuantType.QInt8)
-        return target.read_bytes()
 
 
 def quantize_torch_int8(backbone: Backbone) -> nn.Module:
