@@ -169,6 +169,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="switching rule; lookahead needs --world-model (default: the bundle's, else critic)",
     )
     sh.add_argument("--world-model", default=None, help="trained world model folder (lookahead; a bundle has its own)")
+    sh.add_argument(
+        "--backend",
+        choices=("torch", "onnxruntime", "onnxruntime_int8", "auto"),
+        default="torch",
+        help="what runs the filter's decision (SafetyFilter(backend=...); default: torch)",
+    )
     sh.add_argument("--env", default=None, help="gymnasium env id (see train --env; default: the bundle's env)")
     _add_gym_packages(sh)
     sh.add_argument(
@@ -561,7 +567,9 @@ def _shield(args: argparse.Namespace) -> int:
         raise ValueError("--mode lookahead needs --world-model (a trained world model folder)")
     nominal = _shield_agent(args, env_id)
     critic_keys = _keys(args.critic_keys)
-    safety_filter = SafetyFilter(critic, tau=tau, mode=mode, world_model=world_model, critic_keys=critic_keys)
+    safety_filter = SafetyFilter(
+        critic, tau=tau, mode=mode, world_model=world_model, critic_keys=critic_keys, backend=args.backend
+    )
 
     # as evaluate builds it: the package's environments run through failures, the critic's observation options
     defaults = {"terminate_on_failure": False} if is_package_env(env_id) else {}

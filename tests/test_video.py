@@ -192,7 +192,11 @@ def test_cli_records_a_critic_zip_a_saved_agent_and_a_bundle(critic, tau, tmp_pa
     argv = ["shield", "--agent", "pid", "--filter", str(critic_zip), "--tau", str(tau), *env, *common]
     assert main([*argv, "--video", str(video)]) == 0
     assert video.is_file() and len(iio.imread(video, index=None)) == 5
-    assert "| all |" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    assert "| all |" in table
+    # the exported decision (onnxruntime) intervenes where torch did: the same episode table
+    assert main([*argv, "--backend", "onnxruntime", "--video", str(tmp_path / "onnx.mp4")]) == 0
+    assert capsys.readouterr().out == table.replace("pid.mp4", "onnx.mp4")
 
     agent = DQN("MlpPolicy", make_vec_env(ENV_ID, n_envs=1, env_kwargs={"image_size": SIZE}), buffer_size=100)
     agent.save(tmp_path / "dqn.zip")
