@@ -3,7 +3,7 @@
 Layout under the grid's output folder::
 
     dataset/                          collect (only when a world model needs it)
-    classifier/                       train-classifier (its h(z) is the margin of critics that name it)
+    classifiers/<backbone>/           train-classifier on that backbone (its h(z) is the margin of critics that name it)
     world_models/<backbone>/          train-wm (model/ is what the lookahead and WM-R read)
     cells/<backbone>-<training>-seed<k>/   train (config.yml, args.yml, model.zip) and evaluate
                                       (evaluation.json: critic-only; evaluation_lookahead.json), and cell.json
@@ -11,8 +11,9 @@ Layout under the grid's output folder::
     .done/<step>.json                 written when a step has finished: a re-run skips it
 
 A hyperparameter string ``"{world_model}"`` stands for the backbone's trained world model (WM-R's encoder
-weights: ``backbone_kwargs: {weights: "{world_model}"}``), ``"{classifier}"`` for the grid's failure classifier
-(``margin: {classifier: "{classifier}"}``); that cell's training then waits for it.
+weights: ``backbone_kwargs: {weights: "{world_model}"}``), ``"{classifier}"`` for the failure classifier trained
+on the backbone's own options (``margin: {classifier: "{classifier}"}``: a critic reads the margin of a classifier
+of its own backbone, name, size, image size and, frozen, weights); that cell's training then waits for it.
 """
 
 from __future__ import annotations
@@ -61,15 +62,9 @@ def plan_grid(spec: GridSpec, output: str | Path) -> Plan:
     dataset = root / "dataset"
     if spec.dataset:
         steps.append(Step("dataset", ("collect", "--output", str(dataset), "--env", spec.env, *_options(spec.dataset))))
-    if spec.classifier:
-        argv = ["train-classifier", "--dataset", str(dataset), "--output", str(root / "classifier")]
-        argv += ["--backbone", spec.classifier["backbone"]]
-        if spec.classifier.get("config"):
-            argv += ["--config", spec.classifier["config"]]
-        if spec.classifier.get("hyperparams"):
-            argv += ["--hyperparams", *_key_values(spec.classifier["hyperparams"])]
-        steps.append(Step("classifier", tuple(argv), ("dataset",)))
     for entry in spec.backbones:
+        if _contains({**spec.hyperparams, **entry.hyperparams}, CLASSIFIER_PLACEHOLDER):
+            steps.append(_classifier_step(spec, entry, dataset, root))
         world_model = root / "world_models" / entry.name
         if entry.world_model_config:
             wm_argv = ["train-wm", "--dataset", str(dataset), "--config", entry.world_model_config]
@@ -90,8 +85,12 @@ def _cell_steps(
     hyperparams.update(_training_options(training, spec.partial_blocks))
     uses_world_model = _contains(hyperparams, WORLD_MODEL_PLACEHOLDER)
     uses_classifier = _contains(hyperparams, CLASSIFIER_PLACEHOLDER)
+    if uses_classifier and training == "partial":
+        skipped.append(f"{name}: a partially fine-tuned critic cannot read a classifier's margin (its trunk outputs)")
+        return []
     hyperparams = _substitute(hyperparams, WORLD_MODEL_PLACEHOLDER, str(world_model))
-    hyperparams = _substitute(hyperparams, CLASSIFIER_PLACEHOLDER, str(root / "classifier" / "classifier.safetensors"))
+    classifier = root / "classifiers" / entry.name / "classifier.safetensors"
+    hyperparams = _substitute(hyperparams, CLASSIFIER_PLACEHOLDER, str(classifier))
     argv = ["train", "--algo", spec.algo, "--env", spec.env, "--seed", str(seed), "--output", str(folder)]
     if entry.config:
         argv += ["--config", entry.config]
@@ -101,7 +100,9 @@ def _cell_steps(
         argv += ["--gym-packages", *spec.gym_packages]
     argv += ["--hyperparams", *_key_values(hyperparams)]
     cell = {"backbone": entry.name, "training": training, "seed": seed, "env": spec.env, "algo": spec.algo}
-    needs = ((f"world_model/{entry.name}",) if uses_world_model else ()) + (("classifier",) if uses_classifier else ())
+    needs = ((f"world_model/{entry.name}",) if uses_world_model else ()) + (
+        (f"classifier/{entry.name}",) if uses_classifier else ()
+    )
     steps = [Step(f"train/{name}", tuple(argv), needs, cell, str(folder))]
     for mode in entry.modes:
         if mode == "lookahead" and training != "frozen":
@@ -118,6 +119,21 @@ def _cell_steps(
             Step(f"evaluate/{name}/{mode}", tuple(evaluate), tuple(evaluate_needs), {**cell, "mode": mode}, str(folder))
         )
     return steps
+
+
+def _classifier_step(spec: GridSpec, entry: BackboneEntry, dataset: Path, root: Path) -> Step:
+    """The failure classifier of one backbone, on the options its critics train with (a margin is refused otherwise)."""
+    from sb3_hjsafe.zoo.config import config_path, load_hyperparameters
+
+    training = {**load_hyperparameters(config_path(spec.algo, entry.config), spec.env), **spec.hyperparams}
+    training.update(entry.hyperparams)
+    argv = ["train-classifier", "--dataset", str(dataset), "--output", str(root / "classifiers" / entry.name)]
+    argv += ["--backbone", entry.name]
+    if spec.classifier.get("config"):
+        argv += ["--config", spec.classifier["config"]]
+    options = {**spec.classifier.get("hyperparams", {}), "backbone_kwargs": training.get("backbone_kwargs") or {}}
+    argv += ["--hyperparams", *_key_values(options)]
+    return Step(f"classifier/{entry.name}", tuple(argv), ("dataset",))
 
 
 def _training_options(training: str, partial_blocks: int) -> dict[str, Any]:

@@ -3,7 +3,7 @@
 * ``closed_loop.md``: one row per backbone and training variant, critic-only and lookahead side by side, each the
   mean and standard deviation over the seeds of the shielded violations per episode, their share of the nominal's,
   and the success rate; with the seeds counted, so a single draw shows as one.
-* ``classifier.md`` and ``classifier_accuracy.png``: the failure classifier's probe table and accuracy figure.
+* ``classifier.md`` and ``classifier_accuracy.png``: the failure classifiers' probe table and accuracy figure.
 * ``saliency.png``: occlusion saliency maps of each backbone's first-seed critic on the same evaluation frames.
 * ``brs_<cell>.png``: learned vs ground-truth BRS of each first-seed critic (Dubins cars only).
 * ``world_model_<backbone>.png``: the world models' decoded rollouts (written by ``train-wm``).
@@ -213,14 +213,13 @@ def grid_report(folder: str | Path, output: str | Path | None = None, echo: Call
     if rows:
         write_text_atomic(output / "closed_loop.md", closed_loop_markdown(rows))
         sections += ["## Closed loop", "", closed_loop_markdown(rows)]
-    classifier = folder / "classifier" / "metrics.json"
-    if classifier.is_file():
+    classifiers = [json.loads(path.read_text()) for path in sorted((folder / "classifiers").glob("*/metrics.json"))]
+    if classifiers:
         from sb3_hjsafe.classifier import accuracy_scatter, probe_table
 
-        result = json.loads(classifier.read_text())
-        write_text_atomic(output / "classifier.md", probe_table([result]))
-        accuracy_scatter([result], output / "classifier_accuracy.png")
-        sections += ["## Failure classifier", "", probe_table([result]), "![accuracy](classifier_accuracy.png)", ""]
+        write_text_atomic(output / "classifier.md", probe_table(classifiers))
+        accuracy_scatter(classifiers, output / "classifier_accuracy.png")
+        sections += ["## Failure classifiers", "", probe_table(classifiers), "![accuracy](classifier_accuracy.png)", ""]
     echo("saliency maps ...")
     saliency = saliency_report(cells, env_id, output / "saliency.png")
     if saliency is not None:

@@ -36,7 +36,7 @@ TOP_FIELDS = {
     "resources",
 }
 BACKBONE_FIELDS = {"config", "hyperparams", "training", "modes", "world_model"}
-CLASSIFIER_FIELDS = {"backbone", "config", "hyperparams"}
+CLASSIFIER_FIELDS = {"config", "hyperparams"}
 WORLD_MODEL_FIELDS = {"config"}
 DATASET_FIELDS = {"episodes", "controller", "controller_algo", "noise", "seed", "max_episode_steps", "env_kwargs"}
 EVALUATE_FIELDS = {
@@ -156,10 +156,11 @@ def parse_grid(data: Any, source: str = "grid") -> GridSpec:
         )
     classifier = check.mapping(top.get("classifier", {}), "classifier", CLASSIFIER_FIELDS)
     if classifier:
-        check.choice(classifier.get("backbone"), "classifier.backbone", tuple(list_backbones()), what="backbone")
         check.string(classifier.get("config"), "classifier.config")
         check.mapping(classifier.get("hyperparams", {}), "classifier.hyperparams", None)
-    needs_dataset = bool(classifier) or any(entry.world_model_config for entry in backbones)
+    top_hyperparams = check.mapping(top.get("hyperparams", {}), "hyperparams", None)
+    uses_classifier = any("{classifier}" in str({**top_hyperparams, **entry.hyperparams}) for entry in backbones)
+    needs_dataset = uses_classifier or any(entry.world_model_config for entry in backbones)
     dataset = check.mapping(top.get("dataset", {}), "dataset", DATASET_FIELDS)
     if needs_dataset and not dataset:
         raise GridError(
@@ -179,7 +180,7 @@ def parse_grid(data: Any, source: str = "grid") -> GridSpec:
         modes=modes,
         partial_blocks=partial_blocks,
         n_timesteps=n_timesteps,
-        hyperparams=check.mapping(top.get("hyperparams", {}), "hyperparams", None),
+        hyperparams=top_hyperparams,
         gym_packages=tuple(check.string_list(top.get("gym_packages", []), "gym_packages")),
         dataset=dataset,
         classifier=classifier,

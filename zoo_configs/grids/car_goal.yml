@@ -1,5 +1,6 @@
-# CarGoal on PyBullet (sb3_hjsafe/BulletCarGoal-v0), the paper's setting: the margin is a failure classifier's h(z)
-# trained on a collected dataset; critics on the camera and the proprioception; critic-only around the env's
+# CarGoal on PyBullet (sb3_hjsafe/BulletCarGoal-v0), the paper's setting: the margin is the h(z) of a failure
+# classifier trained on a collected dataset, one per backbone on the critic's own backbone options; critics on the
+# camera and the proprioception; critic-only around the env's
 # GoalSeeker (a PPO agent: evaluate: {nominal: runs/cargoal_ppo.zip, nominal_algo: ppo}); three seeds.
 #   sb3-hjsafe grid zoo_configs/grids/car_goal.yml
 env: sb3_hjsafe/BulletCarGoal-v0
@@ -11,8 +12,7 @@ dataset:
   noise: 0.3
   max_episode_steps: 200
 classifier:
-  backbone: scratch_cnn
-  hyperparams: {n_epochs: 8, backbone_kwargs: {size: XS}}
+  hyperparams: {n_epochs: 8}
 hyperparams:
   margin: {classifier: "{classifier}"}
 evaluate:

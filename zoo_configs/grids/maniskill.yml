@@ -1,5 +1,6 @@
 # The ManiSkill humanoid apple-in-bowl task (sb3_hjsafe/G1PlaceAppleInBowl-v0, a software Vulkan driver where there
-# is no GPU): the margin is a failure classifier's h(z) on the head camera and the joints; HJDDPG critics,
+# is no GPU): the margin is the h(z) of a failure classifier on the head camera and the joints (trained on the
+# critic's backbone options, zoo_configs/classifier.yml's entry for the task); HJDDPG critics,
 # critic-only around the env's pick-and-place script; three seeds. Budget: about 40 min per critic on one CPU core.
 #   sb3-hjsafe grid zoo_configs/grids/maniskill.yml
 env: sb3_hjsafe/G1PlaceAppleInBowl-v0
@@ -11,8 +12,6 @@ dataset:
   episodes: 240
   noise: 0.05
   seed: 100000
-classifier:
-  backbone: scratch_cnn
 hyperparams:
   margin: {classifier: "{classifier}"}
 evaluate:
