@@ -37,17 +37,22 @@ def log_file(output: Path, step: Step) -> Path:
     return output / "logs" / f"{step.name.replace('/', '__')}.log"
 
 
-def run_step(argv: Sequence[str], log: str, done: str, cell: dict[str, Any] | None, folder: str) -> float:
+def run_step(
+    argv: Sequence[str], log: str, done: str, cell: dict[str, Any] | None, folder: str, cwd: str | None = None
+) -> float:
     """Run one ``sb3-hjsafe`` command in a child process; mark it done when it succeeds.
 
-    A module-level function so that Ray can ship it to a worker. Returns the seconds it took.
+    A module-level function so that Ray can ship it to a worker. ``cwd``: the folder the grid was started in, where
+    the grid file's relative paths (configs) are read, when the worker has it. Returns the seconds it took.
     """
     start = time.time()
     Path(log).parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as handle:
         handle.write("sb3-hjsafe " + " ".join(argv) + "\n")
         handle.flush()
-        result = subprocess.run([sys.executable, "-m", "sb3_hjsafe", *argv], stdout=handle, stderr=subprocess.STDOUT)
+        where = cwd if cwd is not None and Path(cwd).is_dir() else None
+        command = [sys.executable, "-m", "sb3_hjsafe", *argv]
+        result = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, cwd=where)
     if result.returncode != 0:
         tail = Path(log).read_text().splitlines()[-5:]
         raise GridStepError(
@@ -79,7 +84,7 @@ def run_grid(
         raise ValueError(f"unknown grid backend {backend!r}; valid backends: {list(BACKENDS)}")
     if address is not None and backend != "ray":
         raise ValueError("--address names a Ray cluster: it needs --backend ray")
-    output = Path(output)
+    output = Path(output).resolve()  # the steps' paths hold wherever a Ray worker starts
     plan = plan_grid(spec, output)
     _keep_grid_file(spec, output)
     for reason in plan.skipped:
@@ -102,7 +107,7 @@ def run_grid(
 
 
 def _arguments(step: Step, output: Path) -> tuple[Any, ...]:
-    return step.argv, str(log_file(output, step)), str(done_file(output, step)), step.cell, step.folder
+    return step.argv, str(log_file(output, step)), str(done_file(output, step)), step.cell, step.folder, os.getcwd()
 
 
 def _run_ray(pending: list[Step], output: Path, resources: dict[str, float], address: str | None, bar: tqdm) -> None:
@@ -160,7 +165,7 @@ def _keep_grid_file(spec: GridSpec, output: Path) -> None:
 
 def grid_status(spec: GridSpec, output: str | Path) -> dict[str, Any]:
     """Which steps are done, for ``sb3-hjsafe grid --dry-run``."""
-    output = Path(output)
+    output = Path(output).resolve()
     plan = plan_grid(spec, output)
     return {
         "steps": [
