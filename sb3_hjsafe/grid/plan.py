@@ -43,7 +43,8 @@ class Step:
 @dataclass
 class Plan:
     steps: list[Step]
-    #: cells x modes left out, with the reason (the lookahead needs a frozen backbone)
+    #: cells, or cells x modes, left out, with the reason (the lookahead needs a frozen backbone; a classifier
+    #: margin a critic that is not partially fine-tuned)
     skipped: list[str] = field(default_factory=list)
 
     def cells(self) -> list[Step]:
