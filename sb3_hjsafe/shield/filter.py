@@ -79,12 +79,12 @@ class SafetyFilter:
         that close to ``tau``. Models without a frozen backbone are unaffected.
     :param critic_keys: the keys of Dict observations the critic reads (``None``: the whole observation).
     :param backend: one of :data:`BACKENDS`. The onnxruntime ones export the decision when the filter is built
-        (seconds; about 20 s for DINOv2-S) and give the same decisions as torch, up to float rounding, in float32;
+        (seconds, once) and give the same decisions as torch, up to float rounding, in float32;
         int8 weights move ``Q`` slightly, which can flip decisions close to ``tau``. After ``"auto"``,
         :attr:`backend` names the variant chosen and :attr:`backend_timings` what each one took.
     :param reduced_precision: with ``backend="auto"``: let it choose int8 weights or a bf16 encoder too. They are
-        the fastest variants of ViT filters on CPUs, and they change some decisions (a DINOv2-S critic's int8 graph
-        took 97% of a float32 filter's decisions on Dubins frames; ``docs/results/speed.md``): measure first.
+        often the fastest variants of ViT filters on CPUs, and they change some decisions (how many:
+        ``docs/results/speed.md``): measure their agreement on your own frames first.
     """
 
     def __init__(

@@ -1,7 +1,7 @@
 # The ManiSkill humanoid apple-in-bowl task (sb3_hjsafe/G1PlaceAppleInBowl-v0, a software Vulkan driver where there
 # is no GPU): the margin is the h(z) of a failure classifier on the head camera and the joints (trained on the
 # critic's backbone options, zoo_configs/classifier.yml's entry for the task); HJDDPG critics,
-# critic-only around the env's pick-and-place script; three seeds. Budget: about 40 min per critic on one CPU core.
+# critic-only around the env's pick-and-place script; three seeds.
 #   sb3-hjsafe grid zoo_configs/grids/maniskill.yml
 env: sb3_hjsafe/G1PlaceAppleInBowl-v0
 algo: hjddpg
