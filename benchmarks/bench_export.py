@@ -40,7 +40,7 @@ CONFIG = "zoo_configs/dubins/hjdqn_dinov2_cls.yml"
 CRITIC_DIR = Path("runs/bench_export/dinov2_cls")
 VARIANTS = ("torch", "onnxruntime", "onnxruntime_int8")
 N_FRAMES, FIRST_SEED, TIMING_FRAMES = 1_000, 10_000, 16
-#: the issue's targets: share of the torch filter's time, milliseconds (AVX-512 / AVX2-only CPUs), agreement
+#: the targets checked: share of the torch filter's time, milliseconds (AVX-512 / AVX2-only CPUs), agreement
 TIME_SHARE, TARGET_MS_AVX512, TARGET_MS_AVX2, AGREEMENT = 0.40, 12.0, 20.0, 0.99
 
 
@@ -145,7 +145,7 @@ def measure(critic_path: str, threads: int, rounds: int, round_seconds: float) -
 
 
 def verdict(data: dict[str, Any]) -> dict[str, Any]:
-    """The issue's three conditions on the int8 graph, with the CPU's own time target."""
+    """The three targets of the int8 graph, with the CPU's own time target."""
     int8 = data["variants"]["onnxruntime_int8"]
     target = TARGET_MS_AVX512 if "avx512f" in data["cpu_flags"] else TARGET_MS_AVX2
     worst = min(int8[label]["same_decision"] for label in data["taus"])
