@@ -310,7 +310,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     try:
         return handlers[args.command](args)
-    except (ValueError, TypeError, FileNotFoundError) as error:
+    except (ValueError, TypeError, FileNotFoundError, ImportError) as error:  # ImportError: an extra not installed
         print(f"sb3-hjsafe {args.command}: error: {error}", file=sys.stderr)
         return 2
 
@@ -611,7 +611,7 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _grid(args: argparse.Namespace) -> int:
-    from sb3_hjsafe.grid import grid_status, load_grid, run_grid
+    from sb3_hjsafe.grid import GridStepError, grid_status, load_grid, run_grid
 
     spec = load_grid(args.grid)
     output = Path(args.output or Path("runs/grid") / Path(args.grid).stem)
@@ -622,8 +622,6 @@ def _grid(args: argparse.Namespace) -> int:
         for reason in status["left_out"]:
             print(f"left out: {reason}")
         return 0
-    from sb3_hjsafe.grid import GridStepError
-
     try:
         plan = run_grid(spec, output, backend=args.backend, address=args.address)
     except GridStepError as error:

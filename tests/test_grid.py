@@ -7,6 +7,7 @@ each step a real ``sb3-hjsafe`` command in a child process.
 import copy
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -251,6 +252,13 @@ def test_the_grid_command(finished_grid, capsys):
     assert "grid done: 2 cells" in capsys.readouterr().out
     assert main(["grid", spec.source, "--output", str(out), "--address", "ray://x:1"]) == 2
     assert "it needs --backend ray" in capsys.readouterr().err
+
+
+def test_the_ray_backend_without_ray_names_the_extra(tmp_path, monkeypatch, capsys):
+    other = write_grid(tmp_path, {**TINY_GRID, "seeds": [7]})
+    monkeypatch.setitem(sys.modules, "ray", None)  # as where ray is not installed
+    assert main(["grid", str(other), "--output", str(tmp_path / "out"), "--backend", "ray"]) == 2
+    assert "the Ray backend needs ray: pip install 'sb3_hjsafe[dist]'" in capsys.readouterr().err
 
 
 def test_ray_backend_runs_two_cells(tmp_path):
