@@ -15,7 +15,7 @@ import yaml
 
 from sb3_hjsafe.cli import main
 from sb3_hjsafe.grid import GridError, GridStepError, load_grid, parse_grid, plan_grid, run_grid
-from sb3_hjsafe.grid.report import closed_loop_markdown, closed_loop_rows
+from sb3_hjsafe.grid.report import closed_loop_markdown, closed_loop_rows, saliency_report
 from sb3_hjsafe.grid.run import done_file, log_file
 
 TINY_GRID = {
@@ -377,6 +377,20 @@ def test_closed_loop_rows_over_seeds(tmp_path):
     assert closed_loop_rows(cells[:1])[0]["violations"] == "1.00"  # one draw: no spread to show
     expected = "| b | frozen | 3 | 2.00 ± 1.00 | 45% ± 18% | 0.70 ± 0.20 | | | | 4.33 ± 0.58 | 1.00 |"
     assert expected in closed_loop_markdown([row])
+
+
+def test_saliency_leaves_out_a_critic_without_images(tmp_path):
+    """A critic on gymnasium's CartPole state: nothing to occlude, so no map, and the reason is said."""
+    from sb3_hjsafe import HJDQN
+
+    folder = tmp_path / "cartpole-frozen-seed0"
+    folder.mkdir()
+    HJDQN("MlpPolicy", "CartPole-v1", margin=lambda obs, info: float(obs[0]), buffer_size=100).save(folder / "model.zip")
+    messages = []
+    cells = [{"backbone": "none", "training": "frozen", "seed": 0, "folder": folder}]
+    assert saliency_report(cells, "CartPole-v1", tmp_path / "s.png", echo=messages.append) is None
+    assert messages == ["saliency: cartpole-frozen-seed0 left out: no channel-last image to occlude (observation shape (4,))"]
+    assert not (tmp_path / "s.png").exists()
 
 
 def test_report_of_a_folder_that_is_no_grid(tmp_path, capsys):

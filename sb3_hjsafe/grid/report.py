@@ -21,6 +21,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from sb3_hjsafe.common.utils import write_text_atomic
 from sb3_hjsafe.eval.closed_loop import format_rate
 
@@ -134,8 +136,13 @@ def _first_seeds(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return list(first.values())
 
 
-def saliency_report(cells: list[dict[str, Any]], env_id: str, path: Path, seed: int = 10_000) -> Path | None:
-    """Occlusion saliency of each first-seed critic on the same frames (the first evaluation seeds' starts)."""
+def saliency_report(
+    cells: list[dict[str, Any]], env_id: str, path: Path, seed: int = 10_000, echo: Callable[[str], None] = print
+) -> Path | None:
+    """Occlusion saliency of each first-seed critic on the same frames (the first evaluation seeds' starts).
+
+    A critic whose observations hold no single image to occlude (a stack of frames) is left out, with the reason.
+    """
     import gymnasium as gym
 
     from sb3_hjsafe.common.algorithms import load_safety_model
@@ -150,16 +157,25 @@ def saliency_report(cells: list[dict[str, Any]], env_id: str, path: Path, seed: 
         env = gym.make(env_id, **_observation_options(Path(cell["folder"]), env_id))
         for index in range(SALIENCY_FRAMES):
             observation, _ = env.reset(seed=seed + index)
-            side = min(_image_side(observation), 64)
+            try:
+                side = min(_image_side(observation), 64)
+                saliency = occlusion_saliency(model, observation, patch=max(side // 8, 2), stride=max(side // 16, 1))
+            except (ValueError, TypeError) as error:
+                echo(f"saliency: {Path(cell['folder']).name} left out: {error}")
+                break
             observations.append(observation)
-            maps.append(occlusion_saliency(model, observation, patch=max(side // 8, 2), stride=max(side // 16, 1)))
+            maps.append(saliency)
             titles.append(f"{Path(cell['folder']).name}\nseed {seed + index}")
         env.close()
+    if not maps:
+        return None
     return saliency_figure(observations, maps, path, titles=titles, title="occlusion saliency: V(occluded) - V")
 
 
 def _image_side(observation: Any) -> int:
-    image = observation["image"] if isinstance(observation, dict) else observation
+    image = np.asarray(observation.get("image") if isinstance(observation, dict) else observation)
+    if image.ndim != 3:
+        raise ValueError(f"no channel-last image to occlude (observation shape {image.shape})")
     return int(min(image.shape[:2]))
 
 
@@ -221,7 +237,7 @@ def grid_report(folder: str | Path, output: str | Path | None = None, echo: Call
         accuracy_scatter(classifiers, output / "classifier_accuracy.png")
         sections += ["## Failure classifiers", "", probe_table(classifiers), "![accuracy](classifier_accuracy.png)", ""]
     echo("saliency maps ...")
-    saliency = saliency_report(cells, env_id, output / "saliency.png")
+    saliency = saliency_report(cells, env_id, output / "saliency.png", echo=echo)
     if saliency is not None:
         sections += ["## Occlusion saliency", "", f"![saliency]({saliency.name})", ""]
     echo("BRS maps ...")
