@@ -385,10 +385,10 @@ def test_saliency_leaves_out_a_critic_without_images(tmp_path):
 
     folder = tmp_path / "cartpole-frozen-seed0"
     folder.mkdir()
-    HJDQN("MlpPolicy", "CartPole-v1", margin=lambda obs, info: float(obs[0]), buffer_size=100).save(folder / "model.zip")
+    model = HJDQN("MlpPolicy", "CartPole-v1", margin=lambda obs, info: float(obs[0]), buffer_size=100)
     messages = []
-    cells = [{"backbone": "none", "training": "frozen", "seed": 0, "folder": folder}]
-    assert saliency_report(cells, "CartPole-v1", tmp_path / "s.png", echo=messages.append) is None
+    critics = [({"backbone": "none", "training": "frozen", "seed": 0, "folder": folder}, model)]
+    assert saliency_report(critics, "CartPole-v1", tmp_path / "s.png", echo=messages.append) is None
     assert messages == ["saliency: cartpole-frozen-seed0 left out: no channel-last image to occlude (observation shape (4,))"]
     assert not (tmp_path / "s.png").exists()
 

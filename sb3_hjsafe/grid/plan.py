@@ -24,9 +24,7 @@ from typing import Any
 
 import yaml
 
-from sb3_hjsafe.grid.spec import BackboneEntry, GridSpec
-
-WORLD_MODEL_PLACEHOLDER, CLASSIFIER_PLACEHOLDER = "{world_model}", "{classifier}"
+from sb3_hjsafe.grid.spec import CLASSIFIER_PLACEHOLDER, WORLD_MODEL_PLACEHOLDER, BackboneEntry, GridSpec, contains
 
 
 @dataclass(frozen=True)
@@ -64,7 +62,7 @@ def plan_grid(spec: GridSpec, output: str | Path) -> Plan:
     if spec.dataset:
         steps.append(Step("dataset", ("collect", "--output", str(dataset), "--env", spec.env, *_options(spec.dataset))))
     for entry in spec.backbones:
-        if _contains({**spec.hyperparams, **entry.hyperparams}, CLASSIFIER_PLACEHOLDER):
+        if contains({**spec.hyperparams, **entry.hyperparams}, CLASSIFIER_PLACEHOLDER):
             steps.append(_classifier_step(spec, entry, dataset, root))
         world_model = root / "world_models" / entry.name
         if entry.world_model_config:
@@ -84,8 +82,8 @@ def _cell_steps(
     folder = root / "cells" / name
     hyperparams: dict[str, Any] = {**spec.hyperparams, **entry.hyperparams, "backbone": entry.name}
     hyperparams.update(_training_options(training, spec.partial_blocks))
-    uses_world_model = _contains(hyperparams, WORLD_MODEL_PLACEHOLDER)
-    uses_classifier = _contains(hyperparams, CLASSIFIER_PLACEHOLDER)
+    uses_world_model = contains(hyperparams, WORLD_MODEL_PLACEHOLDER)
+    uses_classifier = contains(hyperparams, CLASSIFIER_PLACEHOLDER)
     if uses_classifier and training == "partial":
         skipped.append(f"{name}: a partially fine-tuned critic cannot read a classifier's margin (its trunk outputs)")
         return []
@@ -169,16 +167,6 @@ def _yaml(value: Any) -> str:
     """A value as the CLI's ``KEY=VALUE`` options read it (YAML, on one line)."""
     text = yaml.safe_dump(value, default_flow_style=True, width=10_000).strip()
     return text[: -len("...")].strip() if text.endswith("...") else text
-
-
-def _contains(value: Any, placeholder: str) -> bool:
-    if isinstance(value, str):
-        return placeholder in value
-    if isinstance(value, dict):
-        return any(_contains(item, placeholder) for item in value.values())
-    if isinstance(value, list):
-        return any(_contains(item, placeholder) for item in value)
-    return False
 
 
 def _substitute(value: Any, placeholder: str, path: str) -> Any:

@@ -111,14 +111,18 @@ def closed_loop_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def model_table(cells: list[dict[str, Any]]) -> str:
-    """Parameters, saved size and decision time (from the critic-only evaluation) of each first-seed critic."""
+def first_seed_critics(cells: list[dict[str, Any]]) -> list[tuple[dict[str, Any], Any]]:
+    """Each backbone and training variant's first-seed cell with its critic, loaded once for every figure and table."""
     from sb3_hjsafe.common.algorithms import load_safety_model
 
+    return [(cell, load_safety_model(Path(cell["folder"]) / "model.zip", device="cpu")) for cell in _first_seeds(cells)]
+
+
+def model_table(critics: list[tuple[dict[str, Any], Any]]) -> str:
+    """Parameters, saved size and decision time (from the critic-only evaluation) of each first-seed critic."""
     lines = ["| cell | parameters (M) | saved (MB) | decision (ms) |", "|---|---:|---:|---:|"]
-    for cell in _first_seeds(cells):
+    for cell, model in critics:
         model_file = Path(cell["folder"]) / "model.zip"
-        model = load_safety_model(model_file, device="cpu")
         backbone = getattr(model, "backbone", None)  # a frozen one sits outside the policy
         tensors = {id(p): p for p in [*model.policy.parameters(), *(backbone.parameters() if backbone is not None else [])]}
         params = sum(p.numel() for p in tensors.values())
@@ -137,7 +141,11 @@ def _first_seeds(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def saliency_report(
-    cells: list[dict[str, Any]], env_id: str, path: Path, seed: int = 10_000, echo: Callable[[str], None] = print
+    critics: list[tuple[dict[str, Any], Any]],
+    env_id: str,
+    path: Path,
+    seed: int = 10_000,
+    echo: Callable[[str], None] = print,
 ) -> Path | None:
     """Occlusion saliency of each first-seed critic on the same frames (the first evaluation seeds' starts).
 
@@ -145,15 +153,10 @@ def saliency_report(
     """
     import gymnasium as gym
 
-    from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.eval.saliency import occlusion_saliency, saliency_figure
 
-    firsts = _first_seeds(cells)
-    if not firsts:
-        return None
     observations, maps, titles = [], [], []
-    for cell in firsts:
-        model = load_safety_model(Path(cell["folder"]) / "model.zip", device="cpu")
+    for cell, model in critics:
         env = gym.make(env_id, **_observation_options(Path(cell["folder"]), env_id))
         for index in range(SALIENCY_FRAMES):
             observation, _ = env.reset(seed=seed + index)
@@ -185,21 +188,19 @@ def _observation_options(run: Path, env_id: str) -> dict[str, Any]:
     return trained_observation_options(run / "model.zip", env_id)
 
 
-def brs_report(cells: list[dict[str, Any]], env_id: str, output: Path) -> list[Path]:
+def brs_report(critics: list[tuple[dict[str, Any], Any]], env_id: str, output: Path) -> list[Path]:
     """Learned vs ground-truth BRS of each first-seed critic: the Dubins cars only (the grid solver's geometry)."""
     import gymnasium as gym
 
-    from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.envs.dubins import DubinsCarEnv
     from sb3_hjsafe.eval.brs import brs_comparison, solve_dubins_brs
 
     figures, truth = [], None
-    for cell in _first_seeds(cells):
+    for cell, model in critics:
         env = gym.make(env_id, **_observation_options(Path(cell["folder"]), env_id)).unwrapped
         if not isinstance(env, DubinsCarEnv):
             return []
         truth = truth or solve_dubins_brs(env, progress_bar=False)
-        model = load_safety_model(Path(cell["folder"]) / "model.zip", device="cpu")
         figure = output / f"brs_{Path(cell['folder']).name}.png"
         brs_comparison(model, env, figure, truth=truth, progress_bar=False)
         figures.append(figure)
@@ -237,11 +238,12 @@ def grid_report(folder: str | Path, output: str | Path | None = None, echo: Call
         accuracy_scatter(classifiers, output / "classifier_accuracy.png")
         sections += ["## Failure classifiers", "", probe_table(classifiers), "![accuracy](classifier_accuracy.png)", ""]
     echo("saliency maps ...")
-    saliency = saliency_report(cells, env_id, output / "saliency.png", echo=echo)
+    critics = first_seed_critics(cells)
+    saliency = saliency_report(critics, env_id, output / "saliency.png", echo=echo)
     if saliency is not None:
         sections += ["## Occlusion saliency", "", f"![saliency]({saliency.name})", ""]
     echo("BRS maps ...")
-    brs_figures = brs_report(cells, env_id, output)
+    brs_figures = brs_report(critics, env_id, output)
     if brs_figures:
         sections += ["## Learned vs ground-truth BRS (first seed)", ""]
         sections += [f"![{figure.stem}]({figure.name})" for figure in brs_figures] + [""]
@@ -249,7 +251,7 @@ def grid_report(folder: str | Path, output: str | Path | None = None, echo: Call
         target = output / f"world_model_{rollouts.parent.name}.png"
         shutil.copyfile(rollouts, target)
         sections += [f"## World model: {rollouts.parent.name}", "", f"![rollouts]({target.name})", ""]
-    tables = model_table(cells)
+    tables = model_table(critics)
     write_text_atomic(output / "models.md", tables)
     sections += ["## Models", "", tables]
     readme = write_text_atomic(output / "README.md", "\n".join(sections) + "\n")

@@ -56,6 +56,8 @@ EVALUATE_FIELDS = {
     "env_kwargs",
 }
 RESOURCE_FIELDS = {"cpus", "gpus"}
+#: strings in hyperparameters that stand for what the grid builds (docs/guide/grid.md)
+WORLD_MODEL_PLACEHOLDER, CLASSIFIER_PLACEHOLDER = "{world_model}", "{classifier}"
 
 
 class GridError(ValueError):
@@ -159,7 +161,7 @@ def parse_grid(data: Any, source: str = "grid") -> GridSpec:
         check.string(classifier.get("config"), "classifier.config")
         check.mapping(classifier.get("hyperparams", {}), "classifier.hyperparams", None)
     top_hyperparams = check.mapping(top.get("hyperparams", {}), "hyperparams", None)
-    uses_classifier = any("{classifier}" in str({**top_hyperparams, **entry.hyperparams}) for entry in backbones)
+    uses_classifier = any(contains({**top_hyperparams, **entry.hyperparams}, CLASSIFIER_PLACEHOLDER) for entry in backbones)
     needs_dataset = uses_classifier or any(entry.world_model_config for entry in backbones)
     dataset = check.mapping(top.get("dataset", {}), "dataset", DATASET_FIELDS)
     if needs_dataset and not dataset:
@@ -188,6 +190,17 @@ def parse_grid(data: Any, source: str = "grid") -> GridSpec:
         resources={"cpus": 1, "gpus": 0, **resources},
         raw=top,
     )
+
+
+def contains(value: Any, placeholder: str) -> bool:
+    """Whether ``placeholder`` appears in a string anywhere in ``value`` (nested mappings and lists)."""
+    if isinstance(value, str):
+        return placeholder in value
+    if isinstance(value, dict):
+        return any(contains(item, placeholder) for item in value.values())
+    if isinstance(value, list):
+        return any(contains(item, placeholder) for item in value)
+    return False
 
 
 class _Checker:
