@@ -23,8 +23,9 @@ import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_car_goal import FIGURES, TEST_SEED, summary_row
-from benchmarks.common import filter_results, save, save_figure
+from benchmarks.common import SEED_SUFFIX, filter_results, over_seeds, save, save_figure
 from sb3_hjsafe.common.algorithms import load_safety_model
+from sb3_hjsafe.common.utils import sha256_file
 from sb3_hjsafe.eval.closed_loop import run_episodes, select_tau
 from sb3_hjsafe.shield import KeyedPolicy, ShieldedPolicy
 
@@ -114,7 +115,9 @@ def parse_filter(text: str) -> tuple[str, Path, list[float]]:
 
 def main(agent_path: str, filters: list[tuple[str, Path, list[float]]], n_episodes: int = N_EPISODES) -> dict[str, Any]:
     th.set_num_threads(1)
-    protocol = {"agent": agent_path, "episodes": n_episodes, "criterion": [CRITERION, TOLERANCE]}
+    # the agent's digest, not only its path: an agent trained again at the same path is evaluated again
+    agent = {"path": agent_path, "sha256": sha256_file(agent_path)}
+    protocol = {"agent": agent, "episodes": n_episodes, "criterion": [CRITERION, TOLERANCE]}
     results = filter_results(
         filters,
         protocol,
@@ -122,7 +125,8 @@ def main(agent_path: str, filters: list[tuple[str, Path, list[float]]], n_episod
         lambda run, taus: evaluate_filter(run, agent_path, taus, n_episodes),
         progress=("goals_per_episode", "goals"),
     )
-    save("car_goal_filter", {"env": ENV_ID, "test_seed": TEST_SEED, "max_steps": MAX_STEPS, "filters": results})
+    summary = {"env": ENV_ID, "test_seed": TEST_SEED, "max_steps": MAX_STEPS, "filters": results}
+    save("car_goal_filter", {**summary, "over_seeds": over_seeds(results, "goals")})
     tradeoff_figure(FIGURES / "cargoal_tau_tradeoff.png", results)
     return results
 
@@ -130,7 +134,8 @@ def main(agent_path: str, filters: list[tuple[str, Path, list[float]]], n_episod
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--agent", required=True, help="the saved PPO agent on the goal state (.zip)")
-    parser.add_argument("--filter", type=parse_filter, action="append", required=True, help="NAME=RUN:TAU,TAU,...")
+    draws = f"'NAME{SEED_SUFFIX}K' is draw K of NAME, summarised over seeds"
+    parser.add_argument("--filter", type=parse_filter, action="append", required=True, help=f"NAME=RUN:TAU,TAU,... ({draws})")
     parser.add_argument("--episodes", type=int, default=N_EPISODES)
     args = parser.parse_args()
     for name, result in main(args.agent, args.filter, args.episodes).items():

@@ -113,6 +113,31 @@ def filter_results(
     return results
 
 
+#: a filter named "NAME, seed K" is one training draw of the filter NAME
+SEED_SUFFIX = ", seed "
+
+
+def over_seeds(results: dict[str, Any], progress: str) -> dict[str, Any]:
+    """The mean and spread over training seeds of what each filter's chosen tau keeps.
+
+    Filters named ``"NAME, seed K"`` (see :func:`filter_results`) are draws of one filter ``NAME``; each group gets
+    ``kept_violations`` and ``kept_<progress>`` as :func:`spread` of its draws, with ``seeds`` naming them.
+    """
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for name, result in results.items():
+        base, sep, _ = name.partition(SEED_SUFFIX)
+        if sep:
+            groups.setdefault(base, []).append({"name": name, **result})
+    return {
+        base: {
+            "seeds": [draw["name"] for draw in draws],
+            "kept_violations": spread([draw["kept_violations"] for draw in draws]),
+            f"kept_{progress}": spread([draw[f"kept_{progress}"] for draw in draws]),
+        }
+        for base, draws in groups.items()
+    }
+
+
 def save_figure(fig: Any, path: Path, dpi: int = 100) -> Path:
     """Write a matplotlib figure as PNG, atomically, and close it."""
     import matplotlib.pyplot as plt

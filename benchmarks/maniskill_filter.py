@@ -23,7 +23,7 @@ import torch as th
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_maniskill import ENV_ID, FIGURES, TEST_SEED, summary_row
 from benchmarks.car_goal_filter import parse_filter, tradeoff_figure
-from benchmarks.common import filter_results, save
+from benchmarks.common import filter_results, over_seeds, save
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.envs.maniskill_apple import PickAndPlaceScript
 from sb3_hjsafe.eval.closed_loop import run_episodes, select_tau
@@ -78,7 +78,8 @@ def main(
         lambda run, taus: evaluate_filter(run, taus, n_episodes, n_validation),
         progress=("success_rate", "success"),
     )
-    save("maniskill_filter", {"env": ENV_ID, "test_seed": TEST_SEED, "max_steps": MAX_STEPS, "filters": results})
+    summary = {"env": ENV_ID, "test_seed": TEST_SEED, "max_steps": MAX_STEPS, "filters": results}
+    save("maniskill_filter", {**summary, "over_seeds": over_seeds(results, "success")})
     tradeoff_figure(
         FIGURES / "maniskill_tau_tradeoff.png",
         results,

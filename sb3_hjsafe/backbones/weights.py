@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, TypeVar, cast
 import torch
 
 from sb3_hjsafe.backbones.registry import BackboneCfg, WeightSource
+from sb3_hjsafe.common.utils import sha256_file
 
 if TYPE_CHECKING:
     from sb3_hjsafe.backbones.base import Backbone
@@ -52,18 +53,6 @@ def cache_dir() -> Path:
 def offline() -> bool:
     """Whether downloads are switched off (``HF_HUB_OFFLINE`` set to 1/true/yes/on)."""
     return os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in {"1", "true", "yes", "on"}
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    """Hex SHA-256 digest of a file.
-
-    :param path: the file.
-    """
-    digest = hashlib.sha256()
-    with open(path, "rb") as file:
-        for chunk in iter(lambda: file.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def state_sha256(state: Mapping[str, torch.Tensor]) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -73,6 +74,18 @@ def read_safetensors(path: str | Path, what: str = "safetensors file") -> tuple[
     except Exception as error:
         raise ValueError(f"{path} is not a readable {what} (corrupt or truncated?): {error}") from error
     return tensors, metadata
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex SHA-256 digest of a file's bytes, read in 1 MiB chunks.
+
+    :param path: the file.
+    """
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while chunk := handle.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:

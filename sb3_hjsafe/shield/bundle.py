@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import glob
-import hashlib
 import json
 import math
 import os
@@ -48,6 +47,7 @@ from sb3_hjsafe.common.utils import (
     check_finite_number,
     package_versions,
     replace_folder,
+    sha256_file,
     write_json_atomic,
     write_text_atomic,
 )
@@ -81,7 +81,6 @@ CARD_METRICS = {
 }
 # A name becomes a file name and part of hub URLs: the characters the hub accepts in repository names.
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,95}")
-_CHUNK = 1 << 20
 
 PathLike = str | os.PathLike[str]
 #: the keys of a Dict observation a reader takes (one, several, or ``None`` for all of it)
@@ -171,18 +170,6 @@ def _critic_zip(critic: PathLike) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"no saved critic at {path}")
     return path
-
-
-def sha256_file(path: PathLike) -> str:
-    """The SHA-256 of a file's bytes, as hex.
-
-    :param path: the file.
-    """
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while chunk := handle.read(_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def _bundle_files(folder: Path) -> list[str]:
