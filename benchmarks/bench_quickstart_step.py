@@ -23,25 +23,31 @@ from sb3_hjsafe.hj_dqn import HJDQN
 from sb3_hjsafe.zoo.config import config_path, load_hyperparameters, split_hyperparameters
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
-#: name -> (torch threads, overrides of the shipped config)
-VARIANTS: dict[str, tuple[int, dict[str, Any]]] = {
-    "scratch_cnn S, batch 64, 1 thread (the earlier quickstart)": (1, {"backbone_kwargs": {}, "batch_size": 64}),
-    "scratch_cnn S, batch 64, 2 threads": (2, {"backbone_kwargs": {}, "batch_size": 64}),
-    "scratch_cnn XS, batch 64, 1 thread (the quickstart)": (1, {"backbone_kwargs": {"size": "XS"}, "batch_size": 64}),
-    "scratch_cnn XS, batch 64, 2 threads": (2, {"backbone_kwargs": {"size": "XS"}, "batch_size": 64}),
-    "scratch_cnn XS, batch 32, 1 thread (hjdqn_scratch_xs_batch32.yml)": (
-        1,
-        {"backbone_kwargs": {"size": "XS"}, "batch_size": 32},
-    ),
+XS = {"backbone_kwargs": {"size": "XS"}, "batch_size": 64}
+#: name -> (torch threads, overrides of the shipped config, whether the encoder runs under torch.compile)
+VARIANTS: dict[str, tuple[int, dict[str, Any], bool]] = {
+    "scratch_cnn S, batch 64, 1 thread (the earlier quickstart)": (1, {"backbone_kwargs": {}, "batch_size": 64}, False),
+    "scratch_cnn S, batch 64, 2 threads": (2, {"backbone_kwargs": {}, "batch_size": 64}, False),
+    "scratch_cnn XS, batch 64, 1 thread (the quickstart)": (1, XS, False),
+    "scratch_cnn XS, batch 64, 2 threads": (2, XS, False),
+    "scratch_cnn XS, batch 64, 1 thread, torch.compile": (1, XS, True),
+    "scratch_cnn XS, batch 32, 1 thread (hjdqn_scratch_xs_batch32.yml)": (1, {**XS, "batch_size": 32}, False),
 }
 
 
-def iterations(threads: int, overrides: dict[str, Any], n: int) -> Callable[[], float]:
-    """A callable that runs ``n`` training iterations of one variant and returns the seconds per iteration."""
+def iterations(threads: int, overrides: dict[str, Any], compiled: bool, n: int) -> Callable[[], float]:
+    """A callable that runs ``n`` training iterations of one variant and returns the seconds per iteration.
+
+    ``compiled`` compiles the shared encoder in place (``nn.Module.compile(dynamic=False)``, inductor on the CPU);
+    its compilation runs in the warm-up, outside the timed rounds.
+    """
     run, kwargs = split_hyperparameters({**load_hyperparameters(config_path("hjdqn"), ENV_ID), **overrides})
     env = make_vec_env(ENV_ID, n_envs=int(run["n_envs"]), seed=0, env_kwargs=run.get("env_kwargs"))
     model = HJDQN(run["policy"], env, seed=0, **{**kwargs, "train_freq": 1, "gradient_steps": 1})
-    model.learn(model.learning_starts + env.num_envs)
+    if compiled:
+        model.q_net.features_extractor.backbone.compile(dynamic=False)
+    th.set_num_threads(threads)
+    model.learn(model.learning_starts + 2 * env.num_envs)
 
     def once() -> float:
         th.set_num_threads(threads)
@@ -58,7 +64,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args()
     threads_before = th.get_num_threads()
-    variants = {name: iterations(threads, overrides, args.iterations) for name, (threads, overrides) in VARIANTS.items()}
+    variants = {name: iterations(*variant, args.iterations) for name, variant in VARIANTS.items()}
     timings = interleaved(variants, rounds=args.rounds)
     th.set_num_threads(threads_before)
     first = next(iter(timings.values()))["median"]
