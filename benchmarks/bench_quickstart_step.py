@@ -24,28 +24,26 @@ from sb3_hjsafe.zoo.config import config_path, load_hyperparameters, split_hyper
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
 XS = {"backbone_kwargs": {"size": "XS"}, "batch_size": 64}
-#: name -> (torch threads, overrides of the shipped config, whether the encoder runs under torch.compile)
-VARIANTS: dict[str, tuple[int, dict[str, Any], bool]] = {
-    "scratch_cnn S, batch 64, 1 thread (the earlier quickstart)": (1, {"backbone_kwargs": {}, "batch_size": 64}, False),
-    "scratch_cnn S, batch 64, 2 threads": (2, {"backbone_kwargs": {}, "batch_size": 64}, False),
-    "scratch_cnn XS, batch 64, 1 thread (the quickstart)": (1, XS, False),
-    "scratch_cnn XS, batch 64, 2 threads": (2, XS, False),
-    "scratch_cnn XS, batch 64, 1 thread, torch.compile": (1, XS, True),
-    "scratch_cnn XS, batch 32, 1 thread (hjdqn_scratch_xs_batch32.yml)": (1, {**XS, "batch_size": 32}, False),
+#: name -> (torch threads, overrides of the shipped config)
+VARIANTS: dict[str, tuple[int, dict[str, Any]]] = {
+    "scratch_cnn S, batch 64, 1 thread (the earlier quickstart)": (1, {"backbone_kwargs": {}, "batch_size": 64}),
+    "scratch_cnn S, batch 64, 2 threads": (2, {"backbone_kwargs": {}, "batch_size": 64}),
+    "scratch_cnn XS, batch 64, 1 thread (the quickstart)": (1, XS),
+    "scratch_cnn XS, batch 64, 2 threads": (2, XS),
+    "scratch_cnn XS, batch 64, 1 thread, torch.compile": (1, {**XS, "compile_backbone": True}),
+    "scratch_cnn XS, batch 32, 1 thread (hjdqn_scratch_xs_batch32.yml)": (1, {**XS, "batch_size": 32}),
 }
 
 
-def iterations(threads: int, overrides: dict[str, Any], compiled: bool, n: int) -> Callable[[], float]:
+def iterations(threads: int, overrides: dict[str, Any], n: int) -> Callable[[], float]:
     """A callable that runs ``n`` training iterations of one variant and returns the seconds per iteration.
 
-    ``compiled`` compiles the shared encoder in place (``nn.Module.compile(dynamic=False)``, inductor on the CPU);
-    its compilation runs in the warm-up, outside the timed rounds.
+    The warm-up (two iterations past ``learning_starts``) holds a ``compile_backbone`` variant's compilation,
+    outside the timed rounds.
     """
     run, kwargs = split_hyperparameters({**load_hyperparameters(config_path("hjdqn"), ENV_ID), **overrides})
     env = make_vec_env(ENV_ID, n_envs=int(run["n_envs"]), seed=0, env_kwargs=run.get("env_kwargs"))
     model = HJDQN(run["policy"], env, seed=0, **{**kwargs, "train_freq": 1, "gradient_steps": 1})
-    if compiled:
-        model.q_net.features_extractor.backbone.compile(dynamic=False)
     th.set_num_threads(threads)
     model.learn(model.learning_starts + 2 * env.num_envs)
 

@@ -49,7 +49,8 @@ class BackboneSaving:
     finetune: bool
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "backbone", "latent_encoder", "_sampling_from_latents"]  # type: ignore[misc]
+        excluded = ["backbone", "latent_encoder", "_sampling_from_latents", "_backbone_compiled"]
+        return [*super()._excluded_save_params(), *excluded]  # type: ignore[misc]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()  # type: ignore[misc]

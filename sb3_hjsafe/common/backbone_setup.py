@@ -37,6 +37,7 @@
 from __future__ import annotations
 
 import math
+import shutil
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -94,9 +95,21 @@ class BackboneMixin(BackboneSaving):
         backbone_lr: float,
         latent_dtype: str,
         finetune_blocks: int | None = None,
+        compile_backbone: bool = False,
     ) -> None:
         if not isinstance(finetune, bool):
             raise TypeError(f"finetune must be True or False, got {type(finetune).__name__} {finetune!r}")
+        if not isinstance(compile_backbone, bool):
+            given = f"{type(compile_backbone).__name__} {compile_backbone!r}"
+            raise TypeError(f"compile_backbone must be True or False, got {given}")
+        if compile_backbone and (backbone is None or not finetune or finetune_blocks is not None):
+            raise ValueError(
+                "compile_backbone=True compiles a fine-tuned backbone for the gradient steps, which run it whole: pass "
+                "backbone=... with finetune=True and no finetune_blocks (a frozen or partially fine-tuned backbone's "
+                "gradient steps do not run it)"
+            )
+        if compile_backbone:
+            _check_cpp_compiler()
         if finetune_blocks is not None and not finetune:
             raise ValueError(
                 f"finetune_blocks={finetune_blocks!r} trains the backbone's last blocks: pass finetune=True with it "
@@ -113,6 +126,9 @@ class BackboneMixin(BackboneSaving):
         self.finetune_blocks = finetune_blocks
         self.backbone_lr = float(backbone_lr)
         self.latent_dtype = latent_dtype
+        #: compile the fine-tuned backbone at the first gradient step (:meth:`_compile_backbone_for_training`)
+        self.compile_backbone = compile_backbone
+        self._backbone_compiled = False
         self.backbone: Backbone | None = None
         self.backbone_spec: BackboneSpec | None = None
         #: the raw -> latent boundary of a frozen or partially fine-tuned backbone (``None`` otherwise)
@@ -173,6 +189,21 @@ class BackboneMixin(BackboneSaving):
                 stacklevel=4,
             )
         return spec
+
+    def _compile_backbone_for_training(self) -> None:
+        """With ``compile_backbone``, compile the backbone in place before the first gradient step.
+
+        ``nn.Module.compile(dynamic=False)``: the state dict keeps its keys, so saving and loading are unchanged.
+        Each input shape compiles once (the gradient step's batches, the collection's ``n_envs`` observations);
+        torch runs the module eagerly past its recompile limit. A loaded model starts eager and compiles when it
+        trains again, so evaluating or exporting it never waits for a compile.
+        """
+        if not self.compile_backbone or self._backbone_compiled:
+            return
+        assert self.backbone is not None
+        _check_cpp_compiler()
+        self.backbone.compile(dynamic=False)
+        self._backbone_compiled = True
 
     def _caches_latents(self) -> bool:
         """Whether the replay buffer stores latents (a frozen backbone's, or a partially fine-tuned one's trunk's)."""
@@ -389,3 +420,12 @@ class BackboneMixin(BackboneSaving):
         super().set_env(env.venv if isinstance(env, LatentVecEnv) else env, force_reset)  # type: ignore[misc]
         if self.latent_encoder is not None and self.env is not None:
             self.env = self._latent_env(self.env)
+
+
+def _check_cpp_compiler() -> None:
+    """torch.compile's CPU backend (inductor) builds C++ kernels: refuse early where no compiler is installed."""
+    if not any(shutil.which(name) for name in ("c++", "g++", "clang++")):
+        raise RuntimeError(
+            "compile_backbone=True needs a C++ compiler for torch.compile's CPU kernels (none of c++, g++, clang++ "
+            "is on PATH): install one (e.g. apt install g++) or leave compile_backbone=False"
+        )

@@ -72,6 +72,9 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         learning-rate schedule in proportion.
     :param latent_dtype: dtype of cached latents with a frozen backbone: ``"auto"`` (float16 where its rounding is
         negligible, see :mod:`sb3_hjsafe.backbones.encoding`), ``"float16"`` or ``"float32"``.
+    :param compile_backbone: compile a fine-tuned backbone with ``torch.compile(dynamic=False)`` before the first
+        gradient step (faster steps after a compile of about a minute; needs a C++ compiler on the CPU). A saved
+        model keeps the option and loads eager: it compiles again only when it trains.
     :param kwargs: the keyword arguments of :class:`~stable_baselines3.DQN`.
     """
 
@@ -92,10 +95,11 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         backbone_kwargs: dict[str, Any] | None = None,
         backbone_lr: float = 1e-6,
         latent_dtype: str = "auto",
+        compile_backbone: bool = False,
         **kwargs: Any,
     ) -> None:
         self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale, random_shift)
-        self._init_backbone(backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype, finetune_blocks)
+        self._init_backbone(backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype, finetune_blocks, compile_backbone)
         super().__init__(policy, env, **kwargs)
 
     def _setup_model(self) -> None:
@@ -115,6 +119,7 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        self._compile_backbone_for_training()
         self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         self._update_gamma()
