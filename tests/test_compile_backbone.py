@@ -7,7 +7,7 @@ import pytest
 import torch as th
 from stable_baselines3.common.logger import configure
 
-from sb3_hjsafe import HJDQN
+from sb3_hjsafe import HJDDPG, HJDQN
 from tests.test_backbone_algorithms import make, raw_observations
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -63,3 +63,13 @@ def test_compile_backbone_without_a_cpp_compiler_is_a_clear_error(monkeypatch):
     with pytest.raises(RuntimeError, match=r"compile_backbone=True needs a C\+\+ compiler"):
         make(HJDQN, ENV_ID, finetune=True, compile_backbone=True)
 
+
+def test_hjddpg_trains_compiled_and_loads_eager(tmp_path):
+    model = make(HJDDPG, "sb3_hjsafe/DubinsCarContinuous-v0", finetune=True, compile_backbone=True)
+    model.learn(48)
+    assert model._backbone_compiled and model.backbone._compiled_call_impl is not None
+    model.save(tmp_path / "model")
+    loaded = HJDDPG.load(tmp_path / "model", device="cpu")
+    assert loaded.compile_backbone and not loaded._backbone_compiled
+    observations = raw_observations("sb3_hjsafe/DubinsCarContinuous-v0")
+    np.testing.assert_allclose(loaded.value(observations), model.value(observations), atol=1e-5)
