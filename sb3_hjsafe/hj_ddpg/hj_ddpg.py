@@ -66,8 +66,8 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
     :param latent_dtype: dtype of cached latents with a frozen backbone: ``"auto"`` (float16 where its rounding is
         negligible, see :mod:`sb3_hjsafe.backbones.encoding`), ``"float16"`` or ``"float32"``.
     :param compile_backbone: compile a fine-tuned backbone with ``torch.compile(dynamic=False)`` before the first
-        gradient step (faster steps after a compile of about a minute; needs a C++ compiler on the CPU). A saved
-        model keeps the option and loads eager: it compiles again only when it trains.
+        gradient step (each batch shape compiles once; needs a C++ compiler on the CPU). A saved model keeps the
+        option and loads eager: it compiles again only when it trains.
     :param kwargs: the keyword arguments of :class:`~stable_baselines3.DDPG`.
     """
 
