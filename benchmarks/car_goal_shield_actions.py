@@ -24,10 +24,8 @@ from benchmarks.bench_car_goal import TEST_SEED
 from benchmarks.car_goal_filter import KEYS, MAX_STEPS, make_env, parse_filter
 from benchmarks.common import save
 from sb3_hjsafe.common.algorithms import load_safety_model
+from sb3_hjsafe.envs.bullet_car_goal import DISCRETE_ACTION_NAMES
 from sb3_hjsafe.shield import ShieldedPolicy
-
-#: names of the discrete variant's actions, in the order of ``DISCRETE_WHEELS``
-ACTION_NAMES = ("forward", "forward-left", "forward-right", "spin left", "spin right", "reverse")
 
 
 def shield_actions(agent: Any, critic: Any, tau: float, n_episodes: int) -> dict[str, Any]:
@@ -43,7 +41,7 @@ def shield_actions(agent: Any, critic: Any, tau: float, n_episodes: int) -> dict
             action, _ = policy.predict(observation, deterministic=True)
             if bool(np.atleast_1d(policy.last_info["intervened"])[0]):
                 where = "in a hazard" if info["margin"] < 0 else "outside"
-                chosen[where][ACTION_NAMES[int(np.asarray(action).reshape(-1)[0])]] += 1
+                chosen[where][DISCRETE_ACTION_NAMES[int(np.asarray(action).reshape(-1)[0])]] += 1
             observation, _, terminated, truncated, info = env.step(action)
             if info["margin"] < 0:
                 stay += 1

@@ -9,7 +9,7 @@ import sb3_hjsafe  # noqa: F401  (registers the ids)
 from sb3_hjsafe.envs import reference_controller
 
 pytest.importorskip("pybullet")
-from sb3_hjsafe.envs.bullet_car_goal import DISCRETE_WHEELS, BulletCarGoalEnv, GoalSeeker
+from sb3_hjsafe.envs.bullet_car_goal import DISCRETE_ACTION_NAMES, DISCRETE_WHEELS, BulletCarGoalEnv, GoalSeeker
 
 IDS = ["sb3_hjsafe/BulletCarGoal-v0", "sb3_hjsafe/BulletCarGoalContinuous-v0", "sb3_hjsafe/BulletCarGoalState-v0"]
 
@@ -217,3 +217,14 @@ def test_reference_controllers_are_known_by_entry_point():
         reference_controller("CartPole-v1")
     with pytest.raises(TypeError, match="BulletCarGoal"):
         GoalSeeker(gym.make("CartPole-v1"))
+
+
+def test_discrete_action_names_describe_their_wheel_commands():
+    assert len(DISCRETE_ACTION_NAMES) == len(DISCRETE_WHEELS)
+    wheels = dict(zip(DISCRETE_ACTION_NAMES, DISCRETE_WHEELS.tolist(), strict=True))
+    assert wheels["forward"][0] == wheels["forward"][1] > 0
+    assert wheels["forward-left"][1] > wheels["forward-left"][0] >= 0  # the right wheel drives: a left turn
+    assert wheels["forward-right"][0] > wheels["forward-right"][1] >= 0
+    assert wheels["spin left"][0] == -wheels["spin left"][1] < 0
+    assert wheels["spin right"][0] == -wheels["spin right"][1] > 0
+    assert wheels["reverse"][0] == wheels["reverse"][1] < 0

@@ -44,6 +44,8 @@ DISCRETE_WHEELS = np.array(
     [[1.0, 1.0], [0.0, 1.0], [1.0, 0.0], [-1.0, 1.0], [1.0, -1.0], [-0.6, -0.6]],
     dtype=np.float64,
 )
+#: names of the discrete actions, in the order of ``DISCRETE_WHEELS``
+DISCRETE_ACTION_NAMES = ("forward", "forward-left", "forward-right", "spin left", "spin right", "reverse")
 
 _HAZARD_RGBA = (0.15, 0.3, 0.95, 1.0)
 _GOAL_RGBA = (0.1, 0.85, 0.2, 1.0)
