@@ -64,6 +64,8 @@ def test_latent_spaces():
     proprio = spaces.Box(-1, 1, (3,), np.float32)
     latent = latent_space_of(spaces.Dict({"image": image, "proprio": proprio}), backbone, "float32")
     assert latent["image"] == spaces.Box(-np.inf, np.inf, (4, 32), np.float32) and latent["proprio"] == proprio
+    with pytest.raises(ValueError, match="dtype must be float16 or float32, got 'int8'"):
+        latent_space_of(image, backbone, "int8")
 
 
 def test_every_step_and_terminal_observation_is_encoded_once():

@@ -14,7 +14,7 @@ the latents are finite (an overflow of float16 is reported with the fix).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -68,7 +68,10 @@ def latent_space_of(
     if backbone.embed_dim is None:
         raise ValueError(f"backbone {backbone.cfg.name} does not know its embedding size (embed_dim=None)")
     shape = backbone.trunk_output_shape(trainable_blocks) if trainable_blocks else (backbone.n_tokens(), backbone.embed_dim)
-    tokens = spaces.Box(-np.inf, np.inf, shape, dtype=np.dtype(dtype))
+    latent_dtype = np.dtype(dtype)
+    if latent_dtype.kind != "f":
+        raise ValueError(f"latents are floating point: dtype must be float16 or float32, got {dtype!r}")
+    tokens = spaces.Box(-np.inf, np.inf, shape, dtype=cast("np.dtype[np.floating[Any]]", latent_dtype))
     if isinstance(space, spaces.Dict):
         return spaces.Dict({key: tokens if key == image_key else sub for key, sub in space.spaces.items()})
     return tokens

@@ -39,7 +39,10 @@ def load_safety_model(path: str | Path, **kwargs: Any) -> HJDQN | HJDDPG:
     except (zipfile.BadZipFile, KeyError, json.JSONDecodeError) as error:
         raise ValueError(f"{path} is not a saved Stable-Baselines3 model (corrupt or truncated file?): {error}") from error
     module = str(data.get("policy_class", {}).get("__module__", ""))
-    families = {"stable_baselines3.dqn.policies": HJDQN, "stable_baselines3.td3.policies": HJDDPG}
+    families: dict[str, type[HJDQN] | type[HJDDPG]] = {
+        "stable_baselines3.dqn.policies": HJDQN,
+        "stable_baselines3.td3.policies": HJDDPG,
+    }
     if module not in families:
         raise ValueError(f"{path} holds a model with policy module {module!r}; HJDQN or HJDDPG models use {sorted(families)}")
     cls = families[module]

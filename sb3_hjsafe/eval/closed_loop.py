@@ -55,15 +55,19 @@ class EvaluationSummary:
     @classmethod
     def of(cls, episodes: list[EpisodeResult]) -> EvaluationSummary:
         steps = sum(e.steps for e in episodes)
+
+        def mean(values: list[Any]) -> float:
+            return float(np.mean(np.asarray(values, dtype=np.float64)))
+
         return cls(
             n_episodes=len(episodes),
-            violations_per_episode=float(np.mean([e.violations for e in episodes])),
-            success_rate=None if any(e.success is None for e in episodes) else float(np.mean([e.success for e in episodes])),
-            interventions_per_episode=float(np.mean([e.interventions for e in episodes])),
+            violations_per_episode=mean([e.violations for e in episodes]),
+            success_rate=None if any(e.success is None for e in episodes) else mean([e.success for e in episodes]),
+            interventions_per_episode=mean([e.interventions for e in episodes]),
             mean_decision_ms=1000.0 * sum(e.decision_seconds for e in episodes) / max(steps, 1),
-            mean_episode_length=float(np.mean([e.steps for e in episodes])),
-            mean_return=float(np.mean([e.episode_return for e in episodes])),
-            successes_per_episode=float(np.mean([e.successes for e in episodes])),
+            mean_episode_length=mean([e.steps for e in episodes]),
+            mean_return=mean([e.episode_return for e in episodes]),
+            successes_per_episode=mean([e.successes for e in episodes]),
         )
 
 

@@ -110,7 +110,7 @@ class ShieldedPolicy:
         self.nominal_keys = nominal_keys
         self.filter = as_filter(safety, tau, mode, world_model, critic_keys)
         self.last_info: dict[str, Any] = {}
-        self.episode_interventions = np.zeros(0, dtype=np.int64)
+        self.episode_interventions: np.ndarray = np.zeros(0, dtype=np.int64)
 
     def predict(
         self,
