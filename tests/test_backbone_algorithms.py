@@ -216,6 +216,57 @@ def test_double_dqn_next_values_run_a_shared_backbone_once_with_the_numbers_of_t
     assert len(runs) == (1 if runs_once else 0)
 
 
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(finetune=True), dict(finetune=True, finetune_blocks=1), dict(), dict(backbone=None, env_kwargs={"image_size": 64})],
+)
+def test_advantage_learning_current_values_are_both_networks_with_a_graph_only_online(kwargs):
+    model = make(HJDQN, "sb3_hjsafe/DubinsCar-v0", advantage_learning=0.5, **kwargs)
+    model.learn(64)
+    data = model.replay_buffer.sample(16)
+    with th.no_grad():
+        expected = model.q_net(data.observations), model.q_net_target(data.observations)
+    online, target = model._current_q_values(data.observations)
+    assert th.allclose(online, expected[0], atol=1e-6) and th.allclose(target, expected[1], atol=1e-6)
+    assert online.requires_grad and not target.requires_grad
+
+
+def test_advantage_learning_trains_on_the_target_minus_alpha_times_the_gap(monkeypatch):
+    import sb3_hjsafe.hj_dqn.hj_dqn as module
+
+    model = make(HJDQN, "sb3_hjsafe/DubinsCar-v0", advantage_learning=0.75, finetune=True)
+    model.learn(64)
+    with th.no_grad():  # target heads unlike the online ones, so that the two networks' gaps differ
+        for p in model.q_net_target.q_net.parameters():
+            p.add_(0.1 * th.randn_like(p))
+    batch = model.replay_buffer.sample(16)
+    monkeypatch.setattr(model.replay_buffer, "sample", lambda *args, **kwargs: batch)
+    seen = []
+
+    def loss(current, target):
+        seen.append(target)
+        return (current - target).abs().mean()
+
+    monkeypatch.setattr(module.F, "smooth_l1_loss", loss)
+    with th.no_grad():
+        online_next, target_next = model.q_net(batch.next_observations), model.q_net_target(batch.next_observations)
+        next_values = th.gather(target_next, 1, online_next.argmax(dim=1, keepdim=True))
+        plain = model.hj_target(batch, next_values)
+        q = model.q_net_target(batch.observations)
+        gaps = q.max(dim=1, keepdim=True).values - th.gather(q, 1, batch.actions.long())
+    model.train(gradient_steps=1, batch_size=16)
+    assert (gaps > 0).any()
+    assert th.allclose(seen[0], plain - 0.75 * gaps, atol=1e-6)
+
+
+def test_advantage_learning_is_saved_and_refused_out_of_range(tmp_path):
+    model = make(HJDQN, "sb3_hjsafe/DubinsCar-v0", advantage_learning=0.9, finetune=True)
+    model.save(tmp_path / "model")
+    assert HJDQN.load(tmp_path / "model", device="cpu").advantage_learning == 0.9
+    with pytest.raises(ValueError, match=r"advantage_learning must be a number in \[0, 1\).*got 1.0"):
+        make(HJDQN, "sb3_hjsafe/DubinsCar-v0", advantage_learning=1.0)
+
+
 def test_backbone_none_keeps_sb3_extractors():
     model = make(HJDQN, "sb3_hjsafe/DubinsCar-v0", backbone=None, env_kwargs={"image_size": 40},
                  policy_kwargs={"net_arch": [16], "features_extractor_kwargs": {"features_dim": 16}})  # fmt: skip

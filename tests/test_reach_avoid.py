@@ -2,6 +2,7 @@ import pytest
 import torch as th
 
 from sb3_hjsafe import GammaSchedule, reach_avoid_target
+from sb3_hjsafe.common.reach_avoid import advantage_learning_target, check_advantage_learning
 
 
 def col(*values: float) -> th.Tensor:
@@ -65,3 +66,31 @@ def test_gamma_schedule_from_spec():
         GammaSchedule.from_spec({"begin": 0.8})
     with pytest.raises(TypeError):
         GammaSchedule.from_spec(0.9)  # type: ignore[arg-type]
+
+
+def test_advantage_learning_subtracts_a_share_of_the_action_gap():
+    y = col(0.5, 0.5, -0.2)
+    q = th.tensor([[0.2, 0.4, 0.3], [0.2, 0.4, 0.3], [-0.1, -0.6, -0.1]])
+    # row 1: action 0, gap 0.4 - 0.2 = 0.2 -> 0.5 - 0.5 * 0.2 = 0.4
+    # row 2: action 1 is the best one, gap 0 -> 0.5 (V's target is left alone)
+    # row 3: action 1, gap -0.1 - (-0.6) = 0.5 -> -0.2 - 0.25 = -0.45
+    out = advantage_learning_target(y, q, th.tensor([[0], [1], [1]]), alpha=0.5)
+    assert th.allclose(out, col(0.4, 0.5, -0.45))
+    assert advantage_learning_target(y, q, th.tensor([[0], [1], [1]]), alpha=0.0) is y
+
+
+def test_advantage_learning_fixed_point_widens_gaps_and_keeps_the_value():
+    # one state, two actions whose plain targets are 1.0 and 0.9 (a gap of 0.1); iterating Q <- y - alpha * gap(Q)
+    # converges to Q(best) = 1.0 and Q(other) = 1.0 - 0.1 / (1 - alpha) = 0.5 with alpha = 0.8
+    plain = th.tensor([[1.0, 0.9]])
+    q = plain.clone()
+    for _ in range(200):
+        q = th.cat([advantage_learning_target(plain[:, [a]], q, th.tensor([[a]]), alpha=0.8) for a in (0, 1)], dim=1)
+    assert th.allclose(q, th.tensor([[1.0, 0.5]]), atol=1e-5)
+
+
+@pytest.mark.parametrize("alpha", [-0.1, 1.0, 1.5, float("nan"), True, "0.5", None])
+def test_advantage_learning_rejects_values_outside_zero_one(alpha):
+    with pytest.raises(ValueError, match=r"advantage_learning must be a number in \[0, 1\).*got"):
+        check_advantage_learning(alpha)
+    assert check_advantage_learning(0) == 0.0 and check_advantage_learning(0.9) == 0.9

@@ -39,6 +39,41 @@ def reach_avoid_target(
     return (1.0 - gamma) * margins + gamma * th.minimum(margins, future)
 
 
+def advantage_learning_target(target: th.Tensor, q_values: th.Tensor, actions: th.Tensor, alpha: float) -> th.Tensor:
+    """Advantage learning's target ``y - alpha (max_b Q(s, b) - Q(s, a))`` (Bellemare et al., AAAI 2016).
+
+    Subtracting a share of the action's gap from the target leaves ``V(s) = max_a Q(s, a)`` (and so the BRS
+    ``{V < 0}``) where it was, and multiplies every gap by ``1 / (1 - alpha)`` at the fixed point: with
+    ``alpha = 0.9`` the greedy action leads by ten times what it led by under the plain target. Where the actions'
+    values differ by less than the critic's error (a car whose one step turns it by a few hundredths of a radian),
+    the ranking of the safe action then survives that error.
+
+    >>> y = th.tensor([[0.5]]); q = th.tensor([[0.2, 0.4, 0.3]])
+    >>> advantage_learning_target(y, q, th.tensor([[0]]), alpha=0.5)  # gap 0.2: y - 0.1
+    tensor([[0.4000]])
+
+    :param target: the target ``y`` of each sampled transition, shape ``(B, 1)``.
+    :param q_values: ``Q(s, .)`` of the sampled states (the target network's), shape ``(B, n_actions)``.
+    :param actions: the sampled actions' indices, shape ``(B, 1)``.
+    :param alpha: the share of the gap subtracted, in ``[0, 1)``; ``0`` returns ``target`` unchanged.
+    :return: the corrected target, shape ``(B, 1)``.
+    """
+    if alpha == 0.0:
+        return target
+    gaps = q_values.max(dim=1, keepdim=True).values - th.gather(q_values, 1, actions.long())
+    return target - alpha * gaps
+
+
+def check_advantage_learning(alpha: object) -> float:
+    """``alpha`` as a float, or a ``ValueError`` naming it: advantage learning converges for ``0 <= alpha < 1``."""
+    if isinstance(alpha, bool) or not isinstance(alpha, int | float) or not (0.0 <= alpha < 1.0):
+        raise ValueError(
+            f"advantage_learning must be a number in [0, 1) (0: the plain target; the gaps between actions grow "
+            f"by 1 / (1 - alpha)), got {alpha!r}"
+        )
+    return float(alpha)
+
+
 @dataclass(frozen=True)
 class GammaSchedule:
     """safety_rl-style discount annealing toward 1: ``gamma_k = 1 - (1 - gamma_0) * decay ** floor(k / period)``.

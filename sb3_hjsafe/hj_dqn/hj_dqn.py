@@ -16,7 +16,7 @@ from sb3_hjsafe.common.backbone_setup import BackboneMixin
 from sb3_hjsafe.common.buffers import MarginReplayBufferSamples
 from sb3_hjsafe.common.hj_mixin import HJMixin
 from sb3_hjsafe.common.margins import MarginFn, MarginSource
-from sb3_hjsafe.common.reach_avoid import GammaSchedule
+from sb3_hjsafe.common.reach_avoid import GammaSchedule, advantage_learning_target, check_advantage_learning
 from sb3_hjsafe.common.utils import polyak_update_unshared
 
 if TYPE_CHECKING:
@@ -72,6 +72,12 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         learning-rate schedule in proportion.
     :param latent_dtype: dtype of cached latents with a frozen backbone: ``"auto"`` (float16 where its rounding is
         negligible, see :mod:`sb3_hjsafe.backbones.encoding`), ``"float16"`` or ``"float32"``.
+    :param advantage_learning: advantage learning's ``alpha`` in ``[0, 1)`` (Bellemare et al., 2016): the target
+        loses ``alpha`` times the action's gap ``max_b Q_target(s, b) - Q_target(s, a)``, which leaves ``V`` and the
+        BRS unchanged and widens the gaps between actions by ``1 / (1 - alpha)``, so that ``argmax_a Q`` (the safe
+        action) is less at the mercy of the critic's error. ``Q(s, a)`` of a worse action is then lower, and the
+        critic-only shield, which compares ``Q(s, a_nom)`` with ``tau``, needs its ``tau`` chosen again. ``0``
+        (default): the plain target.
     :param compile_backbone: compile a fine-tuned backbone with ``torch.compile(dynamic=False)`` before the first
         gradient step (each batch shape compiles once; needs a C++ compiler on the CPU). A saved model keeps the
         option and loads eager: it compiles again only when it trains.
@@ -96,8 +102,10 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         backbone_lr: float = 1e-6,
         latent_dtype: str = "auto",
         compile_backbone: bool = False,
+        advantage_learning: float = 0.0,
         **kwargs: Any,
     ) -> None:
+        self.advantage_learning = check_advantage_learning(advantage_learning)
         self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale, random_shift)
         self._init_backbone(backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype, finetune_blocks, compile_backbone)
         super().__init__(policy, env, **kwargs)
@@ -135,7 +143,10 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
                 next_values = th.gather(target_next, dim=1, index=online_next.argmax(dim=1, keepdim=True))
                 target = self.hj_target(data, next_values)
 
-            current = th.gather(self.q_net(data.observations), dim=1, index=data.actions.long())
+            q_values, target_q_values = self._current_q_values(data.observations)
+            if target_q_values is not None:  # advantage learning
+                target = advantage_learning_target(target, target_q_values, data.actions, self.advantage_learning)
+            current = th.gather(q_values, dim=1, index=data.actions.long())
             loss = F.smooth_l1_loss(current, target)
             losses.append(loss.item())
             unsafe_fractions.append((data.margins < 0).float().mean().item())
@@ -151,24 +162,38 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         self._record_hj(losses, unsafe_fractions)
 
     def _next_q_values(self, next_observations: Any) -> tuple[th.Tensor, th.Tensor]:
-        """``Q(s', .)`` of the online and the target network; a backbone they share runs once for both.
+        """``Q(s', .)`` of the online and the target network (call under ``no_grad``); see :meth:`_both_q_values`."""
+        return self._both_q_values(next_observations)
+
+    def _current_q_values(self, observations: Any) -> tuple[th.Tensor, th.Tensor | None]:
+        """``Q(s, .)`` of the online network, with its graph, and of the target network where advantage learning
+        needs it (else ``None``); a backbone they share runs once for both."""
+        if not self.advantage_learning:
+            return self.q_net(observations), None
+        return self._both_q_values(observations, detach_target=True)
+
+    def _both_q_values(self, observations: Any, detach_target: bool = False) -> tuple[th.Tensor, th.Tensor]:
+        """``Q(., .)`` of the online and the target network; a backbone they share runs once for both.
 
         The two networks' extractors differ only in their heads (pooling, proprioception), so the shared module's
         tokens are computed once: the same numbers as two full passes, at a third less of a fine-tuned step.
+        ``detach_target`` computes the target network's values without a graph (the online one keeps its own).
         """
         online, target = self.q_net, self.q_net_target
         # the backbone extractors (sb3_hjsafe.backbones, not imported here: it loads timm) have shares_tokens_with
         shares = getattr(online.features_extractor, "shares_tokens_with", None)
         if shares is None or not shares(target.features_extractor):
-            return online(next_observations), target(next_observations)
+            online_q = online(observations)
+            with th.set_grad_enabled(th.is_grad_enabled() and not detach_target):
+                return online_q, target(observations)
         extractor = cast("BackboneExtractor | LatentExtractor", online.features_extractor)
         target_extractor = cast("BackboneExtractor | LatentExtractor", target.features_extractor)
-        observations = preprocess_obs(next_observations, online.observation_space, online.normalize_images)
-        tokens = extractor.tokens(observations)
-        return (
-            online.q_net(extractor.head(tokens, observations)),
-            target.q_net(target_extractor.head(tokens, observations)),
-        )
+        preprocessed = preprocess_obs(observations, online.observation_space, online.normalize_images)
+        tokens = extractor.tokens(preprocessed)
+        online_q = online.q_net(extractor.head(tokens, preprocessed))
+        with th.set_grad_enabled(th.is_grad_enabled() and not detach_target):
+            target_tokens = tokens.detach() if detach_target else tokens
+            return online_q, target.q_net(target_extractor.head(target_tokens, preprocessed))
 
     # ------------------------------------------------------------------ the safety-critic interface (latents in)
     def latent_q_values(self, latents: Any) -> th.Tensor:
