@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import time
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ import numpy as np
 import torch
 
 from sb3_hjsafe.common.algorithms import load_safety_model
+from sb3_hjsafe.common.backbone_setup import cpp_compiler_available
 from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
 from sb3_hjsafe.envs import DubinsCarEnv, DubinsPID
 from sb3_hjsafe.eval.brs import DubinsBRS, GroundTruthCritic, brs_comparison, dubins_options_of, solve_dubins_brs
@@ -37,7 +39,7 @@ from sb3_hjsafe.eval.closed_loop import (
 )
 from sb3_hjsafe.eval.starts import RecoverableStarts
 from sb3_hjsafe.wrappers import ShieldedPolicy
-from sb3_hjsafe.zoo.config import config_path
+from sb3_hjsafe.zoo.config import config_path, load_hyperparameters
 from sb3_hjsafe.zoo.run import train
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
@@ -94,8 +96,16 @@ def _run(
     config: str | Path | None,
 ) -> dict[str, Any]:
     started = time.perf_counter()
+    overrides = training_overrides(config)
     trained = train(
-        "hjdqn", ENV_ID, output_dir / "train", config, n_timesteps=n_timesteps, seed=seed, progress_bar=progress_bar
+        "hjdqn",
+        ENV_ID,
+        output_dir / "train",
+        config,
+        n_timesteps=n_timesteps,
+        seed=seed,
+        overrides=overrides,
+        progress_bar=progress_bar,
     )
     train_seconds = time.perf_counter() - started
     model = load_safety_model(trained.model_path, device="cpu")
@@ -137,6 +147,8 @@ def _run(
         "seed": seed,
         "threads": threads,
         "config": str(config_path("hjdqn", config)),
+        # what this machine changed in the config (compile_backbone without a C++ compiler)
+        "config_overrides": overrides,
         "brs_iou": brs["iou"],
         "brs_unsafe_called_safe": brs["unsafe_called_safe"],
         "brs": brs,
@@ -167,6 +179,25 @@ def _run(
     write_text_atomic(output_dir / "report.md", _report(results))
     write_json_atomic(output_dir / "results.json", results)
     return results
+
+
+def training_overrides(config: str | Path | None) -> dict[str, Any]:
+    """What the quickstart changes in its config on this machine: without a C++ compiler, ``compile_backbone``.
+
+    The compiled encoder (``compile_backbone: true``) is what keeps the main job short, but torch.compile's CPU
+    kernels need a C++ compiler. Where none is installed the run trains the same encoder eagerly (the same
+    numbers up to float rounding, slower) and says so, instead of stopping on a fresh machine.
+    """
+    hyperparameters = load_hyperparameters(config_path("hjdqn", config), ENV_ID)
+    if hyperparameters.get("compile_backbone") and not cpp_compiler_available():
+        warnings.warn(
+            "no C++ compiler (c++, g++ or clang++) on PATH, which torch.compile needs: the quickstart trains its "
+            "encoder eagerly (compile_backbone=False): the same training, slower. Install one (e.g. apt install "
+            "g++) for the compiled run",
+            stacklevel=3,
+        )
+        return {"compile_backbone": False}
+    return {}
 
 
 def _summary(summary: dict[str, Any]) -> dict[str, Any]:

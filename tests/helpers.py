@@ -11,8 +11,9 @@ SMALL_IMAGE = 40
 #: A NatureCNN with a 16-d output and one 16-unit hidden layer: the smallest CnnPolicy of the tests.
 TINY_CNN = {"features_extractor_kwargs": {"features_dim": 16}, "net_arch": [16]}
 #: Overrides of the Dubins entry of zoo_configs/hjdqn.yml that make a training run tiny (its scratch_cnn at the
-#: tiny size, on small images)
+#: tiny size, on small images, eager: compiling would take longer than the run)
 TINY_HJDQN = {
+    "compile_backbone": False,
     "buffer_size": 500,
     "learning_starts": 50,
     "batch_size": 16,

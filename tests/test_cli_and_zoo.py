@@ -8,7 +8,7 @@ from helpers import SMALL_IMAGE, TINY_HJDQN, cli_overrides
 
 from sb3_hjsafe.cli import main
 from sb3_hjsafe.common.algorithms import get_algorithm, load_safety_model
-from sb3_hjsafe.zoo.config import load_hyperparameters
+from sb3_hjsafe.zoo.config import config_path, load_hyperparameters
 from sb3_hjsafe.zoo.run import latest_checkpoint, train
 
 
@@ -227,6 +227,19 @@ def test_quickstart_refuses_a_bad_thread_count_before_writing_anything(tmp_path,
     assert not (tmp_path / "run").exists()
 
 
+def test_quickstart_trains_eagerly_and_says_so_without_a_cpp_compiler(tmp_path, monkeypatch):
+    from sb3_hjsafe.quickstart import training_overrides
+
+    assert load_hyperparameters(config_path("hjdqn", None), "sb3_hjsafe/DubinsCar-v0")["compile_backbone"] is True
+    assert training_overrides(None) == {}  # this machine has a compiler
+    monkeypatch.setattr("sb3_hjsafe.common.backbone_setup.shutil.which", lambda name: None)
+    with pytest.warns(UserWarning, match="no C.. compiler .* trains its encoder eagerly .compile_backbone=False."):
+        assert training_overrides(None) == {"compile_backbone": False}
+    eager = tmp_path / "eager.yml"  # a config that does not compile needs nothing changed
+    eager.write_text(yaml.safe_dump({"sb3_hjsafe/DubinsCar-v0": {"policy": "CnnPolicy", "compile_backbone": False}}))
+    assert training_overrides(eager) == {}
+
+
 def test_evaluation_takes_the_observation_options_a_run_trained_with(tmp_path):
     from sb3_hjsafe.envs import observation_options
     from sb3_hjsafe.zoo.run import trained_observation_options
@@ -264,7 +277,8 @@ def test_quickstart_results_hold_recoverable_starts_seed_threads_and_wall_time(t
         assert {"violations_per_episode", "success_rate", "interventions_per_episode"} <= set(row)
     assert results["recoverable"]["oracle"]["violations_per_episode"] == 0
     assert results["recoverable"]["unshielded"]["interventions_per_episode"] == 0
-    assert results["wall_seconds"] >= results["train_seconds"] > 0
+    # 100 steps train in a few hundredths of a second once torch is warm: train_seconds (0.1 s steps) may read 0
+    assert results["wall_seconds"] > 0 and results["wall_seconds"] >= results["train_seconds"] >= 0
     assert json.loads((tmp_path / "results.json").read_text()) == results
     episodes = json.loads((tmp_path / "episodes.json").read_text())
     assert [row["seed"] for row in episodes["recoverable_shielded_episodes"]] == [TEST_SEED, TEST_SEED + 1]

@@ -25,6 +25,7 @@ TINY_GRID = {
     "n_timesteps": 48,
     "training": ["finetuned"],
     "hyperparams": {
+        "compile_backbone": False,  # the Dubins entry compiles its encoder: longer than these runs
         "n_envs": 1,
         "buffer_size": 200,
         "learning_starts": 16,

@@ -14,6 +14,9 @@ sb3_hjsafe/DubinsCar-v0:
     size: XS
   finetune: true
   backbone_lr: 0.0005
+  # torch.compile of the encoder for the gradient steps: the same training in less time. It needs a C++ compiler;
+  # where there is none, the quickstart trains eagerly and says so. docs/notes/quickstart_speed.md.
+  compile_backbone: true
   policy_kwargs:
     net_arch: [256, 256]
     # LeakyReLU, not SB3's ReLU: the frames differ only where the car is, so all units of the critic's first layer
@@ -29,6 +32,10 @@ sb3_hjsafe/DubinsCar-v0:
     terminate_on_failure: false
     max_episode_steps: 100
   gamma: 0.95
+  # Advantage learning: one 0.05 s step turns the car by 0.06 rad, so the three turns' values lie close and an image
+  # critic ranks them by its own error. Each target loses 0.9 of the action's gap to the best action, which keeps V
+  # and the BRS and widens the gaps tenfold. docs/notes/quickstart_speed.md.
+  advantage_learning: 0.9
   learning_rate: 0.0005
   buffer_size: 100000
   learning_starts: 2000

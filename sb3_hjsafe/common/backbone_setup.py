@@ -422,9 +422,14 @@ class BackboneMixin(BackboneSaving):
             self.env = self._latent_env(self.env)
 
 
+def cpp_compiler_available() -> bool:
+    """Whether a C++ compiler is on PATH, which torch.compile's CPU backend (inductor) needs for its kernels."""
+    return any(shutil.which(name) for name in ("c++", "g++", "clang++"))
+
+
 def _check_cpp_compiler() -> None:
-    """torch.compile's CPU backend (inductor) builds C++ kernels: refuse early where no compiler is installed."""
-    if not any(shutil.which(name) for name in ("c++", "g++", "clang++")):
+    """Refuse ``compile_backbone=True`` early where no C++ compiler is installed."""
+    if not cpp_compiler_available():
         raise RuntimeError(
             "compile_backbone=True needs a C++ compiler for torch.compile's CPU kernels (none of c++, g++, clang++ "
             "is on PATH): install one (e.g. apt install g++) or leave compile_backbone=False"

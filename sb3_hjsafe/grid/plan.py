@@ -136,10 +136,12 @@ def _classifier_step(spec: GridSpec, entry: BackboneEntry, dataset: Path, root: 
 
 
 def _training_options(training: str, partial_blocks: int) -> dict[str, Any]:
+    # compile_backbone compiles a whole fine-tuned backbone: a config that asks for it (the Dubins quickstart's)
+    # keeps it in the cells that fine-tune the whole backbone, and drops it in the others
     if training == "frozen":
-        return {"finetune": False}
+        return {"finetune": False, "compile_backbone": False}
     if training == "partial":
-        return {"finetune": True, "finetune_blocks": partial_blocks}
+        return {"finetune": True, "finetune_blocks": partial_blocks, "compile_backbone": False}
     return {"finetune": True}
 
 
