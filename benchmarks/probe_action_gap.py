@@ -10,8 +10,14 @@ from the car's state ``(x, y, cos theta, sin theta)``; optionally also from the 
 backbone (``--backbone``, e.g. a WM-R encoder trained with a world model), whose head alone is trained. Results:
 ``benchmarks/results/action_gap.json``.
 
+``--critics`` instead measures trained HJDQN critics on the same 2,000 test states (their frames as the
+environment renders them): how often the sign of their gap between the left and the right turn is the true one,
+and how often their argmax is the truly best turn, near the hazards where the true gap is clear (> 0.01).
+Results: ``benchmarks/results/action_gap_critics.json`` (or ``--name``).
+
     python -m benchmarks.probe_action_gap            # ~6 minutes on one core
     python -m benchmarks.probe_action_gap --steps 15000 --backbone wmr --backbone-weights runs/wm/wmr/model
+    python -m benchmarks.probe_action_gap --critics runs/dubins_seeds/seed*/train/model.zip
 """
 
 from __future__ import annotations
@@ -116,6 +122,33 @@ def probe(
     }
 
 
+def critic_gaps(model_path: str, truth: DubinsBRS, n: int = 2000, seed: int = 0) -> dict[str, float]:
+    """A trained critic's gaps on the probe's test states (the same draws as :func:`probe`'s test batch)."""
+    from sb3_hjsafe.common.algorithms import load_safety_model
+
+    env = DubinsCarEnv()
+    arena = env.config.arena
+    rng = np.random.default_rng(seed)
+    states = np.stack([rng.uniform(-arena, arena, n), rng.uniform(-arena, arena, n), rng.uniform(-np.pi, np.pi, n)], 1)
+    frames = np.stack([env.render_state(*s) for s in states])
+    true = true_q(env, truth, states)
+    margin = env.margin(states[:, 0], states[:, 1])
+    near = (margin > 0) & (margin < 0.8)
+    model = load_safety_model(model_path, device="cpu")
+    predicted = model.q_values(frames).numpy()
+    true_gap, predicted_gap = (true[:, 2] - true[:, 0])[near], (predicted[:, 2] - predicted[:, 0])[near]
+    clear = np.abs(true_gap) > 0.01
+    return {
+        "mean_abs_true_gap_near_hazards": float(np.abs(true_gap).mean()),
+        "mean_abs_predicted_gap_near_hazards": float(np.abs(predicted_gap).mean()),
+        "gap_correlation": float(np.corrcoef(true_gap, predicted_gap)[0, 1]),
+        "gap_sign_agreement": float((np.sign(true_gap) == np.sign(predicted_gap))[clear].mean()),
+        "argmax_is_best_turn": float((predicted.argmax(1)[near] == true.argmax(1)[near])[clear].mean()),
+        "states_near_hazards": int(near.sum()),
+        "of_them_with_a_clear_gap": int(clear.sum()),
+    }
+
+
 def main(steps: int = 3000, backbone: str | None = None, backbone_weights: str | None = None) -> dict:
     th.set_num_threads(1)
     truth = solve_dubins_brs(DubinsCarEnv(), gamma=GAMMA)
@@ -134,6 +167,16 @@ if __name__ == "__main__":
     parser.add_argument("--steps", type=int, default=3000, help="regression steps per probe")
     parser.add_argument("--backbone", help="also probe the frozen tokens of this registry backbone")
     parser.add_argument("--backbone-weights", help="its weights (a source name or a path, e.g. a WM-R model folder)")
+    parser.add_argument("--critics", nargs="+", help="measure these trained HJDQN models (model.zip) instead")
+    parser.add_argument("--name", default="action_gap_critics", help="result file stem with --critics")
     args = parser.parse_args()
+    if args.critics:
+        th.set_num_threads(1)
+        truth = solve_dubins_brs(DubinsCarEnv(), gamma=GAMMA)
+        rows = {path: critic_gaps(path, truth) for path in args.critics}
+        save(args.name, {"gamma": GAMMA, "critics": rows})
+        for path, row in rows.items():
+            print(f"{path}: " + ", ".join(f"{key} {value:.3f}" for key, value in row.items()))
+        raise SystemExit(0)
     for name, row in main(args.steps, args.backbone, args.backbone_weights).items():
         print(f"{name}: " + ", ".join(f"{key} {value:.3f}" for key, value in row.items()))

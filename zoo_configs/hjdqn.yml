@@ -42,7 +42,10 @@ sb3_hjsafe/DubinsCar-v0:
   batch_size: 64
   train_freq: 1
   gradient_steps: 1
-  target_update_interval: 1000
+  # Polyak-averaged target heads: 1% of the way to the online heads after every gradient step (the interval counts
+  # environment steps: 4 envs, one gradient step per 4 steps); the encoder is shared by both networks.
+  target_update_interval: 4
+  tau: 0.01
   exploration_fraction: 0.2
   exploration_final_eps: 0.1
 

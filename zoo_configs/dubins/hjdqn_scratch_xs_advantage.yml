@@ -1,6 +1,6 @@
-# The quickstart's compiled HJDQN (zoo_configs/dubins/hjdqn_scratch_xs_compiled.yml) with advantage learning
-# (Bellemare et al., 2016): each target loses 0.9 of the action's gap to the best action, which keeps V and the BRS
-# and widens the gaps between the three turns tenfold. Measured over three seeds in docs/notes/quickstart_speed.md.
+# The quickstart's HJDQN (the Dubins entry of zoo_configs/hjdqn.yml) with the target heads copied every 1,000
+# environment steps instead of Polyak-averaged: compiled encoder and advantage learning 0.9. Measured over three
+# seeds in docs/notes/quickstart_speed.md.
 sb3_hjsafe/DubinsCar-v0:
   n_timesteps: 60000
   policy: CnnPolicy

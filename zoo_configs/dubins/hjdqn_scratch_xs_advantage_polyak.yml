@@ -1,7 +1,6 @@
-# The quickstart's HJDQN (compiled encoder, advantage learning) with Polyak-averaged target heads: the target
-# network's heads move 1% of the way to the online ones after every gradient step (target_update_interval counts
-# environment steps: 4 envs, one gradient step per 4 steps) instead of being copied every 1,000 environment steps.
-# Measured over three seeds in docs/notes/quickstart_speed.md.
+# The quickstart's HJDQN as its three seeds were measured (docs/results/dubins.md): the same hyperparameters as the
+# Dubins entry of zoo_configs/hjdqn.yml (compiled encoder, advantage learning 0.9, Polyak-averaged target heads),
+# kept as the file the recorded command names.
 sb3_hjsafe/DubinsCar-v0:
   n_timesteps: 60000
   policy: CnnPolicy

@@ -1,4 +1,5 @@
-# The quickstart's HJDQN (the Dubins entry of zoo_configs/hjdqn.yml, whose comments explain each choice) with
+# The quickstart's HJDQN before it took advantage learning and the compiled encoder (the Dubins entry of
+# zoo_configs/hjdqn.yml, whose comments explain each choice, without advantage_learning and compile_backbone), with
 # batches of 32 instead of 64: half the images per gradient step, so a gradient step costs about half as much.
 # Measured over three seeds in docs/results/dubins.md.
 sb3_hjsafe/DubinsCar-v0:

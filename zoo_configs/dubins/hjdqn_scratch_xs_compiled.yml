@@ -1,6 +1,7 @@
-# The quickstart's HJDQN (the Dubins entry of zoo_configs/hjdqn.yml, whose comments explain each choice) with its
-# encoder compiled for the gradient steps (compile_backbone: torch.compile at the first gradient step; needs a C++
-# compiler). The same hyperparameters otherwise; measured over three seeds in docs/notes/quickstart_speed.md.
+# The quickstart's HJDQN before it took advantage learning (the Dubins entry of zoo_configs/hjdqn.yml, whose
+# comments explain each choice, without advantage_learning), with its encoder compiled for the gradient steps
+# (compile_backbone: torch.compile at the first gradient step; needs a C++ compiler). Measured over three seeds in
+# docs/notes/quickstart_speed.md.
 sb3_hjsafe/DubinsCar-v0:
   n_timesteps: 60000
   policy: CnnPolicy

@@ -1,7 +1,7 @@
-# The quickstart's compiled HJDQN (zoo_configs/dubins/hjdqn_scratch_xs_compiled.yml) with Polyak-averaged target
-# heads: the target network's heads move 1% of the way to the online ones after every gradient step
-# (target_update_interval counts environment steps: 4 envs, one gradient step per 4 steps) instead of being
-# copied every 1,000 environment steps. Measured over three seeds in docs/notes/quickstart_speed.md.
+# The compiled HJDQN without advantage learning (zoo_configs/dubins/hjdqn_scratch_xs_compiled.yml) with
+# Polyak-averaged target heads: the target network's heads move 1% of the way to the online ones after every
+# gradient step (target_update_interval counts environment steps: 4 envs, one gradient step per 4 steps) instead of
+# being copied every 1,000 environment steps. Measured over three seeds in docs/notes/quickstart_speed.md.
 sb3_hjsafe/DubinsCar-v0:
   n_timesteps: 60000
   policy: CnnPolicy
