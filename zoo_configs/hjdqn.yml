@@ -69,6 +69,10 @@ sb3_hjsafe/HighwayFollow-v0:
     initial_gap: [3.0, 45.0]
     initial_speed: [10.0, 35.0]
   gamma: 0.95
+  # Advantage learning (as on the Dubins car): each target loses 0.9 of the action's gap to the best of the five
+  # accelerations, which keeps V and widens the gaps tenfold, so the shield's argmax is less at the mercy of the
+  # critic's error. docs/notes/highway_follow_filter.md.
+  advantage_learning: 0.9
   learning_rate: 0.0005
   buffer_size: 50000
   learning_starts: 1000
