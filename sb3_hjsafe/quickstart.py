@@ -186,7 +186,7 @@ def training_overrides(config: str | Path | None) -> dict[str, Any]:
 
     The compiled encoder (``compile_backbone: true``) is what keeps the main job short, but torch.compile's CPU
     kernels need a C++ compiler. Where none is installed the run trains the same encoder eagerly (the same
-    numbers up to float rounding, slower) and says so, instead of stopping on a fresh machine.
+    training, slower) and says so, instead of stopping on a fresh machine.
     """
     hyperparameters = load_hyperparameters(config_path("hjdqn", config), ENV_ID)
     if hyperparameters.get("compile_backbone") and not cpp_compiler_available():

@@ -1,0 +1,34 @@
+# The quickstart's HJDQN (the Dubins entry of zoo_configs/hjdqn.yml) with its discount annealed to 0.99: 0.95 for
+# the first 3,000 gradient steps, then 0.975, 0.9875, and 0.99 from step 9,000 on (GammaSchedule: 1 - gamma halves
+# every 3,000 steps, capped at 0.99). Measured over three seeds in docs/notes/quickstart_speed.md.
+sb3_hjsafe/DubinsCar-v0:
+  n_timesteps: 60000
+  policy: CnnPolicy
+  backbone: scratch_cnn
+  backbone_kwargs:
+    size: XS
+  finetune: true
+  backbone_lr: 0.0005
+  compile_backbone: true
+  advantage_learning: 0.9
+  policy_kwargs:
+    net_arch: [256, 256]
+    activation_fn: LeakyReLU
+  n_envs: 4
+  env_kwargs:
+    init_box: 3.0
+    init_in_failure: true
+    terminate_on_failure: false
+    max_episode_steps: 100
+  gamma: 0.95
+  gamma_schedule: {start: 0.95, end: 0.99, decay: 0.5, period: 3000}
+  learning_rate: 0.0005
+  buffer_size: 100000
+  learning_starts: 2000
+  batch_size: 64
+  train_freq: 1
+  gradient_steps: 1
+  target_update_interval: 4
+  tau: 0.01
+  exploration_fraction: 0.2
+  exploration_final_eps: 0.1
