@@ -182,3 +182,21 @@ def test_default_buffers_follow_the_observation_space():
     assert isinstance(make(HJDQN, "sb3_hjsafe/DubinsCar-v0").replay_buffer, MarginReplayBuffer)
     model = make(HJDQN, "sb3_hjsafe/DubinsCar-v0", env_kwargs={"proprio": True}, policy="MultiInputPolicy")
     assert isinstance(model.replay_buffer, MarginDictReplayBuffer)
+
+
+def test_advantage_learning_widens_the_action_gaps_on_gymnasiums_cartpole():
+    """On an env the package did not write, with a margin function: the same training, gaps at least 1.5x wider."""
+
+    def margin(obs, info):  # the pole within 0.2 rad of upright
+        return 0.2 - abs(float(obs[2]))
+
+    gaps = {}
+    for alpha in (0.0, 0.9):
+        model = HJDQN("MlpPolicy", gym.make("CartPole-v1"), margin=margin, advantage_learning=alpha, learning_starts=200,
+                      buffer_size=5000, batch_size=32, target_update_interval=200, gamma=0.9,
+                      policy_kwargs={"net_arch": [32, 32]}, seed=0, device="cpu")  # fmt: skip
+        model.learn(3000)
+        with th.no_grad():
+            q = model.q_net(th.as_tensor(model.replay_buffer.observations[:3000, 0])).numpy()
+        gaps[alpha] = float(np.abs(q[:, 1] - q[:, 0]).mean())
+    assert gaps[0.9] > 1.5 * gaps[0.0], gaps
