@@ -54,9 +54,31 @@ def true_q(env: DubinsCarEnv, truth: DubinsBRS, states: np.ndarray) -> np.ndarra
     return np.stack([(1 - GAMMA) * margin + GAMMA * np.minimum(margin, v) for v in successors], axis=1)
 
 
-def batch(env: DubinsCarEnv, truth: DubinsBRS, kind: str, n: int, rng: np.random.Generator) -> tuple[Any, ...]:
+def random_states(env: DubinsCarEnv, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` states ``(x, y, theta)`` drawn uniformly over the arena and the headings, ``(n, 3)``."""
     arena = env.config.arena
-    states = np.stack([rng.uniform(-arena, arena, n), rng.uniform(-arena, arena, n), rng.uniform(-np.pi, np.pi, n)], 1)
+    return np.stack([rng.uniform(-arena, arena, n), rng.uniform(-arena, arena, n), rng.uniform(-np.pi, np.pi, n)], 1)
+
+
+def gap_metrics(true: np.ndarray, predicted: np.ndarray, margin: np.ndarray) -> dict[str, float]:
+    """How well ``predicted`` Q ``(B, 3)`` ranks the turns against ``true``, near the hazards (0 < h < 0.8); the sign
+    counts where the true gap between the left and the right turn is clear (> 0.01)."""
+    near = (margin > 0) & (margin < 0.8)
+    true_gap, predicted_gap = (true[:, 2] - true[:, 0])[near], (predicted[:, 2] - predicted[:, 0])[near]
+    clear = np.abs(true_gap) > 0.01
+    return {
+        "mean_abs_true_gap_near_hazards": float(np.abs(true_gap).mean()),
+        "mean_abs_predicted_gap_near_hazards": float(np.abs(predicted_gap).mean()),
+        "gap_correlation": float(np.corrcoef(true_gap, predicted_gap)[0, 1]),
+        "gap_sign_agreement": float((np.sign(true_gap) == np.sign(predicted_gap))[clear].mean()),
+        "argmax_is_best_turn": float((predicted.argmax(1)[near] == true.argmax(1)[near])[clear].mean()),
+        "states_near_hazards": int(near.sum()),
+        "of_them_with_a_clear_gap": int(clear.sum()),
+    }
+
+
+def batch(env: DubinsCarEnv, truth: DubinsBRS, kind: str, n: int, rng: np.random.Generator) -> tuple[Any, ...]:
+    states = random_states(env, n, rng)
     if kind in ("image", "backbone"):
         inputs = np.stack([env.render_state(*s) for s in states]).transpose(0, 3, 1, 2).astype(np.float32) / 255
     else:
@@ -108,16 +130,9 @@ def probe(
         optimizer.step()
     with th.no_grad():
         predicted = net(test_inputs)
-    near = (test_margin > 0) & (test_margin < 0.8)
-    true_gap = (test_q[:, 2] - test_q[:, 0]).numpy()[near]
-    predicted_gap = (predicted[:, 2] - predicted[:, 0]).numpy()[near]
-    clear = np.abs(true_gap) > 0.01
     return {
         "q_rmse": float(((predicted - test_q) ** 2).mean().sqrt()),
-        "mean_abs_true_gap_near_hazards": float(np.abs(true_gap).mean()),
-        "mean_abs_predicted_gap_near_hazards": float(np.abs(predicted_gap).mean()),
-        "gap_correlation": float(np.corrcoef(true_gap, predicted_gap)[0, 1]),
-        "gap_sign_agreement": float((np.sign(true_gap) == np.sign(predicted_gap))[clear].mean()),
+        **gap_metrics(test_q.numpy(), predicted.numpy(), test_margin),
         "seconds": time.perf_counter() - started,
     }
 
@@ -127,26 +142,10 @@ def critic_gaps(model_path: str, truth: DubinsBRS, n: int = 2000, seed: int = 0)
     from sb3_hjsafe.common.algorithms import load_safety_model
 
     env = DubinsCarEnv()
-    arena = env.config.arena
-    rng = np.random.default_rng(seed)
-    states = np.stack([rng.uniform(-arena, arena, n), rng.uniform(-arena, arena, n), rng.uniform(-np.pi, np.pi, n)], 1)
+    states = random_states(env, n, np.random.default_rng(seed))
     frames = np.stack([env.render_state(*s) for s in states])
-    true = true_q(env, truth, states)
-    margin = env.margin(states[:, 0], states[:, 1])
-    near = (margin > 0) & (margin < 0.8)
-    model = load_safety_model(model_path, device="cpu")
-    predicted = model.q_values(frames).numpy()
-    true_gap, predicted_gap = (true[:, 2] - true[:, 0])[near], (predicted[:, 2] - predicted[:, 0])[near]
-    clear = np.abs(true_gap) > 0.01
-    return {
-        "mean_abs_true_gap_near_hazards": float(np.abs(true_gap).mean()),
-        "mean_abs_predicted_gap_near_hazards": float(np.abs(predicted_gap).mean()),
-        "gap_correlation": float(np.corrcoef(true_gap, predicted_gap)[0, 1]),
-        "gap_sign_agreement": float((np.sign(true_gap) == np.sign(predicted_gap))[clear].mean()),
-        "argmax_is_best_turn": float((predicted.argmax(1)[near] == true.argmax(1)[near])[clear].mean()),
-        "states_near_hazards": int(near.sum()),
-        "of_them_with_a_clear_gap": int(clear.sum()),
-    }
+    predicted = load_safety_model(model_path, device="cpu").q_values(frames).numpy()
+    return gap_metrics(true_q(env, truth, states), predicted, env.margin(states[:, 0], states[:, 1]))
 
 
 def main(steps: int = 3000, backbone: str | None = None, backbone_weights: str | None = None) -> dict:
@@ -175,8 +174,7 @@ if __name__ == "__main__":
         truth = solve_dubins_brs(DubinsCarEnv(), gamma=GAMMA)
         rows = {path: critic_gaps(path, truth) for path in args.critics}
         save(args.name, {"gamma": GAMMA, "critics": rows})
-        for path, row in rows.items():
-            print(f"{path}: " + ", ".join(f"{key} {value:.3f}" for key, value in row.items()))
-        raise SystemExit(0)
-    for name, row in main(args.steps, args.backbone, args.backbone_weights).items():
+    else:
+        rows = main(args.steps, args.backbone, args.backbone_weights)
+    for name, row in rows.items():
         print(f"{name}: " + ", ".join(f"{key} {value:.3f}" for key, value in row.items()))
