@@ -29,6 +29,10 @@ highway-fast-v0:
         stride: 1
   margin: info
   gamma: 0.9
+  # Advantage learning (as on HighwayFollow): each target loses 0.9 of the action's gap to the best of the five
+  # meta-actions, which keeps V and widens the gaps tenfold, so the shield's argmax is less at the mercy of the
+  # critic's error.
+  advantage_learning: 0.9
   learning_rate: 0.0005
   buffer_size: 50000
   learning_starts: 1000
