@@ -25,6 +25,7 @@ extras = {
     "zoo": ["rl-zoo3>=2.4,<3"],
     "data": ["minari[create,hdf5]>=0.5.4", "h5py>=3.10"],
     "dist": ["ray>=2.30"],
+    "adapters": ["peft>=0.13"],  # adapter_rank: low-rank adapters in partially fine-tuned ViTs
 }
 
 setup(

@@ -236,6 +236,72 @@ def test_a_margin_function_is_refused_since_it_would_read_trunk_outputs():
         )
 
 
+# ---------------------------------------------------------------------------------------------- low-rank adapters
+def test_adapters_start_as_the_identity_and_train_in_place_of_the_last_blocks():
+    th.manual_seed(0)
+    backbone = make_backbone("dinov2_cls", **VIT_S).eval()
+    images = th.randint(0, 256, (2, 3, 28, 28), dtype=th.uint8)
+    with th.no_grad():
+        before = backbone(images)
+    backbone.freeze_trunk(2, adapter_rank=4)
+    with th.no_grad():
+        assert th.equal(backbone(images), before)  # B starts at zero
+    trainable = {name for name, p in backbone.named_parameters() if p.requires_grad}
+    adapters = {
+        f"net.blocks.{i}.attn.{layer}.lora_{ab}.default.weight" for i in (10, 11) for layer in ("qkv", "proj") for ab in "AB"
+    }
+    assert trainable == adapters | {"net.norm.weight", "net.norm.bias"}
+    assert backbone.net.blocks[11].attn.qkv.lora_A["default"].weight.shape == (4, backbone.embed_dim)
+
+
+@pytest.mark.parametrize(
+    "name, rank, match",
+    [
+        ("wmr", 4, r"attention projections \['attn.qkv', 'attn.proj'\].*wmr.*finetune_blocks without adapter_rank"),
+        ("dinov2_cls", 0, "adapter_rank must be a positive int.*got 0"),
+        ("dinov2_cls", True, "adapter_rank must be a positive int.*got True"),
+        ("dinov2_cls", 2.0, "adapter_rank must be a positive int.*got 2.0"),
+    ],
+)
+def test_bad_adapters_are_refused_by_name_and_change_nothing(name, rank, match):
+    backbone = make_backbone(name, **(VIT_S if name == "dinov2_cls" else SMALL[name]))
+    with pytest.raises(ValueError, match=match):
+        backbone.freeze_trunk(1, adapter_rank=rank)
+    assert all(p.requires_grad for p in backbone.parameters())
+
+
+def test_hjdqn_with_adapters_trains_only_them_and_loads(tmp_path):
+    model, _ = make(HJDQN, "sb3_hjsafe/DubinsCar-v0", "dinov2_cls", 1, adapter_rank=2)
+    named = dict(model.backbone.named_parameters())
+    before = {k: p.detach().clone() for k, p in named.items()}
+    model.learn(80)
+    assert model._n_updates > 0
+    moved = {k for k, p in named.items() if not th.equal(before[k], p.detach())}
+    # B starts at zero, so A's gradient is zero on the first step; both move afterwards, nothing else of the blocks
+    assert {k for k in moved if "lora_B" in k} == {k for k in named if "lora_B" in k}
+    assert moved <= {k for k in named if "lora_" in k} | {"net.norm.weight", "net.norm.bias"}
+    path = tmp_path / "adapters.zip"
+    model.save(path)
+    loaded = HJDQN.load(path, device="cpu")
+    assert loaded.backbone_spec.adapter_rank == 2 and loaded.adapter_rank == 2
+    assert "rank-2 adapters in the last 1 blocks" in loaded.backbone_spec.describe()
+    assert {k for k, p in loaded.backbone.named_parameters() if p.requires_grad} == {
+        k for k, p in named.items() if p.requires_grad
+    }
+    env = gym.make("sb3_hjsafe/DubinsCar-v0", **ENV)
+    obs = np.stack([env.reset(seed=s)[0] for s in range(5)])
+    actions = np.arange(5) % env.action_space.n
+    assert np.array_equal(model.q_value(obs, actions), loaded.q_value(obs, actions))
+    with pytest.raises(ValueError, match=r"adapter_rank=4 \(saved: 2\)"):
+        HJDQN.load(path, device="cpu", adapter_rank=4)
+
+
+def test_adapter_rank_needs_finetune_blocks():
+    env = make_vec_env("sb3_hjsafe/DubinsCar-v0", n_envs=1, env_kwargs=ENV)
+    with pytest.raises(ValueError, match=r"adapter_rank=4 .*pass finetune=True and finetune_blocks=k"):
+        HJDQN("CnnPolicy", env, backbone="dinov2_cls", backbone_kwargs=VIT_S, finetune=True, adapter_rank=4)
+
+
 # ---------------------------------------------------------------------------------------------- failure classifier
 class GreyDataset:
     """Frames in ``TrajectoryDataset.frames()`` layout: flat grey images, failure where the brightness is low."""
@@ -287,6 +353,37 @@ def test_a_partially_fine_tuned_classifier_trains_only_its_top_and_loads(tmp_pat
     frames = GreyDataset(seed=3).frames()["pixels"]
     np.testing.assert_array_equal(loaded.predict_margin(frames), run.classifier.predict_margin(frames))
     assert [p.requires_grad for p in loaded.backbone.parameters()] == [id(p) in top for p in trained.parameters()]
+
+
+def test_a_classifier_with_adapters_trains_only_them_and_loads(tmp_path):
+    from sb3_hjsafe.classifier import FailureClassifier, train_classifier
+
+    config = {
+        "backbone": "scratch_vit",
+        "backbone_kwargs": SMALL["scratch_vit"],
+        "finetune": True,
+        "finetune_blocks": 1,
+        "adapter_rank": 2,
+        "backbone_lr": 1e-3,
+        "hidden": [32, 16],
+        "batch_size": 32,
+        "n_epochs": 3,
+    }
+    with th.random.fork_rng(devices=[]):
+        th.manual_seed(0)  # the classifier builds its backbone from the config's seed
+        initial = make_backbone("scratch_vit", **SMALL["scratch_vit"]).state_dict()
+    run = train_classifier(GreyDataset(), config, tmp_path, progress_bar=False)
+    trained = dict(run.classifier.backbone.named_parameters())
+    for name, value in trained.items():  # every weight of the block is as built; only its adapters moved
+        if "lora_" not in name and not name.startswith("net.norm."):
+            assert th.equal(value.detach(), initial[name.replace(".base_layer", "")]), name
+    assert any("lora_B" in name and value.abs().sum() > 0 for name, value in trained.items())
+    loaded = FailureClassifier.load(run.path)
+    assert loaded.backbone_spec["adapter_rank"] == 2
+    frames = GreyDataset(seed=3).frames()["pixels"]
+    np.testing.assert_array_equal(loaded.predict_margin(frames), run.classifier.predict_margin(frames))
+    with pytest.raises(ValueError, match="adapter_rank=2 puts adapters in the backbone's last blocks"):
+        train_classifier(GreyDataset(), {**config, "finetune_blocks": None}, tmp_path / "bad", progress_bar=False)
 
 
 def test_the_probe_table_gives_a_partially_fine_tuned_classifier_its_own_row():

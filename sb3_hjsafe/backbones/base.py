@@ -5,7 +5,7 @@ from __future__ import annotations
 import abc
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from typing import cast
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -18,6 +18,9 @@ STACKED_HINT = (
     ": a stack of frames is not one image. Encode each frame (RGB or grayscale) and stack their latents, or keep "
     "the last frame"
 )
+#: where low-rank adapters go: the attention projections of a transformer block, as module names inside it (timm's
+#: ViT blocks, which every registry ViT is)
+ADAPTER_TARGETS = ("attn.qkv", "attn.proj")
 
 
 def check_image_size(cfg: BackboneCfg, image_size: object) -> int:
@@ -240,18 +243,54 @@ class Backbone(nn.Module, abc.ABC):
         k = self.check_trainable_blocks(trainable_blocks)
         return [*list(self.blocks())[self.n_blocks - k :], *self.finish_modules()]
 
-    def freeze_trunk(self, trainable_blocks: int) -> Backbone:
+    def freeze_trunk(self, trainable_blocks: int, adapter_rank: int | None = None) -> Backbone:
         """Freeze everything but the last ``k`` blocks and :meth:`finish_modules` (in place; returns ``self``).
 
         The frozen modules also stay in eval mode (no dropout, no BatchNorm statistics updates); the trained ones
         follow ``train()`` / ``eval()`` as usual.
+
+        With ``adapter_rank``, low-rank adapters (LoRA, Hu et al., 2022, from ``peft``) on the attention projections
+        of the last ``k`` blocks train instead of those blocks' own weights, which freeze too: each ``qkv`` and
+        ``proj`` gains ``B @ A`` of that rank (scaled by 1; ``B`` starts at zero, so the outputs are unchanged until
+        it trains). The final norm still trains, and the trunk before the blocks stays as it was, so its outputs can
+        still be cached. Transformer blocks only; call it once per module.
+
+        :param trainable_blocks: ``k``, the number of last blocks that train.
+        :param adapter_rank: the adapters' rank, a positive int; ``None`` trains the blocks whole.
         """
         top = self.top_modules(trainable_blocks)
+        adapters = None if adapter_rank is None else self._adapter_config(trainable_blocks, adapter_rank)
         self.requires_grad_(False)
+        if adapters is not None:
+            from peft import inject_adapter_in_model
+
+            inject_adapter_in_model(adapters, self)  # leaves only the adapters' weights trainable
+            top = self.finish_modules()
         for module in top:
             module.requires_grad_(True)
         self.trunk_eval(trainable_blocks)
         return self
+
+    def _adapter_config(self, trainable_blocks: int, rank: object) -> Any:
+        """peft's ``LoraConfig`` for the attention projections of the last ``k`` blocks; bad ranks, CNNs refused."""
+        if isinstance(rank, bool) or not isinstance(rank, int) or rank < 1:
+            raise ValueError(f"adapter_rank must be a positive int (the rank of the low-rank adapters), got {rank!r}")
+        blocks = list(self.blocks())[self.n_blocks - trainable_blocks :]
+        names = {id(module): name for name, module in self.named_modules()}
+        targets = [
+            f"{names[id(block)]}.{name}" for block in blocks for name, _ in block.named_modules() if name in ADAPTER_TARGETS
+        ]
+        if len(targets) != len(ADAPTER_TARGETS) * len(blocks):
+            raise ValueError(
+                f"adapter_rank={rank}: low-rank adapters go on the attention projections {list(ADAPTER_TARGETS)} of "
+                f"transformer blocks, which {self.cfg.name}'s blocks do not have. Use a ViT backbone (dinov2_cls, "
+                "dinov2_patch, vc1, scratch_vit), or finetune_blocks without adapter_rank to train the last blocks whole"
+            )
+        try:
+            from peft import LoraConfig
+        except ImportError as error:
+            raise ImportError(f"adapter_rank={rank} needs peft: pip install 'sb3_hjsafe[adapters]'") from error
+        return LoraConfig(r=rank, lora_alpha=rank, lora_dropout=0.0, target_modules=targets)
 
     def trunk_eval(self, trainable_blocks: int) -> None:
         """Put the frozen modules (all but :meth:`top_modules`) in eval mode, leaving the trained ones as they are."""

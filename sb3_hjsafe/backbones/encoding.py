@@ -179,13 +179,15 @@ class LatentEncoder:
     >>> encoder.encode(np.zeros((32, 32, 3), np.uint8)).shape  # one channel-last frame, as an env returns it
     (1, 16)
 
-    :param backbone: the registry backbone; it is frozen (no gradients, eval mode) by the encoder.
+    :param backbone: the registry backbone; a wholly frozen one (``trainable_blocks=0``) is frozen by the encoder (no
+        gradients, eval mode).
     :param raw_space: the raw observation space, channel-first (a uint8 image Box, or a Dict holding ``image_key``).
     :param latent_dtype: ``"float16"`` or ``"float32"`` (:meth:`resolved` measures ``"auto"``).
     :param image_key: key of the image in Dict observations.
     :param proprio_key: key of the proprioception in Dict observations (absent keys are fine: then there is none).
-    :param trainable_blocks: partial fine-tuning: the latent is the output of the frozen trunk before the last
-        ``k`` blocks, which train (they and what follows them are left unfrozen); ``0``: the whole backbone is frozen.
+    :param trainable_blocks: partial fine-tuning: the latent is the output of the trunk before the last ``k``
+        blocks, frozen by :meth:`~sb3_hjsafe.backbones.base.Backbone.freeze_trunk` first; the encoder puts it in eval
+        mode and leaves the parameters' ``requires_grad`` as they are. ``0``: the whole backbone is frozen.
     """
 
     def __init__(
@@ -202,7 +204,10 @@ class LatentEncoder:
         if latent_dtype not in ("float16", "float32"):
             raise ValueError(f"latent_dtype must be 'float16' or 'float32' (resolve 'auto' first), got {latent_dtype!r}")
         if trainable_blocks:
-            self.backbone = backbone.freeze_trunk(trainable_blocks)
+            # which parameters train (the blocks, or adapters in them) is the owner's choice (Backbone.freeze_trunk);
+            # the encoder only needs the trunk in eval mode, and runs it without autograd
+            backbone.trunk_eval(backbone.check_trainable_blocks(trainable_blocks))
+            self.backbone = backbone
         else:
             self.backbone = backbone.requires_grad_(False).eval()
         self.trainable_blocks = trainable_blocks

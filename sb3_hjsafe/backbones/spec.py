@@ -55,6 +55,8 @@ class BackboneSpec(Mapping):
     :param latent_dtype: dtype its cached latents are stored in (frozen HJ backbones; ``None`` elsewhere).
     :param float16_error: the float16 rounding error measured when ``latent_dtype`` was chosen.
     :param finetune_blocks: partial fine-tuning: the number of last blocks that train (``None``: all or none).
+    :param adapter_rank: the rank of the low-rank adapters that train in those blocks instead of their own weights
+        (:meth:`~sb3_hjsafe.backbones.base.Backbone.add_adapters`; ``None``: no adapters).
     """
 
     name: str
@@ -70,6 +72,7 @@ class BackboneSpec(Mapping):
     latent_dtype: str | None = None
     float16_error: dict[str, float] | None = None
     finetune_blocks: int | None = None
+    adapter_rank: int | None = None
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -147,6 +150,8 @@ class BackboneSpec(Mapping):
         mode = "fine-tuned" if self.finetune else "frozen"
         if self.finetune_blocks is not None:
             mode = f"partially fine-tuned (last {self.finetune_blocks} blocks)"
+        if self.adapter_rank is not None:
+            mode = f"partially fine-tuned (rank-{self.adapter_rank} adapters in the last {self.finetune_blocks} blocks)"
         return f"{mode} {self.name} (size {self.size!r}, {self.image_size} px, weights: {self.weights})"
 
     def differences(self, other: Mapping[str, Any], weights: bool, fields: tuple[str, ...] = IDENTITY_FIELDS) -> list[str]:

@@ -31,6 +31,8 @@ class ClassifierConfig:
         ``scratch_vit`` fine-tuned at ``backbone_lr = learning_rate`` is the paper's Scratch.
     :param finetune_blocks: with ``finetune``, train only the backbone's last ``k`` blocks (transformer blocks of a
         ViT, stages of a CNN); the frozen trunk's outputs of every frame are computed once, before the first epoch.
+    :param adapter_rank: with ``finetune_blocks``, train low-rank adapters of this rank on the attention projections
+        of those blocks instead of the blocks (ViT backbones; needs ``peft``).
     :param use_proprio: read the dataset's proprioception besides the image: ``True``, ``False`` (the paper on
         Dubins, where the state can be read off the image) or ``"auto"`` (when the dataset has it).
     :param pool: ``"flatten"`` or ``"mean"`` over tokens.
@@ -58,6 +60,7 @@ class ClassifierConfig:
     backbone_kwargs: dict[str, Any] = field(default_factory=dict)
     finetune: bool = False
     finetune_blocks: int | None = None
+    adapter_rank: int | None = None
     use_proprio: bool | str = "auto"
     pool: str = "flatten"
     proprio_dim: int = 16
@@ -88,6 +91,13 @@ class ClassifierConfig:
             if not self.finetune:
                 raise ValueError(
                     f"finetune_blocks={self.finetune_blocks} trains the backbone's last blocks: set finetune: true"
+                )
+        if self.adapter_rank is not None:
+            _check_count("adapter_rank", self.adapter_rank)
+            if self.finetune_blocks is None:
+                raise ValueError(
+                    f"adapter_rank={self.adapter_rank} puts adapters in the backbone's last blocks: set finetune: true "
+                    "and finetune_blocks: k (the number of last blocks that get them)"
                 )
         if self.use_proprio not in (True, False, "auto"):
             raise ValueError(f"use_proprio must be true, false or 'auto', got {self.use_proprio!r}")

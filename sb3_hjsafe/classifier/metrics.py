@@ -186,10 +186,13 @@ def _cell(value: float | None, best: bool) -> str:
 
 def backbone_label(result: Mapping[str, Any]) -> str:
     """A result's backbone as tables and figures name it: with its size and image size where its options give them,
-    ``(last 2 blocks)`` when partially fine-tuned, and ``+ proprio`` when the classifier read proprioception too.
+    ``(last 2 blocks)`` when partially fine-tuned (``(rank-8 adapters, last 2 blocks)`` with adapters), and
+    ``+ proprio`` when the classifier read proprioception too.
 
     >>> backbone_label({"backbone": "dinov2_cls", "finetune": True, "finetune_blocks": 2})
     'dinov2_cls (last 2 blocks)'
+    >>> backbone_label({"backbone": "dinov2_cls", "finetune": True, "finetune_blocks": 2, "adapter_rank": 8})
+    'dinov2_cls (rank-8 adapters, last 2 blocks)'
     >>> backbone_label({"backbone": "scratch_cnn", "backbone_kwargs": {"size": "XS", "image_size": 64}})
     'scratch_cnn XS 64 px'
     >>> backbone_label({"backbone": "scratch_cnn", "backbone_kwargs": {"size": "XS"}, "use_proprio": True})
@@ -198,8 +201,9 @@ def backbone_label(result: Mapping[str, Any]) -> str:
     options = result.get("backbone_kwargs") or {}
     details = [str(options["size"])] if "size" in options else []
     details += [f"{options['image_size']} px"] if "image_size" in options else []
-    blocks = result.get("finetune_blocks")
-    label = " ".join([str(result["backbone"]), *details]) + (f" (last {blocks} blocks)" if blocks else "")
+    blocks, rank = result.get("finetune_blocks"), result.get("adapter_rank")
+    adapters = f"rank-{rank} adapters, " if rank else ""
+    label = " ".join([str(result["backbone"]), *details]) + (f" ({adapters}last {blocks} blocks)" if blocks else "")
     return label + (" + proprio" if result.get("use_proprio") else "")
 
 

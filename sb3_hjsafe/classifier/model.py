@@ -53,6 +53,7 @@ OPTION_NAMES = (
     "proprio_size",
     "finetune",
     "finetune_blocks",
+    "adapter_rank",
     "pool",
     "proprio_dim",
     "proprio_hidden",
@@ -80,6 +81,8 @@ class FailureClassifier(nn.Module):
         autograd).
     :param finetune_blocks: with ``finetune=True``, train only the backbone's last ``k`` blocks (and what follows
         them); the trunk before them is frozen, and training runs it once per frame (see the trainer).
+    :param adapter_rank: with ``finetune_blocks``, low-rank adapters of this rank on the attention projections of
+        those blocks train instead of the blocks (:meth:`~sb3_hjsafe.backbones.base.Backbone.freeze_trunk`).
     :param backbone_kwargs: the ``make_backbone`` arguments the backbone was built with (other than its name),
         recorded in its spec.
     :param backbone_weights: description of the backbone's weights for its spec (default: from
@@ -101,6 +104,7 @@ class FailureClassifier(nn.Module):
         proprio_size: int | None = None,
         finetune: bool = False,
         finetune_blocks: int | None = None,
+        adapter_rank: int | None = None,
         backbone_kwargs: Mapping[str, Any] | None = None,
         backbone_weights: str | None = None,
         pool: str = "flatten",
@@ -120,6 +124,8 @@ class FailureClassifier(nn.Module):
             if not finetune:
                 raise ValueError(f"finetune_blocks={finetune_blocks!r} trains the backbone's last blocks: set finetune=True")
             backbone.check_trainable_blocks(finetune_blocks)
+        if adapter_rank is not None and finetune_blocks is None:
+            raise ValueError(f"adapter_rank={adapter_rank!r} puts adapters in the backbone's last blocks: set finetune_blocks")
         if backbone.embed_dim is None:
             raise ValueError(f"backbone {backbone.cfg.name} does not know its embedding size (embed_dim=None)")
         if proprio_size is not None and (
@@ -133,6 +139,7 @@ class FailureClassifier(nn.Module):
             "proprio_size": proprio_size,
             "finetune": finetune,
             "finetune_blocks": finetune_blocks,
+            "adapter_rank": adapter_rank,
             "pool": pool,
             "proprio_dim": proprio_dim,
             "proprio_hidden": proprio_hidden,
@@ -161,13 +168,13 @@ class FailureClassifier(nn.Module):
         )
         backbone.requires_grad_(finetune)
         if finetune_blocks is not None:
-            backbone.freeze_trunk(finetune_blocks)
+            backbone.freeze_trunk(finetune_blocks, adapter_rank)
         elif not finetune:
             backbone.eval()
         if backbone_kwargs is None and backbone_weights is None:
             backbone_weights = "those of the module passed in (saved with the classifier)"
         self._spec = BackboneSpec.of(backbone, backbone_kwargs, finetune, backbone_weights).replace(
-            finetune_blocks=finetune_blocks
+            finetune_blocks=finetune_blocks, adapter_rank=adapter_rank
         )
         #: a frozen backbone's raw -> latent boundary, the one the HJ models use (``None`` when fine-tuning)
         self.latent_encoder = None if finetune else LatentEncoder(backbone, self.raw_space, "float32", image_key, proprio_key)

@@ -198,6 +198,7 @@ def build_classifier(
             proprio_size=proprio_size,
             finetune=config.finetune,
             finetune_blocks=config.finetune_blocks,
+            adapter_rank=config.adapter_rank,
             backbone_kwargs=config.backbone_kwargs or {"resize": backbone.resize},
             backbone_weights=weights,
             pool=config.pool,
@@ -484,6 +485,7 @@ def _final_metrics(
         "backbone_kwargs": dict(cfg.backbone_kwargs),  # (written with to_jsonable for numpy values)
         "finetune": cfg.finetune,
         "finetune_blocks": cfg.finetune_blocks,
+        "adapter_rank": cfg.adapter_rank,
         "use_proprio": frames.proprio is not None,  # as resolved from "auto"
         **metrics,
         "split": "validation episodes",

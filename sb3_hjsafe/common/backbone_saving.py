@@ -132,8 +132,8 @@ class BackboneSaving:
     ) -> SelfBackboneSaving:
         """SB3's ``load``; the backbone is rebuilt from the saved spec and weights, with no download.
 
-        ``backbone`` / ``backbone_kwargs`` / ``finetune`` / ``finetune_blocks`` may be passed to assert what the file
-        must hold: a saved model keeps the backbone it was trained with, so another one is refused.
+        ``backbone`` / ``backbone_kwargs`` / ``finetune`` / ``finetune_blocks`` / ``adapter_rank`` may be passed to
+        assert what the file must hold: a saved model keeps the backbone it was trained with, so another one is refused.
 
         :param path: the saved model (path or file-like).
         :param env: the environment to run it on (raw observations); ``None`` to only predict.
@@ -144,7 +144,9 @@ class BackboneSaving:
         :param kwargs: attributes to set on the loaded model.
         """
         requested = {
-            key: kwargs.pop(key) for key in ("backbone", "backbone_kwargs", "finetune", "finetune_blocks") if key in kwargs
+            key: kwargs.pop(key)
+            for key in ("backbone", "backbone_kwargs", "finetune", "finetune_blocks", "adapter_rank")
+            if key in kwargs
         }
         try:
             model = super().load(  # type: ignore[misc]
@@ -177,6 +179,7 @@ class BackboneSaving:
             "image_size": kwargs.get("image_size"),
             "finetune": requested.get("finetune"),
             "finetune_blocks": requested.get("finetune_blocks"),
+            "adapter_rank": requested.get("adapter_rank"),
         }
         clashes = [
             f"{key}={value!r} (saved: {spec[key]!r})"

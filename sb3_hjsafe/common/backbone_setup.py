@@ -20,7 +20,9 @@
   :class:`~sb3_hjsafe.backbones.encoding.LatentEncoder` with ``trainable_blocks=k``, float16 where lossless), and
   the replay buffer stores it; the networks' :class:`~sb3_hjsafe.backbones.LatentExtractor` run the trained
   blocks on it, so a gradient step runs only the top. The trained blocks learn at ``backbone_lr`` and are
-  saved as a fine-tuned backbone's are (the whole module, once, in the policy's state dict).
+  saved as a fine-tuned backbone's are (the whole module, once, in the policy's state dict). With
+  ``adapter_rank=r``, low-rank adapters of rank ``r`` on the attention projections of those blocks train instead
+  of the blocks' own weights (:meth:`~sb3_hjsafe.backbones.base.Backbone.freeze_trunk`; ViTs, needs ``peft``).
 * **fine-tuned** (``finetune=True``): the networks' extractors are
   :class:`~sb3_hjsafe.backbones.BackboneExtractor` around the shared module, the replay buffer keeps the uint8
   images, and the backbone trains through the critic loss only, in its own optimizer parameter group with
@@ -96,6 +98,7 @@ class BackboneMixin(BackboneSaving):
         latent_dtype: str,
         finetune_blocks: int | None = None,
         compile_backbone: bool = False,
+        adapter_rank: int | None = None,
     ) -> None:
         if not isinstance(finetune, bool):
             raise TypeError(f"finetune must be True or False, got {type(finetune).__name__} {finetune!r}")
@@ -110,11 +113,7 @@ class BackboneMixin(BackboneSaving):
             )
         if compile_backbone:
             _check_cpp_compiler()
-        if finetune_blocks is not None and not finetune:
-            raise ValueError(
-                f"finetune_blocks={finetune_blocks!r} trains the backbone's last blocks: pass finetune=True with it "
-                "(finetune=False freezes the whole backbone)"
-            )
+        _check_partial_options(finetune, finetune_blocks, adapter_rank)
         if isinstance(backbone_lr, bool) or not (isinstance(backbone_lr, int | float) and math.isfinite(backbone_lr)):
             raise TypeError(f"backbone_lr must be a positive finite number, got {backbone_lr!r}")
         if backbone_lr <= 0:
@@ -124,6 +123,8 @@ class BackboneMixin(BackboneSaving):
         self.finetune = finetune
         #: partial fine-tuning: the number of last blocks that train (``None``: all of a fine-tuned backbone)
         self.finetune_blocks = finetune_blocks
+        #: the rank of the low-rank adapters that train in those blocks instead of them (``None``: no adapters)
+        self.adapter_rank = adapter_rank
         self.backbone_lr = float(backbone_lr)
         self.latent_dtype = latent_dtype
         #: compile the fine-tuned backbone at the first gradient step (:meth:`_compile_backbone_for_training`)
@@ -163,9 +164,11 @@ class BackboneMixin(BackboneSaving):
             raise TypeError(f"backbone must be a registry name, a Backbone module or None, got {type(backbone).__name__}")
         spec = BackboneSpec.of(module, kwargs, finetune, weights)  # also refuses a module that is not a Backbone
         self.backbone = cast("Backbone", module)
-        self.backbone_spec = self._freeze_as_asked(self.backbone, spec, finetune_blocks)
+        self.backbone_spec = self._freeze_as_asked(self.backbone, spec, finetune_blocks, adapter_rank)
 
-    def _freeze_as_asked(self, module: Backbone, spec: BackboneSpec, finetune_blocks: int | None) -> BackboneSpec:
+    def _freeze_as_asked(
+        self, module: Backbone, spec: BackboneSpec, finetune_blocks: int | None, adapter_rank: int | None
+    ) -> BackboneSpec:
         """Freeze all, none or the trunk of a new model's backbone; warn where frozen weights are random."""
         from sb3_hjsafe.backbones.spec import RANDOM_WEIGHTS
 
@@ -174,8 +177,8 @@ class BackboneMixin(BackboneSaving):
             raise ValueError("finetune=True, but the backbone module passed in is frozen (requires_grad_(False))")
         if finetune_blocks is not None:
             module.check_trainable_blocks(finetune_blocks)
-            module.freeze_trunk(finetune_blocks)
-            spec = spec.replace(finetune_blocks=finetune_blocks)
+            module.freeze_trunk(finetune_blocks, adapter_rank)
+            spec = spec.replace(finetune_blocks=finetune_blocks, adapter_rank=adapter_rank)
         elif not finetune:
             module.requires_grad_(False)
             module.eval()
@@ -261,7 +264,7 @@ class BackboneMixin(BackboneSaving):
         if backbone is None:  # loading: the saved file supplies the weights, nothing is fetched
             backbone = spec.build()
             if blocks:
-                backbone.freeze_trunk(blocks)
+                backbone.freeze_trunk(blocks, spec.adapter_rank)
             else:
                 backbone.requires_grad_(self.finetune).train(self.finetune)
             self.backbone = backbone
@@ -425,6 +428,20 @@ class BackboneMixin(BackboneSaving):
 def cpp_compiler_available() -> bool:
     """Whether a C++ compiler is on PATH, which torch.compile's CPU backend (inductor) needs for its kernels."""
     return any(shutil.which(name) for name in ("c++", "g++", "clang++"))
+
+
+def _check_partial_options(finetune: bool, finetune_blocks: int | None, adapter_rank: int | None) -> None:
+    """Refuse partial fine-tuning options given without the one they need, by name."""
+    if finetune_blocks is not None and not finetune:
+        raise ValueError(
+            f"finetune_blocks={finetune_blocks!r} trains the backbone's last blocks: pass finetune=True with it "
+            "(finetune=False freezes the whole backbone)"
+        )
+    if adapter_rank is not None and finetune_blocks is None:
+        raise ValueError(
+            f"adapter_rank={adapter_rank!r} puts low-rank adapters in the backbone's last blocks: pass "
+            "finetune=True and finetune_blocks=k with it (the number of last blocks that get adapters)"
+        )
 
 
 def _check_cpp_compiler() -> None:

@@ -66,6 +66,9 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
     :param finetune_blocks: with ``finetune=True``, train only the backbone's last ``k`` blocks (transformer blocks of
         a ViT, stages of a CNN) and what follows them; the frozen trunk's outputs are cached in the replay buffer,
         so a gradient step runs only the trained blocks. ``None`` trains the whole backbone.
+    :param adapter_rank: with ``finetune_blocks``, train low-rank adapters (LoRA) of this rank on the attention
+        projections of those blocks instead of the blocks themselves (ViT backbones; needs ``peft``). ``None``: no
+        adapters.
     :param backbone_kwargs: arguments of :func:`~sb3_hjsafe.backbones.make_backbone` (``size``, ``image_size``,
         ``pretrained``, ``weights``, ...).
     :param backbone_lr: learning rate of a fine-tuned backbone (the heads use ``learning_rate``); it follows the
@@ -102,12 +105,15 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         backbone_lr: float = 1e-6,
         latent_dtype: str = "auto",
         compile_backbone: bool = False,
+        adapter_rank: int | None = None,
         advantage_learning: float = 0.0,
         **kwargs: Any,
     ) -> None:
         self.advantage_learning = check_advantage_learning(advantage_learning)
         self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale, random_shift)
-        self._init_backbone(backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype, finetune_blocks, compile_backbone)
+        self._init_backbone(
+            backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype, finetune_blocks, compile_backbone, adapter_rank
+        )
         super().__init__(policy, env, **kwargs)
 
     def _setup_model(self) -> None:
