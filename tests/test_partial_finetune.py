@@ -396,3 +396,56 @@ def test_the_probe_table_gives_a_partially_fine_tuned_classifier_its_own_row():
         ]
     )
     assert "| dinov2_cls | **0.900** | - |" in table and "| dinov2_cls (last 2 blocks) | 0.800 | - |" in table
+
+
+class AngleMargin(gym.Wrapper):
+    """``info["margin"]`` for gymnasium's Pendulum: how far the pole is from hanging within 30 degrees of the bottom."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return obs, self._with_margin(info)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, self._with_margin(info)
+
+    def _with_margin(self, info):
+        theta = float(self.unwrapped.state[0])  # 0 upright, pi hanging
+        return {**info, "margin": abs(np.arctan2(np.sin(theta), np.cos(theta))) - np.pi + np.pi / 6}
+
+
+def test_hjddpg_with_adapters_on_gymnasiums_pendulum_frames(tmp_path):
+    """An env the package did not write: gymnasium's Pendulum seen through its own renderer, resized by gymnasium."""
+
+    def pendulum_frames():
+        env = gym.make("Pendulum-v1", render_mode="rgb_array", max_episode_steps=40)
+        env = gym.wrappers.AddRenderObservation(AngleMargin(env), render_only=True)
+        return gym.wrappers.ResizeObservation(env, (28, 28))
+
+    env = make_vec_env(pendulum_frames, n_envs=1, seed=0)
+    model = HJDDPG(
+        "CnnPolicy",
+        env,
+        buffer_size=200,
+        learning_starts=32,
+        batch_size=16,
+        policy_kwargs={"net_arch": [16]},
+        seed=0,
+        device="cpu",
+        backbone="dinov2_cls",
+        backbone_kwargs=VIT_S,
+        finetune=True,
+        finetune_blocks=1,
+        adapter_rank=2,
+        backbone_lr=1e-3,
+    )
+    base = {k: p.detach().clone() for k, p in model.backbone.named_parameters() if "lora_" not in k}
+    model.learn(60)
+    assert model._n_updates > 0
+    named = dict(model.backbone.named_parameters())
+    assert all(th.equal(value, named[k]) for k, value in base.items() if not k.startswith("net.norm."))
+    assert all(named[k].abs().sum() > 0 for k in named if "lora_B" in k)
+    model.save(tmp_path / "pendulum.zip")
+    loaded = HJDDPG.load(tmp_path / "pendulum.zip", device="cpu")
+    obs = env.reset()
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
