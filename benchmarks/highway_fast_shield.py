@@ -7,7 +7,8 @@ The evaluation env gives both their own keys of one Dict observation (``kinemati
 the critic); tau is chosen on 20 validation seeds (20000-20019) as the one with the fewest crashes that keeps 90%
 of the agent's return; then the agent alone and shielded drive the 50 test seeds 10000-10049 (crashes end the
 episode, as highway-env has it). The summary gives crashes per episode, the share kept, mean speed and its share,
-per critic and as mean and spread over critics. Results: ``results/highway_fast_shield.json``.
+per critic and as mean and spread over critics. Results: ``results/highway_fast_shield.json`` (``--results`` names
+another file).
 
     python -m rl_zoo3.train --algo dqn --env highway-fast-v0 --gym-packages highway_env \\
         -conf zoo_configs/nominal/dqn.yml -f runs/agents --seed 0
@@ -124,7 +125,9 @@ def evaluate_critic(run: Path, agent: Any, n_episodes: int, n_validation: int) -
     }
 
 
-def main(agent_path: Path, algo: str, runs: list[Path], n_episodes: int, n_validation: int) -> dict[str, Any]:
+def main(
+    agent_path: Path, algo: str, runs: list[Path], n_episodes: int, n_validation: int, name: str = "highway_fast_shield"
+) -> dict[str, Any]:
     import importlib
 
     th.set_num_threads(1)
@@ -145,7 +148,7 @@ def main(agent_path: Path, algo: str, runs: list[Path], n_episodes: int, n_valid
     summary["crashes_shielded"] = spread([r["shielded"]["violations_per_episode"] for r in results])
     summary["interventions_per_episode"] = spread([r["shielded"]["interventions_per_episode"] for r in results])
     record = {"agent": str(agent_path), "algo": algo, "summary": summary, "runs": results}
-    save("highway_fast_shield", record)
+    save(name, record)
     return summary
 
 
@@ -156,6 +159,8 @@ if __name__ == "__main__":
     parser.add_argument("--algo", default="dqn", choices=sorted(NOMINAL_ALGOS), help="the agent's algorithm")
     parser.add_argument("--episodes", type=int, default=N_EPISODES, help="test episodes per critic")
     parser.add_argument("--validation-episodes", type=int, default=N_VALIDATION, help="episodes that choose tau")
+    parser.add_argument("--results", default="highway_fast_shield", help="name of the results file in results/")
     args = parser.parse_args()
-    for key, value in main(args.agent, args.algo, args.runs, args.episodes, args.validation_episodes).items():
+    summary = main(args.agent, args.algo, args.runs, args.episodes, args.validation_episodes, args.results)
+    for key, value in summary.items():
         print(key, value)
