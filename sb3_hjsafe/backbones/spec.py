@@ -56,7 +56,7 @@ class BackboneSpec(Mapping):
     :param float16_error: the float16 rounding error measured when ``latent_dtype`` was chosen.
     :param finetune_blocks: partial fine-tuning: the number of last blocks that train (``None``: all or none).
     :param adapter_rank: the rank of the low-rank adapters that train in those blocks instead of their own weights
-        (:meth:`~sb3_hjsafe.backbones.base.Backbone.add_adapters`; ``None``: no adapters).
+        (:meth:`~sb3_hjsafe.backbones.base.Backbone.freeze_trunk`; ``None``: no adapters).
     """
 
     name: str
