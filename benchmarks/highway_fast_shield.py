@@ -5,10 +5,10 @@ kinematics and knows nothing of this package. Each critic is an HJDQN run of
 ``zoo_configs/highway/hjdqn_highway_fast.yml`` (64 px frames, three-frame greyscale history, ``HighwayMargin``).
 The evaluation env gives both their own keys of one Dict observation (``kinematics`` for the agent, ``image`` for
 the critic); tau is chosen on 20 validation seeds (20000-20019) as the one with the fewest crashes that keeps 90%
-of the agent's return; then the agent alone and shielded drive the 50 test seeds 10000-10049 (crashes end the
-episode, as highway-env has it). The summary gives crashes per episode, the share kept, mean speed and its share,
-per critic and as mean and spread over critics. Results: ``results/highway_fast_shield.json`` (``--results`` names
-another file).
+of the agent's mean speed (the bar the test seeds are judged by); then the agent alone and shielded drive the 50
+test seeds 10000-10049 (crashes end the episode, as highway-env has it). The summary gives crashes per episode,
+the share kept, mean speed and its share, per critic and as mean and spread over critics. Results:
+``results/highway_fast_shield.json`` (``--results`` names another file).
 
     python -m rl_zoo3.train --algo dqn --env highway-fast-v0 --gym-packages highway_env \\
         -conf zoo_configs/nominal/dqn.yml -f runs/agents --seed 0
@@ -39,8 +39,11 @@ from sb3_hjsafe.wrappers import GreyscaleHistory
 from sb3_hjsafe.wrappers.highway import HighwayMargin
 
 ENV_ID = "highway-fast-v0"
-#: the switching margins tried, in metres of margin
-TAU_CANDIDATES = (0.0, 2.0, 4.0, 8.0, 12.0, 16.0, 20.0)
+#: the switching margins tried, in metres of margin; below 0 for critics trained with advantage learning, whose
+#: Q(s, a) of every action but the best lies below V(s)
+TAU_CANDIDATES = (-8.0, -4.0, -2.0, 0.0, 2.0, 4.0, 8.0, 12.0, 16.0, 20.0)
+#: the share of the agent's mean speed on the validation seeds that a tau must keep (the bar on the test seeds)
+SPEED_KEPT = 0.9
 VALIDATION_SEED = 20_000
 N_VALIDATION = 20
 N_EPISODES = 50
@@ -93,11 +96,29 @@ def mean_speed(log: SpeedLog) -> float:
     return float(np.mean([speed for episode in log.episodes for speed in episode]))
 
 
+def choose_tau(rows: list[dict[str, Any]], log: SpeedLog, n_validation: int) -> float:
+    """The fewest crashes among the taus that keep :data:`SPEED_KEPT` of the agent's validation speed.
+
+    ``select_tau`` drove the agent alone, then each candidate in increasing order, ``n_validation`` episodes each,
+    on the one env of ``log``; each row gains its mean speed and its share of the agent's. Ties go to the smaller
+    tau; where none keeps the speed, the smallest tau is chosen.
+    """
+    if len(log.episodes) != n_validation * (1 + len(rows)):
+        raise RuntimeError(f"{len(log.episodes)} validation episodes logged, expected {n_validation} x {1 + len(rows)}")
+    chunks = [log.episodes[i * n_validation : (i + 1) * n_validation] for i in range(1 + len(rows))]
+    speeds = [float(np.mean([speed for episode in chunk for speed in episode])) for chunk in chunks]
+    for row, speed in zip(rows, speeds[1:], strict=True):
+        row["mean_speed"], row["speed_kept"] = speed, speed / speeds[0]
+    admissible = [row for row in rows if row["speed_kept"] >= SPEED_KEPT]
+    chosen = min(admissible, key=lambda row: (row["violations_per_episode"], row["tau"])) if admissible else rows[0]
+    return float(chosen["tau"])
+
+
 def evaluate_critic(run: Path, agent: Any, n_episodes: int, n_validation: int) -> dict[str, Any]:
     critic = load_safety_model(run / "model.zip", device="cpu")
     logs: list[SpeedLog] = []
     make_env = env_factory(run, logs)
-    tau, validation = select_tau(
+    _, validation = select_tau(
         make_env,
         lambda env: agent,
         critic,
@@ -107,6 +128,7 @@ def evaluate_critic(run: Path, agent: Any, n_episodes: int, n_validation: int) -
         max_steps=1000,
         **KEYS,
     )
+    tau = choose_tau(validation, logs[0], n_validation)
     logs.clear()
     report = compare_with_and_without_shield(
         make_env, lambda env: agent, critic, tau=tau, n_episodes=n_episodes, seed=TEST_SEED, max_steps=1000, **KEYS
@@ -138,6 +160,7 @@ def main(
         "episodes": n_episodes,
         "validation_episodes": n_validation,
         "tau_candidates": list(TAU_CANDIDATES),
+        "tau_keeps": f"{SPEED_KEPT:.0%} of the agent's mean speed",
     }
     results = [
         cached_evaluation(run / CACHE, protocol, lambda run=run: evaluate_critic(run, agent, n_episodes, n_validation))
