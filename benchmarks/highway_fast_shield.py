@@ -148,7 +148,12 @@ def evaluate_critic(run: Path, agent: Any, n_episodes: int, n_validation: int) -
 
 
 def main(
-    agent_path: Path, algo: str, runs: list[Path], n_episodes: int, n_validation: int, name: str = "highway_fast_shield"
+    agent_path: Path,
+    algo: str,
+    runs: list[Path],
+    n_episodes: int,
+    n_validation: int,
+    results_name: str = "highway_fast_shield",
 ) -> dict[str, Any]:
     import importlib
 
@@ -171,7 +176,7 @@ def main(
     summary["crashes_shielded"] = spread([r["shielded"]["violations_per_episode"] for r in results])
     summary["interventions_per_episode"] = spread([r["shielded"]["interventions_per_episode"] for r in results])
     record = {"agent": str(agent_path), "algo": algo, "summary": summary, "runs": results}
-    save(name, record)
+    save(results_name, record)
     return summary
 
 
