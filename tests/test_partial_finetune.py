@@ -325,23 +325,31 @@ class GreyDataset:
         return self._frames
 
 
-def test_a_partially_fine_tuned_classifier_trains_only_its_top_and_loads(tmp_path):
-    from sb3_hjsafe.classifier import FailureClassifier, train_classifier
+def train_partial_classifier(backbone, folder, **options):
+    """A classifier on ``backbone`` with its last block trained, on :class:`GreyDataset`; and the weights as built."""
+    from sb3_hjsafe.classifier import train_classifier
 
     config = {
-        "backbone": "scratch_cnn",
-        "backbone_kwargs": SMALL["scratch_cnn"],
+        "backbone": backbone,
+        "backbone_kwargs": SMALL[backbone],
         "finetune": True,
         "finetune_blocks": 1,
         "backbone_lr": 1e-3,
         "hidden": [32, 16],
         "batch_size": 32,
         "n_epochs": 6,
+        **options,
     }
     with th.random.fork_rng(devices=[]):
         th.manual_seed(0)  # the classifier builds its backbone from the config's seed
-        initial = make_backbone("scratch_cnn", **SMALL["scratch_cnn"]).state_dict()
-    run = train_classifier(GreyDataset(), config, tmp_path, progress_bar=False)
+        initial = make_backbone(backbone, **SMALL[backbone]).state_dict()
+    return train_classifier(GreyDataset(), config, folder, progress_bar=False), initial
+
+
+def test_a_partially_fine_tuned_classifier_trains_only_its_top_and_loads(tmp_path):
+    from sb3_hjsafe.classifier import FailureClassifier
+
+    run, initial = train_partial_classifier("scratch_cnn", tmp_path)
     assert run.metrics["failure_accuracy"] == 1.0 and run.metrics["non_failure_accuracy"] == 1.0
     trained = run.classifier.backbone
     top = {id(p) for module in trained.top_modules(1) for p in module.parameters()}
@@ -356,23 +364,9 @@ def test_a_partially_fine_tuned_classifier_trains_only_its_top_and_loads(tmp_pat
 
 
 def test_a_classifier_with_adapters_trains_only_them_and_loads(tmp_path):
-    from sb3_hjsafe.classifier import FailureClassifier, train_classifier
+    from sb3_hjsafe.classifier import FailureClassifier
 
-    config = {
-        "backbone": "scratch_vit",
-        "backbone_kwargs": SMALL["scratch_vit"],
-        "finetune": True,
-        "finetune_blocks": 1,
-        "adapter_rank": 2,
-        "backbone_lr": 1e-3,
-        "hidden": [32, 16],
-        "batch_size": 32,
-        "n_epochs": 3,
-    }
-    with th.random.fork_rng(devices=[]):
-        th.manual_seed(0)  # the classifier builds its backbone from the config's seed
-        initial = make_backbone("scratch_vit", **SMALL["scratch_vit"]).state_dict()
-    run = train_classifier(GreyDataset(), config, tmp_path, progress_bar=False)
+    run, initial = train_partial_classifier("scratch_vit", tmp_path, adapter_rank=2, n_epochs=3)
     trained = dict(run.classifier.backbone.named_parameters())
     for name, value in trained.items():  # every weight of the block is as built; only its adapters moved
         if "lora_" not in name and not name.startswith("net.norm."):
@@ -383,7 +377,7 @@ def test_a_classifier_with_adapters_trains_only_them_and_loads(tmp_path):
     frames = GreyDataset(seed=3).frames()["pixels"]
     np.testing.assert_array_equal(loaded.predict_margin(frames), run.classifier.predict_margin(frames))
     with pytest.raises(ValueError, match="adapter_rank=2 puts adapters in the backbone's last blocks"):
-        train_classifier(GreyDataset(), {**config, "finetune_blocks": None}, tmp_path / "bad", progress_bar=False)
+        train_partial_classifier("scratch_vit", tmp_path / "bad", adapter_rank=2, finetune_blocks=None)
 
 
 def test_the_probe_table_gives_a_partially_fine_tuned_classifier_its_own_row():
