@@ -129,6 +129,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--mode", default="critic", help="switching rule: 'critic' or 'lookahead' (needs --world-model)")
     ev.add_argument("--world-model", default=None, help="trained world model folder (mode 'lookahead')")
+    ev.add_argument(
+        "--rescale-gaps",
+        action="store_true",
+        help="undo the widened gaps of a critic trained with advantage learning before the switch (critic mode)",
+    )
     ev.add_argument("--episodes", type=int, default=50)
     ev.add_argument("--seed", type=int, default=10_000)
     ev.add_argument(
@@ -170,6 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sh.add_argument("--world-model", default=None, help="trained world model folder (lookahead; a bundle has its own)")
     sh.add_argument(
+        "--rescale-gaps",
+        action="store_true",
+        help="undo the widened gaps of a critic trained with advantage learning before the switch (critic mode; "
+        "a bundle saved with it keeps it)",
+    )
+    sh.add_argument(
         "--backend",
         choices=("torch", "onnxruntime", "onnxruntime_int8", "auto"),
         default="torch",
@@ -203,6 +214,12 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--tau", type=float, default=None, help="switching margin stored in the graph (required with a zip)")
     ex.add_argument("--mode", choices=("critic", "lookahead"), default=None, help="switching rule (see shield --mode)")
     ex.add_argument("--world-model", default=None, help="trained world model folder (lookahead; a bundle has its own)")
+    ex.add_argument(
+        "--rescale-gaps",
+        action="store_true",
+        help="undo the widened gaps of a critic trained with advantage learning before the switch (critic mode; "
+        "a bundle saved with it keeps it)",
+    )
     ex.add_argument("--int8", action="store_true", help="int8 weights (onnxruntime dynamic quantization)")
     ex.add_argument("--output", required=True, help="the .onnx file to write")
 
@@ -459,6 +476,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             world_model=world_model,
             success_tolerance=args.tau_tolerance,
             criterion=args.tau_criterion,
+            rescale_gaps=args.rescale_gaps,
             **keys,
         )
     report = compare_with_and_without_shield(
@@ -471,12 +489,14 @@ def _evaluate(args: argparse.Namespace) -> int:
         seed=args.seed,
         max_steps=args.max_steps,
         world_model=world_model,
+        rescale_gaps=args.rescale_gaps,
         **keys,
     )
     report["tau_validation"] = validation
     report["starts"] = starts
     output = Path(args.output) if args.output else Path(args.model).parent
     name = "evaluation" if args.mode == "critic" else f"evaluation_{args.mode}"
+    name += "_rescaled" if args.rescale_gaps else ""
     write_json_atomic(output / f"{name}.json", report)
     table = markdown_table(report)
     write_text_atomic(output / f"{name}.md", table)
@@ -507,8 +527,9 @@ def _keys(values: list[str] | None) -> str | list[str] | None:
     return values[0] if values is not None and len(values) == 1 else values
 
 
-def _shield_critic(args: argparse.Namespace) -> tuple[Any, Path, float, str, Any, str | None]:
-    """The critic of ``--filter``, its file, tau, mode, world model and env id (a bundle's own, unless given)."""
+def _shield_critic(args: argparse.Namespace) -> tuple[Any, Path, float, str, Any, str | None, bool]:
+    """The critic of ``--filter``, its file, tau, mode, world model, env id and gap rescaling (a bundle's own,
+    unless given)."""
     from sb3_hjsafe.common.algorithms import load_safety_model
 
     path = Path(args.filter)
@@ -527,10 +548,12 @@ def _shield_critic(args: argparse.Namespace) -> tuple[Any, Path, float, str, Any
         mode = args.mode or bundle.mode
         if world_model is None and mode == "lookahead":
             world_model = bundle.world_model
-        return bundle.critic, path / bundle.manifest["critic"], tau, mode, world_model, args.env or bundle.env_id
+        rescale = args.rescale_gaps or bundle.rescale_gaps
+        return bundle.critic, path / bundle.manifest["critic"], tau, mode, world_model, args.env or bundle.env_id, rescale
     if args.tau is None:
         raise ValueError(f"--tau is required with a critic zip (--filter {path}); a filter bundle holds its own")
-    return load_safety_model(path, device="cpu"), path, args.tau, args.mode or "critic", world_model, args.env
+    critic = load_safety_model(path, device="cpu")
+    return critic, path, args.tau, args.mode or "critic", world_model, args.env, args.rescale_gaps
 
 
 def _shield_agent(args: argparse.Namespace, env_id: str) -> Any:
@@ -559,7 +582,7 @@ def _shield(args: argparse.Namespace) -> int:
     from sb3_hjsafe.zoo.run import trained_observation_options
 
     video = check_video_path(args.video)  # before any model is loaded
-    critic, critic_file, tau, mode, world_model, env_id = _shield_critic(args)
+    critic, critic_file, tau, mode, world_model, env_id, rescale_gaps = _shield_critic(args)
     if env_id is None:
         raise ValueError(f"--env is required: {args.filter} names no environment")
     check_env_id(env_id, args.gym_packages)
@@ -568,7 +591,13 @@ def _shield(args: argparse.Namespace) -> int:
     nominal = _shield_agent(args, env_id)
     critic_keys = _keys(args.critic_keys)
     safety_filter = SafetyFilter(
-        critic, tau=tau, mode=mode, world_model=world_model, critic_keys=critic_keys, backend=args.backend
+        critic,
+        tau=tau,
+        mode=mode,
+        world_model=world_model,
+        critic_keys=critic_keys,
+        backend=args.backend,
+        rescale_gaps=rescale_gaps,
     )
 
     # as evaluate builds it: the package's environments run through failures, the critic's observation options
@@ -598,10 +627,12 @@ def _export(args: argparse.Namespace) -> int:
     from sb3_hjsafe.shield.export import export_decision
 
     args.env = None  # the graph does not depend on the environment
-    critic, _, tau, mode, world_model, _ = _shield_critic(args)
+    critic, _, tau, mode, world_model, _, rescale_gaps = _shield_critic(args)
     if mode == "lookahead" and world_model is None:
         raise ValueError("--mode lookahead needs --world-model (a trained world model folder)")
-    data = export_decision(critic, args.output, tau=tau, mode=mode, world_model=world_model, int8=args.int8)
+    data = export_decision(
+        critic, args.output, tau=tau, mode=mode, world_model=world_model, int8=args.int8, rescale_gaps=rescale_gaps
+    )
     precision = "int8 weights" if args.int8 else "float32"
     print(
         f"wrote {args.output} ({len(data) / 1e6:.1f} MB, {mode} mode, {precision}, tau={tau}); run it with "

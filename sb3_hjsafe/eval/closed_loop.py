@@ -21,7 +21,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from sb3_hjsafe.common.utils import check_finite_number
-from sb3_hjsafe.shield import KeyedPolicy, NominalPolicy, ShieldedPolicy
+from sb3_hjsafe.shield import KeyedPolicy, NominalPolicy, SafetyFilter, ShieldedPolicy
+from sb3_hjsafe.shield.critic import gap_scale
 
 
 @dataclass
@@ -156,19 +157,23 @@ def compare_with_and_without_shield(
     success_key: str | None = "success",
     nominal_keys: str | Sequence[str] | None = None,
     critic_keys: str | Sequence[str] | None = None,
+    rescale_gaps: bool = False,
 ) -> dict[str, Any]:
     """Evaluate the nominal policy alone and shielded, on the same seeds; returns summaries and per-episode rows.
 
     ``world_model`` is the latent world model of ``mode="lookahead"``; ``failure_key`` and ``success_key`` are
     the ``info`` keys of :func:`run_episodes`; ``nominal_keys`` / ``critic_keys`` the parts of Dict observations
-    the nominal policy and the critic read (a kinematics agent, an image critic).
+    the nominal policy and the critic read (a kinematics agent, an image critic); ``rescale_gaps`` undoes an
+    advantage-learning critic's widened gaps before the switch (:class:`~sb3_hjsafe.shield.SafetyFilter`).
     """
     report: dict[str, Any] = {"tau": tau, "mode": mode, "seed": seed, "max_steps": max_steps, "failure_key": failure_key}
+    if rescale_gaps:  # part of the rule tau was compared by (a bundle checks it); absent where it is off
+        report["rescale_gaps"] = True
     for name in ("unshielded", "shielded"):
         env = make_env()
         nominal = make_nominal(env)
         policy: NominalPolicy = (
-            ShieldedPolicy(nominal, safety, tau, mode, world_model, nominal_keys=nominal_keys, critic_keys=critic_keys)
+            ShieldedPolicy(nominal, safety, tau, mode, world_model, nominal_keys, critic_keys, rescale_gaps=rescale_gaps)
             if name == "shielded"
             else KeyedPolicy(nominal, nominal_keys)
         )
@@ -226,6 +231,7 @@ def select_tau(
     nominal_keys: str | Sequence[str] | None = None,
     critic_keys: str | Sequence[str] | None = None,
     criterion: str = "auto",
+    rescale_gaps: bool = False,
 ) -> tuple[float, list[dict[str, Any]]]:
     """Pick the switching margin on validation episodes (seeds disjoint from the test seeds).
 
@@ -235,7 +241,8 @@ def select_tau(
     ``"return"`` (the mean return: the progress of a task without success, as a shield that stops the car is not
     safe, it is useless; this assumes the return is positive); ``"auto"``: the success rate where the environment
     reports success, else the return. When no candidate is admissible, the smallest ``tau`` is chosen.
-    ``nominal_keys`` / ``critic_keys`` are the parts of Dict observations each reads (:class:`ShieldedPolicy`).
+    ``nominal_keys`` / ``critic_keys`` are the parts of Dict observations each reads (:class:`ShieldedPolicy`);
+    ``rescale_gaps`` undoes an advantage-learning critic's widened gaps (:class:`~sb3_hjsafe.shield.SafetyFilter`).
 
     :return: the chosen ``tau`` and one row per candidate (its summary on the validation episodes).
     """
@@ -244,6 +251,8 @@ def select_tau(
     if criterion not in TAU_CRITERIA:
         raise ValueError(f"criterion must be one of {TAU_CRITERIA}, got {criterion!r}")
     candidates = [check_finite_number("a tau candidate", tau) for tau in candidates]  # before any episode runs
+    if not isinstance(safety, SafetyFilter):
+        gap_scale(safety, mode, rescale_gaps)  # a rescaling the critic cannot take fails before any episode too
     env = make_env()
 
     def summary(policy: NominalPolicy, desc: str) -> EvaluationSummary:
@@ -254,7 +263,7 @@ def select_tau(
     rows = []
     for tau in sorted(candidates):
         policy = ShieldedPolicy(
-            make_nominal(env), safety, tau, mode, world_model, nominal_keys=nominal_keys, critic_keys=critic_keys
+            make_nominal(env), safety, tau, mode, world_model, nominal_keys, critic_keys, rescale_gaps=rescale_gaps
         )
         rows.append({"tau": tau, **asdict(summary(policy, f"validation: tau={tau}"))})
     env.close()

@@ -278,11 +278,15 @@ def _model_card(manifest: Mapping[str, Any]) -> str:
         parts.append(f"the latent world model `{manifest['world_model']}/`")
     if manifest["classifier"]:
         parts.append(f"the failure classifier `{manifest['classifier']}`")
-    rule = (
-        "the nominal action is kept unless `Q(z, a_nom) < tau`"
-        if manifest["mode"] == "critic"
-        else "the nominal action is kept unless the world model's next latent has `max_a Q(z_hat, a) < tau`"
-    )
+    if manifest["mode"] == "lookahead":
+        rule = "the nominal action is kept unless the world model's next latent has `max_a Q(z_hat, a) < tau`"
+    elif manifest.get("rescale_gaps"):
+        rule = (
+            "the nominal action is kept unless `V(z) + (1 - alpha) (Q(z, a_nom) - V(z)) < tau`, its value with the "
+            "action gap that the critic's advantage learning (`alpha`) widened undone"
+        )
+    else:
+        rule = "the nominal action is kept unless `Q(z, a_nom) < tau`"
     return f"""---
 {front}---
 
@@ -329,6 +333,8 @@ class FilterBundle:
     :param evaluation: the evaluation ``tau`` was chosen with, any JSON mapping (such as the report of
         :func:`~sb3_hjsafe.eval.closed_loop.compare_with_and_without_shield`); its ``shielded`` summary gives
         the card's metrics.
+    :param rescale_gaps: the filter undoes an advantage-learning critic's widened gaps before the switch
+        (:class:`~sb3_hjsafe.shield.SafetyFilter`); part of the rule ``tau`` was chosen for.
     """
 
     critic: PathLike | HJDQN | HJDDPG
@@ -338,10 +344,13 @@ class FilterBundle:
     classifier: PathLike | FailureClassifier | None = None
     env_id: str | None = None
     evaluation: Mapping[str, Any] | None = None
+    rescale_gaps: bool = False
 
     def __post_init__(self) -> None:
         self.tau = check_finite_number("tau", self.tau)
         check_mode(self.mode)
+        if not isinstance(self.rescale_gaps, bool):
+            raise ValueError(f"rescale_gaps must be True or False, got {self.rescale_gaps!r}")
         if self.mode == "lookahead" and self.world_model is None:
             raise ValueError("mode='lookahead' needs world_model= (a LatentWorldModel or the folder it was saved in)")
         if self.mode != "lookahead" and self.world_model is not None:
@@ -376,6 +385,11 @@ class FilterBundle:
             raise ValueError(f"the evaluation was made with tau={tau!r}, but the bundle's tau is {self.tau!r}")
         if isinstance(mode, str) and mode != self.mode:
             raise ValueError(f"the evaluation was made with mode={mode!r}, but the bundle's mode is {self.mode!r}")
+        rescaled = evaluation.get("rescale_gaps", False) is True
+        if rescaled != self.rescale_gaps:
+            raise ValueError(
+                f"the evaluation was made with rescale_gaps={rescaled}, but the bundle's rescale_gaps is {self.rescale_gaps}"
+            )
 
     def save(self, folder: PathLike, name: str | None = None) -> Path:
         """Write the bundle to ``folder`` as one step: a bundle already there is replaced, never half-overwritten.
@@ -416,9 +430,10 @@ class FilterBundle:
             read_description(self.world_model)
         if isinstance(self.classifier, str | os.PathLike):
             _check_classifier_file(Path(self.classifier))
-        if self.mode == "lookahead":
-            # The pairing check of SafetyFilter itself (a frozen backbone, one encoder, frameskip 1), on the inputs.
-            SafetyFilter(self._critic_model(), self.tau, self.mode, self._world_model())
+        if self.mode == "lookahead" or self.rescale_gaps:
+            # The checks of SafetyFilter itself, on the inputs: a lookahead's pairing (a frozen backbone, one
+            # encoder, frameskip 1), and a critic trained with the advantage learning that rescale_gaps undoes.
+            SafetyFilter(self._critic_model(), self.tau, self.mode, self._world_model(), rescale_gaps=self.rescale_gaps)
 
     def _critic_model(self) -> HJDQN | HJDDPG:
         if isinstance(self.critic, str | os.PathLike):
@@ -482,6 +497,7 @@ class FilterBundle:
             "backbone_spec": data.get("backbone_spec"),
             "tau": self.tau,
             "mode": self.mode,
+            "rescale_gaps": self.rescale_gaps,
             "world_model": world_file,
             "classifier": classifier_file,
             "env_id": env_id,
@@ -519,6 +535,7 @@ def save_filter_bundle(
     env_id: str | None = None,
     evaluation: Mapping[str, Any] | None = None,
     name: str | None = None,
+    rescale_gaps: bool = False,
 ) -> Path:
     """Save a safety filter as one bundle folder (see the module docstring for its layout).
 
@@ -532,9 +549,10 @@ def save_filter_bundle(
     :param evaluation: the evaluation ``tau`` was chosen with, a JSON mapping (such as the report of
         :func:`~sb3_hjsafe.eval.closed_loop.compare_with_and_without_shield`).
     :param name: the name of the critic's zip and of the card (default: ``<algorithm>-<env>``).
+    :param rescale_gaps: the filter undoes an advantage-learning critic's widened gaps (see :class:`FilterBundle`).
     :return: the folder.
     """
-    bundle = FilterBundle(critic, tau, mode, world_model, classifier, env_id, evaluation)
+    bundle = FilterBundle(critic, tau, mode, world_model, classifier, env_id, evaluation, rescale_gaps)
     return bundle.save(folder, name)
 
 
@@ -564,6 +582,9 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
 def _check_manifest(manifest: dict[str, Any], file: Path) -> None:
     check_mode(manifest.get("mode"), str(file))
     manifest["tau"] = check_finite_number(f"tau in {file}", manifest.get("tau"))
+    manifest.setdefault("rescale_gaps", False)  # bundles saved before the option existed compare Q itself
+    if not isinstance(manifest["rescale_gaps"], bool):
+        raise ValueError(f"rescale_gaps in {file} must be true or false, got {manifest['rescale_gaps']!r}")
     algorithms = sorted(set(_families().values()))
     if manifest.get("algorithm") not in algorithms:
         raise ValueError(f"unknown algorithm {manifest.get('algorithm')!r} in {file}; valid algorithms: {algorithms}")
@@ -623,6 +644,7 @@ class LoadedFilterBundle:
     :param classifier: the failure classifier, if the bundle holds one.
     :param manifest: the bundle's manifest (``sb3_hjsafe_filter.json``).
     :param folder: the folder it was loaded from.
+    :param rescale_gaps: the filter undoes an advantage-learning critic's widened gaps (see :class:`FilterBundle`).
     """
 
     critic: HJDQN | HJDDPG
@@ -632,6 +654,7 @@ class LoadedFilterBundle:
     classifier: FailureClassifier | None
     manifest: dict[str, Any]
     folder: Path
+    rescale_gaps: bool = False
 
     @property
     def name(self) -> str:
@@ -663,6 +686,7 @@ class LoadedFilterBundle:
             world_model=self.world_model,
             encoder_dtype=encoder_dtype,
             critic_keys=critic_keys,
+            rescale_gaps=self.rescale_gaps,
         )
 
 
@@ -690,7 +714,9 @@ def load_filter_bundle(folder: PathLike, device: str = "cpu") -> LoadedFilterBun
         from sb3_hjsafe.classifier import FailureClassifier
 
         classifier = FailureClassifier.load(folder / manifest["classifier"], device=device)
-    return LoadedFilterBundle(critic, manifest["tau"], manifest["mode"], world_model, classifier, manifest, folder)
+    return LoadedFilterBundle(
+        critic, manifest["tau"], manifest["mode"], world_model, classifier, manifest, folder, manifest["rescale_gaps"]
+    )
 
 
 # ---------------------------------------------------------------------------------------------- the hub

@@ -84,3 +84,24 @@ def check_safety_critic(model: Any) -> SafetyCritic:
             f"Use a trained HJDQN or HJDDPG model (sb3_hjsafe.HJDQN.load(path))."
         )
     return model
+
+
+def gap_scale(safety_model: Any, mode: str, rescale_gaps: bool) -> float | None:
+    """``1 - alpha`` of a critic trained with advantage learning ``alpha`` when ``rescale_gaps``, else ``None``.
+
+    :raises ValueError: ``rescale_gaps`` outside ``critic`` mode (the lookahead compares ``V``, which advantage
+        learning leaves as it is) or for a critic trained without advantage learning (nothing to undo).
+    """
+    if not isinstance(rescale_gaps, bool):
+        raise ValueError(f"rescale_gaps must be True or False, got {rescale_gaps!r}")
+    if not rescale_gaps:
+        return None
+    if mode != "critic":
+        raise ValueError(f"rescale_gaps=True applies to mode='critic' only (the lookahead compares V); got mode={mode!r}")
+    alpha = float(getattr(safety_model, "advantage_learning", 0.0) or 0.0)
+    if alpha <= 0.0:
+        raise ValueError(
+            f"rescale_gaps=True undoes advantage learning, and this {type(safety_model).__name__} was trained without "
+            "it (advantage_learning=0): drop rescale_gaps"
+        )
+    return 1.0 - alpha

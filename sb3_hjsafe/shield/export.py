@@ -29,7 +29,7 @@ from gymnasium import spaces
 from torch import nn
 
 from sb3_hjsafe.common.utils import atomic_path
-from sb3_hjsafe.shield.critic import SafetyCritic, check_safety_critic
+from sb3_hjsafe.shield.critic import SafetyCritic, check_safety_critic, gap_scale
 from sb3_hjsafe.shield.lookahead import Lookahead
 
 #: metadata entry holding the graph's description (a JSON object)
@@ -91,18 +91,29 @@ class DecisionModule(nn.Module):
     :param mode: ``"critic"`` or ``"lookahead"``.
     :param world_model: the lookahead's world model (checked as :class:`~sb3_hjsafe.shield.lookahead.Lookahead`
         checks it).
+    :param gap_scale: critic mode: the value compared with ``tau`` is ``V + gap_scale (Q - V)`` (the filter's
+        :attr:`~sb3_hjsafe.shield.SafetyFilter.gap_scale`, ``1 - alpha`` of an advantage-learning critic); ``None``:
+        ``Q`` itself.
     """
 
     #: buffers of Box action spaces: the bounds SB3 scales actions between
     action_low: torch.Tensor
     action_high: torch.Tensor
 
-    def __init__(self, safety_model: SafetyCritic, mode: str = "critic", world_model: Any | None = None) -> None:
+    def __init__(
+        self,
+        safety_model: SafetyCritic,
+        mode: str = "critic",
+        world_model: Any | None = None,
+        gap_scale: float | None = None,
+    ) -> None:
         super().__init__()
         model = check_safety_critic(safety_model)
         if mode == "lookahead":
             Lookahead(model, world_model)  # the same checks as the torch filter's
-        self.mode = mode
+        if gap_scale is not None and mode != "critic":
+            raise ValueError(f"gap_scale applies to mode='critic' only; got mode={mode!r}")
+        self.mode, self.gap_scale = mode, gap_scale
         self.observation_space = model.observation_space
         self.action_space = model.action_space
         self.keys = list(self.observation_space.spaces) if isinstance(self.observation_space, spaces.Dict) else None
@@ -167,9 +178,11 @@ class DecisionModule(nn.Module):
         parts, (nominal, tau), history = inputs[:n_parts], inputs[n_parts : n_parts + 2], inputs[n_parts + 2 :]
         observation: Any = dict(zip(self.keys, parts, strict=True)) if self.keys is not None else parts[0]
         latents = self._latents(observation)
-        safe = self._value_and_safe_action(latents)[1]  # the safe action is the current state's, in both modes
+        best, safe = self._value_and_safe_action(latents)  # the safe action is the current state's, in both modes
         if self.world_model is None:
             value = self._q_value(latents, nominal)
+            if self.gap_scale is not None:
+                value = best + self.gap_scale * (value - best)
         else:
             z_history, action_history = self._histories(latents, nominal, *history)
             predicted = self.world_model.next_visual_tokens(z_history, action_history)
@@ -234,6 +247,7 @@ class DecisionModule(nn.Module):
             "format": FORMAT_VERSION,
             "mode": self.mode,
             "tau": tau,
+            "gap_scale": self.gap_scale,
             "observation_space": space_to_json(self.observation_space),
             "action_space": space_to_json(self.action_space),
             "inputs": self.input_names(),
@@ -250,6 +264,7 @@ def export_decision(
     mode: str = "critic",
     world_model: Any | None = None,
     int8: bool = False,
+    rescale_gaps: bool = False,
 ) -> bytes:
     """Export the shield's whole decision as one ONNX graph (see the module docstring).
 
@@ -260,6 +275,8 @@ def export_decision(
     :param world_model: the lookahead's world model.
     :param int8: int8 weights for every matrix product (onnxruntime's dynamic quantization; activations are
         quantized on the fly). Faster for ViTs on CPUs, and the values move slightly: compare decisions first.
+    :param rescale_gaps: compare the nominal action's value with its advantage-learning gap undone, as
+        :class:`~sb3_hjsafe.shield.SafetyFilter` does with ``rescale_gaps=True``.
     :return: the ONNX model's bytes.
     """
     try:
@@ -274,7 +291,7 @@ def export_decision(
     device = getattr(safety_model, "device", torch.device("cpu"))
     if torch.device(device).type != "cpu":
         raise ValueError(f"export a critic loaded on the CPU (HJDQN.load(path, device='cpu')), got device={device}")
-    module = DecisionModule(safety_model, mode, world_model)
+    module = DecisionModule(safety_model, mode, world_model, gap_scale(safety_model, mode, rescale_gaps))
     example = module.example_inputs()
     batch = torch.export.Dim("batch", min=1)
     dynamic = tuple({0: batch} if value.ndim else None for value in example)

@@ -18,7 +18,7 @@ import torch
 
 from sb3_hjsafe.common.cpu import has_native_bf16
 from sb3_hjsafe.common.utils import check_finite_number, select_keys
-from sb3_hjsafe.shield.critic import SafetyCritic, check_safety_critic
+from sb3_hjsafe.shield.critic import SafetyCritic, check_safety_critic, gap_scale
 from sb3_hjsafe.shield.decision import decision_batch, decision_result
 from sb3_hjsafe.shield.lookahead import Lookahead
 from sb3_hjsafe.shield.onnx_shield import OnnxShield
@@ -44,6 +44,13 @@ class SafetyFilter:
 
     ``critic`` mode (Algorithm 1, critic-only): ``p = Q(z, a_nom)``; if ``p < tau`` the filter returns the safe
     action ``argmax_a Q(z, a)``, else ``a_nom``. A larger ``tau`` intervenes earlier (more conservative).
+
+    ``rescale_gaps=True`` (critic mode, a critic trained with ``advantage_learning=alpha > 0``) compares
+    ``p = V(z) + (1 - alpha) (Q(z, a_nom) - V(z))`` with ``tau`` instead. Advantage learning's target leaves ``V``
+    where it was and widens every action's gap ``V - Q`` by ``1 / (1 - alpha)`` at its fixed point; this undoes
+    the widening, so that ``p`` is the HJ value of the nominal action there and ``tau`` keeps the margin's units.
+    Without it such a critic intervenes whenever the nominal action is not its best one by a little more than
+    ``tau``'s worth of the widened gap. The safe action is ``argmax_a Q`` either way.
 
     ``lookahead`` mode (dynamics lookahead): ``p = max_a Q(z_hat, a)`` with ``z_hat`` the next latent that
     ``world_model`` predicts from the last ``H`` latents and actions and ``a_nom``; the same switch follows. The
@@ -72,6 +79,8 @@ class SafetyFilter:
     :param mode: the switching rule, one of :data:`MODES`.
     :param world_model: a trained :class:`~sb3_hjsafe.world_model.LatentWorldModel` on the critic's own frozen
         backbone (``lookahead`` mode only).
+    :param rescale_gaps: compare the nominal action's value with its advantage-learning gap undone (``critic``
+        mode, critics with ``advantage_learning > 0`` only; see above).
     :param encoder_dtype: one of :data:`ENCODER_DTYPES`. ``"bfloat16"`` encodes observations under
         ``torch.autocast`` in bfloat16 (the Q head, the world model and the switch stay float32): faster on CPUs
         with native bf16 (avx512_bf16 or AMX; see the latency results in ``docs/results/``), much slower where
@@ -97,11 +106,16 @@ class SafetyFilter:
         critic_keys: str | Sequence[str] | None = None,
         backend: str = "torch",
         reduced_precision: bool = False,
+        rescale_gaps: bool = False,
     ) -> None:
         self.safety_model = check_safety_critic(safety_model)
         self.critic_keys = critic_keys
         if mode not in MODES:
             raise ValueError(f"unknown shield mode {mode!r}; valid modes: {list(MODES)}")
+        #: what multiplies the nominal action's gap ``Q - V`` before the switch: ``1 - alpha``, or ``None`` (no
+        #: rescaling: ``Q`` itself is compared)
+        self.gap_scale = gap_scale(safety_model, mode, rescale_gaps)
+        self.rescale_gaps = rescale_gaps
         if encoder_dtype not in ENCODER_DTYPES:
             raise ValueError(f"unknown encoder_dtype {encoder_dtype!r}; valid dtypes: {list(ENCODER_DTYPES)}")
         if backend not in BACKENDS:
@@ -167,6 +181,9 @@ class SafetyFilter:
             latents = critic.encode_batch(batch)  # the frozen backbone, if any, runs here and only here
         if self.lookahead is None:
             value = critic.latent_q_value(latents, nominal)
+            if self.gap_scale is not None:
+                best = critic.latent_value(latents)
+                value = best + self.gap_scale * (value - best)
         else:
             value = self.lookahead.predicted_value(latents, nominal, episode_start)
         intervened = value < self.tau
@@ -190,7 +207,9 @@ class SafetyFilter:
         from sb3_hjsafe.shield.export import export_decision, quantize_decision
 
         if exported is None:
-            exported = export_decision(self.safety_model, tau=self.tau, mode=self.mode, world_model=self.world_model)
+            exported = export_decision(
+                self.safety_model, tau=self.tau, mode=self.mode, world_model=self.world_model, rescale_gaps=self.rescale_gaps
+            )
         return OnnxShield(quantize_decision(exported) if int8 else exported, threads=torch.get_num_threads())
 
     def _candidates(self) -> dict[str, tuple[OnnxShield | None, str]]:

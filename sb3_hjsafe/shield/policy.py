@@ -31,13 +31,18 @@ def as_filter(
     mode: str,
     world_model: Any = None,
     critic_keys: str | Sequence[str] | None = None,
+    rescale_gaps: bool = False,
 ) -> SafetyFilter:
     """``safety`` if it already is a filter, else a filter around the critic with these settings."""
     if isinstance(safety, SafetyFilter):
         if critic_keys is not None and critic_keys != safety.critic_keys:
             raise ValueError(f"critic_keys={critic_keys!r} applies to a critic; the filter given reads {safety.critic_keys!r}")
+        if rescale_gaps and not safety.rescale_gaps:
+            raise ValueError("rescale_gaps=True applies to a critic; the filter given was built without it")
         return safety
-    return SafetyFilter(safety, tau=tau, mode=mode, world_model=world_model, critic_keys=critic_keys)
+    return SafetyFilter(
+        safety, tau=tau, mode=mode, world_model=world_model, critic_keys=critic_keys, rescale_gaps=rescale_gaps
+    )
 
 
 class KeyedPolicy:
@@ -93,6 +98,8 @@ class ShieldedPolicy:
     :param world_model: the world model of ``mode="lookahead"`` (ignored when ``safety`` is already a filter).
     :param nominal_keys: the key (or keys) of Dict observations the nominal policy reads; ``None``: all of it.
     :param critic_keys: the key (or keys) of Dict observations the critic reads (see :class:`SafetyFilter`).
+    :param rescale_gaps: undo an advantage-learning critic's widened gaps before the switch (see
+        :class:`SafetyFilter`).
     """
 
     def __init__(
@@ -104,11 +111,12 @@ class ShieldedPolicy:
         world_model: Any = None,
         nominal_keys: str | Sequence[str] | None = None,
         critic_keys: str | Sequence[str] | None = None,
+        rescale_gaps: bool = False,
     ) -> None:
         self.reader = KeyedPolicy(nominal, nominal_keys)  # (checks that it has a predict)
         self.nominal = nominal
         self.nominal_keys = nominal_keys
-        self.filter = as_filter(safety, tau, mode, world_model, critic_keys)
+        self.filter = as_filter(safety, tau, mode, world_model, critic_keys, rescale_gaps)
         self.last_info: dict[str, Any] = {}
         self.episode_interventions: np.ndarray = np.zeros(0, dtype=np.int64)
 

@@ -42,6 +42,8 @@ class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     :param mode: switching rule (ignored when ``safety`` is already a filter).
     :param world_model: the world model of ``mode="lookahead"`` (ignored when ``safety`` is already a filter).
     :param critic_keys: the key (or keys) of Dict observations the critic reads; ``None``: all of it.
+    :param rescale_gaps: undo an advantage-learning critic's widened gaps before the switch (see
+        :class:`SafetyFilter`).
     """
 
     def __init__(
@@ -52,12 +54,13 @@ class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         mode: str = "critic",
         world_model: Any = None,
         critic_keys: str | Sequence[str] | None = None,
+        rescale_gaps: bool = False,
     ) -> None:
         if isinstance(env, VecEnv):
             raise TypeError("SafetyShieldWrapper wraps one gymnasium env; for an SB3 VecEnv use SafetyShieldVecEnv")
-        gym.utils.RecordConstructorArgs.__init__(self, tau=tau, mode=mode)
+        gym.utils.RecordConstructorArgs.__init__(self, tau=tau, mode=mode, rescale_gaps=rescale_gaps)
         gym.ActionWrapper.__init__(self, env)
-        self.filter = as_filter(safety, tau, mode, world_model, critic_keys)
+        self.filter = as_filter(safety, tau, mode, world_model, critic_keys, rescale_gaps)
         self.episode_interventions = 0
         self._last_obs: Any = None
         self._decision: dict[str, Any] = {}
@@ -95,6 +98,8 @@ class SafetyShieldVecEnv(VecEnvWrapper):
     :param mode: switching rule (ignored when ``safety`` is already a filter).
     :param world_model: the world model of ``mode="lookahead"`` (ignored when ``safety`` is already a filter).
     :param critic_keys: the key (or keys) of Dict observations the critic reads; ``None``: all of it.
+    :param rescale_gaps: undo an advantage-learning critic's widened gaps before the switch (see
+        :class:`SafetyFilter`).
     """
 
     def __init__(
@@ -105,11 +110,12 @@ class SafetyShieldVecEnv(VecEnvWrapper):
         mode: str = "critic",
         world_model: Any = None,
         critic_keys: str | Sequence[str] | None = None,
+        rescale_gaps: bool = False,
     ) -> None:
         if not isinstance(venv, VecEnv):
             raise TypeError(f"SafetyShieldVecEnv wraps an SB3 VecEnv, got {type(venv).__name__}: use SafetyShieldWrapper")
         super().__init__(venv)
-        self.filter = as_filter(safety, tau, mode, world_model, critic_keys)
+        self.filter = as_filter(safety, tau, mode, world_model, critic_keys, rescale_gaps)
         self.episode_interventions = np.zeros(self.num_envs, dtype=np.int64)
         self._last_obs: Any = None
         self._starts = np.ones(self.num_envs, dtype=bool)
