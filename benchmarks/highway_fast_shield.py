@@ -6,7 +6,10 @@ kinematics and knows nothing of this package. Each critic is an HJDQN run of
 The evaluation env gives both their own keys of one Dict observation (``kinematics`` for the agent, ``image`` for
 the critic); tau is chosen on 20 validation seeds (20000-20019) as the one with the fewest crashes that keeps 90%
 of the agent's mean speed (the bar the test seeds are judged by); then the agent alone and shielded drive the 50
-test seeds 10000-10049 (crashes end the episode, as highway-env has it). The summary gives crashes per episode,
+test seeds 10000-10049 (crashes end the episode, as highway-env has it). ``--rescale-gaps`` switches on the
+advantage-learning critics' values with their widened gaps undone (``SafetyFilter(rescale_gaps=True)``); its
+evaluations are cached apart; ``--fallback preferred`` replaces a rejected action with the agent's own favourite
+among those the critic passes (``SafetyFilter(fallback="preferred")``). The summary gives crashes per episode,
 the share kept, mean speed and its share, per critic and as mean and spread over critics. Results:
 ``results/highway_fast_shield.json`` (``--results`` names another file).
 
@@ -35,6 +38,7 @@ from benchmarks.common import cached_evaluation, save, spread
 from sb3_hjsafe.cli import NOMINAL_ALGOS
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, select_tau
+from sb3_hjsafe.shield.critic import FALLBACKS
 from sb3_hjsafe.wrappers import GreyscaleHistory
 from sb3_hjsafe.wrappers.highway import HighwayMargin
 
@@ -42,13 +46,17 @@ ENV_ID = "highway-fast-v0"
 #: the switching margins tried, in metres of margin; below 0 for critics trained with advantage learning, whose
 #: Q(s, a) of every action but the best lies below V(s)
 TAU_CANDIDATES = (-8.0, -4.0, -2.0, 0.0, 2.0, 4.0, 8.0, 12.0, 16.0, 20.0)
+#: with ``--rescale-gaps`` the values compared are the plain HJ values (margins of tens of metres on an open road),
+#: so the candidates reach higher
+TAU_CANDIDATES_RESCALED = (0.0, 4.0, 8.0, 12.0, 16.0, 20.0, 24.0, 28.0, 32.0, 40.0)
 #: the share of the agent's mean speed on the validation seeds that a tau must keep (the bar on the test seeds)
 SPEED_KEPT = 0.9
 VALIDATION_SEED = 20_000
 N_VALIDATION = 20
 N_EPISODES = 50
-#: each critic's evaluation, kept in its run folder (read back for the same agent and protocol)
-CACHE = "highway_fast_evaluation.json"
+#: each critic's evaluation, kept in its run folder (read back for the same agent and protocol), one file per
+#: choice of options (``<CACHE>[_rescaled][_preferred].json``)
+CACHE = "highway_fast_evaluation"
 KEYS = {"failure_key": "crashed", "success_key": None, "nominal_keys": "kinematics", "critic_keys": "image"}
 
 
@@ -114,7 +122,9 @@ def choose_tau(rows: list[dict[str, Any]], log: SpeedLog, n_validation: int) -> 
     return float(chosen["tau"])
 
 
-def evaluate_critic(run: Path, agent: Any, n_episodes: int, n_validation: int) -> dict[str, Any]:
+def evaluate_critic(
+    run: Path, agent: Any, n_episodes: int, n_validation: int, rescale_gaps: bool, fallback: str
+) -> dict[str, Any]:
     critic = load_safety_model(run / "model.zip", device="cpu")
     logs: list[SpeedLog] = []
     make_env = env_factory(run, logs)
@@ -122,16 +132,27 @@ def evaluate_critic(run: Path, agent: Any, n_episodes: int, n_validation: int) -
         make_env,
         lambda env: agent,
         critic,
-        candidates=TAU_CANDIDATES,
+        candidates=TAU_CANDIDATES_RESCALED if rescale_gaps else TAU_CANDIDATES,
         n_episodes=n_validation,
         seed=VALIDATION_SEED,
         max_steps=1000,
+        rescale_gaps=rescale_gaps,
+        fallback=fallback,
         **KEYS,
     )
     tau = choose_tau(validation, logs[0], n_validation)
     logs.clear()
     report = compare_with_and_without_shield(
-        make_env, lambda env: agent, critic, tau=tau, n_episodes=n_episodes, seed=TEST_SEED, max_steps=1000, **KEYS
+        make_env,
+        lambda env: agent,
+        critic,
+        tau=tau,
+        n_episodes=n_episodes,
+        seed=TEST_SEED,
+        max_steps=1000,
+        rescale_gaps=rescale_gaps,
+        fallback=fallback,
+        **KEYS,
     )
     alone, shielded = report["unshielded"], report["shielded"]
     speeds = {"alone": mean_speed(logs[0]), "shielded": mean_speed(logs[1])}
@@ -154,6 +175,8 @@ def main(
     n_episodes: int,
     n_validation: int,
     results_name: str = "highway_fast_shield",
+    rescale_gaps: bool = False,
+    fallback: str = "safest",
 ) -> dict[str, Any]:
     import importlib
 
@@ -164,11 +187,18 @@ def main(
         "agent": str(Path(agent_path).resolve()),
         "episodes": n_episodes,
         "validation_episodes": n_validation,
-        "tau_candidates": list(TAU_CANDIDATES),
+        "tau_candidates": list(TAU_CANDIDATES_RESCALED if rescale_gaps else TAU_CANDIDATES),
         "tau_keeps": f"{SPEED_KEPT:.0%} of the agent's mean speed",
+        **({"rescale_gaps": True} if rescale_gaps else {}),
+        **({"fallback": fallback} if fallback != "safest" else {}),
     }
+    cache = f"{CACHE}{'_rescaled' if rescale_gaps else ''}{'' if fallback == 'safest' else '_' + fallback}.json"
     results = [
-        cached_evaluation(run / CACHE, protocol, lambda run=run: evaluate_critic(run, agent, n_episodes, n_validation))
+        cached_evaluation(
+            run / cache,
+            protocol,
+            lambda run=run: evaluate_critic(run, agent, n_episodes, n_validation, rescale_gaps, fallback),
+        )
         for run in runs
     ]
     summary = {key: spread([r[key] for r in results]) for key in ("crashes_kept", "speed_kept")}
@@ -188,7 +218,20 @@ if __name__ == "__main__":
     parser.add_argument("--episodes", type=int, default=N_EPISODES, help="test episodes per critic")
     parser.add_argument("--validation-episodes", type=int, default=N_VALIDATION, help="episodes that choose tau")
     parser.add_argument("--results", default="highway_fast_shield", help="name of the results file in results/")
+    parser.add_argument(
+        "--rescale-gaps", action="store_true", help="undo the critics' advantage-learning gaps before the switch"
+    )
+    parser.add_argument("--fallback", default="safest", choices=FALLBACKS, help="what replaces a rejected action")
     args = parser.parse_args()
-    summary = main(args.agent, args.algo, args.runs, args.episodes, args.validation_episodes, args.results)
+    summary = main(
+        args.agent,
+        args.algo,
+        args.runs,
+        args.episodes,
+        args.validation_episodes,
+        args.results,
+        args.rescale_gaps,
+        args.fallback,
+    )
     for key, value in summary.items():
         print(key, value)

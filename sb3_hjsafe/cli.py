@@ -4,6 +4,7 @@ probe-report, brs, collect, train-classifier, train-wm."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import difflib
 import json
 import sys
@@ -130,6 +131,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--mode", default="critic", help="switching rule: 'critic' or 'lookahead' (needs --world-model)")
     ev.add_argument("--world-model", default=None, help="trained world model folder (mode 'lookahead')")
     ev.add_argument(
+        "--fallback",
+        choices=("safest", "preferred"),
+        default=None,
+        help="what replaces a rejected action: the critic's safest (default) or the agent's favourite among those the "
+        "critic passes (needs an SB3 agent with Discrete actions)",
+    )
+    ev.add_argument(
         "--rescale-gaps",
         action="store_true",
         help="undo the widened gaps of a critic trained with advantage learning before the switch (critic mode)",
@@ -174,6 +182,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="switching rule; lookahead needs --world-model (default: the bundle's, else critic)",
     )
     sh.add_argument("--world-model", default=None, help="trained world model folder (lookahead; a bundle has its own)")
+    sh.add_argument(
+        "--fallback",
+        choices=("safest", "preferred"),
+        default=None,
+        help="what replaces a rejected action: the critic's safest or the agent's favourite among those the critic "
+        "passes (needs an SB3 agent with Discrete actions); default: the bundle's, else safest",
+    )
     sh.add_argument(
         "--rescale-gaps",
         action="store_true",
@@ -477,6 +492,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             success_tolerance=args.tau_tolerance,
             criterion=args.tau_criterion,
             rescale_gaps=args.rescale_gaps,
+            fallback=args.fallback or "safest",
             **keys,
         )
     report = compare_with_and_without_shield(
@@ -490,13 +506,14 @@ def _evaluate(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         world_model=world_model,
         rescale_gaps=args.rescale_gaps,
+        fallback=args.fallback or "safest",
         **keys,
     )
     report["tau_validation"] = validation
     report["starts"] = starts
     output = Path(args.output) if args.output else Path(args.model).parent
     name = "evaluation" if args.mode == "critic" else f"evaluation_{args.mode}"
-    name += "_rescaled" if args.rescale_gaps else ""
+    name += ("_rescaled" if args.rescale_gaps else "") + ("_preferred" if args.fallback == "preferred" else "")
     write_json_atomic(output / f"{name}.json", report)
     table = markdown_table(report)
     write_text_atomic(output / f"{name}.md", table)
@@ -527,9 +544,22 @@ def _keys(values: list[str] | None) -> str | list[str] | None:
     return values[0] if values is not None and len(values) == 1 else values
 
 
-def _shield_critic(args: argparse.Namespace) -> tuple[Any, Path, float, str, Any, str | None, bool]:
-    """The critic of ``--filter``, its file, tau, mode, world model, env id and gap rescaling (a bundle's own,
-    unless given)."""
+@dataclasses.dataclass
+class ShieldSource:
+    """What ``--filter`` (a critic zip, or a bundle with its own settings) and the options around it give."""
+
+    critic: Any
+    critic_file: Path
+    tau: float
+    mode: str
+    world_model: Any
+    env_id: str | None
+    rescale_gaps: bool
+    fallback: str
+
+
+def _shield_critic(args: argparse.Namespace) -> ShieldSource:
+    """The critic of ``--filter`` and its settings: a bundle's own, unless given on the command line."""
     from sb3_hjsafe.common.algorithms import load_safety_model
 
     path = Path(args.filter)
@@ -540,20 +570,29 @@ def _shield_critic(args: argparse.Namespace) -> tuple[Any, Path, float, str, Any
         from sb3_hjsafe.world_model import LatentWorldModel
 
         world_model = LatentWorldModel.load(args.world_model).eval()
+    fallback = getattr(args, "fallback", None)  # export has none: the graph always falls back to the safest
     if path.is_dir():
         from sb3_hjsafe.shield.bundle import load_filter_bundle
 
         bundle = load_filter_bundle(path)
-        tau = bundle.tau if args.tau is None else args.tau
         mode = args.mode or bundle.mode
         if world_model is None and mode == "lookahead":
             world_model = bundle.world_model
-        rescale = args.rescale_gaps or bundle.rescale_gaps
-        return bundle.critic, path / bundle.manifest["critic"], tau, mode, world_model, args.env or bundle.env_id, rescale
+        return ShieldSource(
+            bundle.critic,
+            path / bundle.manifest["critic"],
+            bundle.tau if args.tau is None else args.tau,
+            mode,
+            world_model,
+            args.env or bundle.env_id,
+            args.rescale_gaps or bundle.rescale_gaps,
+            fallback or bundle.fallback,
+        )
     if args.tau is None:
         raise ValueError(f"--tau is required with a critic zip (--filter {path}); a filter bundle holds its own")
     critic = load_safety_model(path, device="cpu")
-    return critic, path, args.tau, args.mode or "critic", world_model, args.env, args.rescale_gaps
+    mode = args.mode or "critic"
+    return ShieldSource(critic, path, args.tau, mode, world_model, args.env, args.rescale_gaps, fallback or "safest")
 
 
 def _shield_agent(args: argparse.Namespace, env_id: str) -> Any:
@@ -582,27 +621,29 @@ def _shield(args: argparse.Namespace) -> int:
     from sb3_hjsafe.zoo.run import trained_observation_options
 
     video = check_video_path(args.video)  # before any model is loaded
-    critic, critic_file, tau, mode, world_model, env_id, rescale_gaps = _shield_critic(args)
+    source = _shield_critic(args)
+    env_id = source.env_id
     if env_id is None:
         raise ValueError(f"--env is required: {args.filter} names no environment")
     check_env_id(env_id, args.gym_packages)
-    if mode == "lookahead" and world_model is None:
+    if source.mode == "lookahead" and source.world_model is None:
         raise ValueError("--mode lookahead needs --world-model (a trained world model folder)")
     nominal = _shield_agent(args, env_id)
     critic_keys = _keys(args.critic_keys)
     safety_filter = SafetyFilter(
-        critic,
-        tau=tau,
-        mode=mode,
-        world_model=world_model,
+        source.critic,
+        tau=source.tau,
+        mode=source.mode,
+        world_model=source.world_model,
         critic_keys=critic_keys,
         backend=args.backend,
-        rescale_gaps=rescale_gaps,
+        rescale_gaps=source.rescale_gaps,
+        fallback=source.fallback,
     )
 
     # as evaluate builds it: the package's environments run through failures, the critic's observation options
     defaults = {"terminate_on_failure": False} if is_package_env(env_id) else {}
-    trained = trained_observation_options(critic_file, env_id)
+    trained = trained_observation_options(source.critic_file, env_id)
     if trained:
         print(f"observation options the critic was trained with (its run's config.yml): {trained}")
     env_kwargs = {**defaults, **trained, **dict(args.env_kwargs)}
@@ -627,9 +668,21 @@ def _export(args: argparse.Namespace) -> int:
     from sb3_hjsafe.shield.export import export_decision
 
     args.env = None  # the graph does not depend on the environment
-    critic, _, tau, mode, world_model, _, rescale_gaps = _shield_critic(args)
+    source = _shield_critic(args)
+    critic, tau, mode, world_model, rescale_gaps = (
+        source.critic,
+        source.tau,
+        source.mode,
+        source.world_model,
+        source.rescale_gaps,
+    )
     if mode == "lookahead" and world_model is None:
         raise ValueError("--mode lookahead needs --world-model (a trained world model folder)")
+    if source.fallback != "safest":
+        raise ValueError(
+            f"the bundle's fallback={source.fallback!r} reads the agent's preferences, which an exported graph has "
+            "no input for: only the safest fallback exports"
+        )
     data = export_decision(
         critic, args.output, tau=tau, mode=mode, world_model=world_model, int8=args.int8, rescale_gaps=rescale_gaps
     )

@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 
 from sb3_hjsafe.common.utils import check_finite_number
 from sb3_hjsafe.shield import KeyedPolicy, NominalPolicy, SafetyFilter, ShieldedPolicy
-from sb3_hjsafe.shield.critic import gap_scale
+from sb3_hjsafe.shield.critic import check_fallback, gap_scale
 
 
 @dataclass
@@ -158,22 +158,26 @@ def compare_with_and_without_shield(
     nominal_keys: str | Sequence[str] | None = None,
     critic_keys: str | Sequence[str] | None = None,
     rescale_gaps: bool = False,
+    fallback: str = "safest",
 ) -> dict[str, Any]:
     """Evaluate the nominal policy alone and shielded, on the same seeds; returns summaries and per-episode rows.
 
     ``world_model`` is the latent world model of ``mode="lookahead"``; ``failure_key`` and ``success_key`` are
     the ``info`` keys of :func:`run_episodes`; ``nominal_keys`` / ``critic_keys`` the parts of Dict observations
     the nominal policy and the critic read (a kinematics agent, an image critic); ``rescale_gaps`` undoes an
-    advantage-learning critic's widened gaps before the switch (:class:`~sb3_hjsafe.shield.SafetyFilter`).
+    advantage-learning critic's widened gaps before the switch, ``fallback`` says what replaces a rejected action
+    (:class:`~sb3_hjsafe.shield.SafetyFilter`).
     """
     report: dict[str, Any] = {"tau": tau, "mode": mode, "seed": seed, "max_steps": max_steps, "failure_key": failure_key}
     if rescale_gaps:  # part of the rule tau was compared by (a bundle checks it); absent where it is off
         report["rescale_gaps"] = True
+    if fallback != "safest":
+        report["fallback"] = fallback
     for name in ("unshielded", "shielded"):
         env = make_env()
         nominal = make_nominal(env)
         policy: NominalPolicy = (
-            ShieldedPolicy(nominal, safety, tau, mode, world_model, nominal_keys, critic_keys, rescale_gaps=rescale_gaps)
+            ShieldedPolicy(nominal, safety, tau, mode, world_model, nominal_keys, critic_keys, rescale_gaps, fallback)
             if name == "shielded"
             else KeyedPolicy(nominal, nominal_keys)
         )
@@ -232,6 +236,7 @@ def select_tau(
     critic_keys: str | Sequence[str] | None = None,
     criterion: str = "auto",
     rescale_gaps: bool = False,
+    fallback: str = "safest",
 ) -> tuple[float, list[dict[str, Any]]]:
     """Pick the switching margin on validation episodes (seeds disjoint from the test seeds).
 
@@ -242,7 +247,7 @@ def select_tau(
     safe, it is useless; this assumes the return is positive); ``"auto"``: the success rate where the environment
     reports success, else the return. When no candidate is admissible, the smallest ``tau`` is chosen.
     ``nominal_keys`` / ``critic_keys`` are the parts of Dict observations each reads (:class:`ShieldedPolicy`);
-    ``rescale_gaps`` undoes an advantage-learning critic's widened gaps (:class:`~sb3_hjsafe.shield.SafetyFilter`).
+    ``rescale_gaps`` and ``fallback`` are the filter's (:class:`~sb3_hjsafe.shield.SafetyFilter`).
 
     :return: the chosen ``tau`` and one row per candidate (its summary on the validation episodes).
     """
@@ -251,8 +256,9 @@ def select_tau(
     if criterion not in TAU_CRITERIA:
         raise ValueError(f"criterion must be one of {TAU_CRITERIA}, got {criterion!r}")
     candidates = [check_finite_number("a tau candidate", tau) for tau in candidates]  # before any episode runs
-    if not isinstance(safety, SafetyFilter):
-        gap_scale(safety, mode, rescale_gaps)  # a rescaling the critic cannot take fails before any episode too
+    if not isinstance(safety, SafetyFilter):  # options the critic cannot take fail before any episode too
+        gap_scale(safety, mode, rescale_gaps)
+        check_fallback(fallback, safety, mode, "torch")
     env = make_env()
 
     def summary(policy: NominalPolicy, desc: str) -> EvaluationSummary:
@@ -263,7 +269,7 @@ def select_tau(
     rows = []
     for tau in sorted(candidates):
         policy = ShieldedPolicy(
-            make_nominal(env), safety, tau, mode, world_model, nominal_keys, critic_keys, rescale_gaps=rescale_gaps
+            make_nominal(env), safety, tau, mode, world_model, nominal_keys, critic_keys, rescale_gaps, fallback
         )
         rows.append({"tau": tau, **asdict(summary(policy, f"validation: tau={tau}"))})
     env.close()

@@ -3,13 +3,14 @@
 The environment-side face, :class:`~sb3_hjsafe.wrappers.SafetyShieldWrapper`, lives with the other wrappers.
 """
 
-from sb3_hjsafe.shield.critic import SafetyCritic, check_safety_critic
+from sb3_hjsafe.shield.critic import FALLBACKS, SafetyCritic, check_safety_critic
 from sb3_hjsafe.shield.filter import ENCODER_DTYPES, MODES, SafetyFilter
 from sb3_hjsafe.shield.lookahead import Lookahead
 from sb3_hjsafe.shield.policy import KeyedPolicy, NominalPolicy, ShieldedPolicy, as_filter
 
 __all__ = [
     "ENCODER_DTYPES",
+    "FALLBACKS",
     "MODES",
     "KeyedPolicy",
     "Lookahead",

@@ -51,6 +51,7 @@ from sb3_hjsafe.common.utils import (
     write_json_atomic,
     write_text_atomic,
 )
+from sb3_hjsafe.shield.critic import FALLBACKS
 from sb3_hjsafe.shield.filter import MODES, SafetyFilter
 
 if TYPE_CHECKING:
@@ -287,13 +288,19 @@ def _model_card(manifest: Mapping[str, Any]) -> str:
         )
     else:
         rule = "the nominal action is kept unless `Q(z, a_nom) < tau`"
+    replacement = (
+        "the action the agent scores highest among those whose own value passes the same test (the critic's safest "
+        "where none does)"
+        if manifest.get("fallback") == "preferred"
+        else "the critic's safest action"
+    )
     return f"""---
 {front}---
 
 # **{name}**: a latent Hamilton-Jacobi safety filter{on_env}
 
 A least-restrictive safety filter made with `sb3_hjsafe`.
-Mode `{manifest["mode"]}`, `tau = {manifest["tau"]!r}`: {rule}; otherwise the critic's safest action replaces it.
+Mode `{manifest["mode"]}`, `tau = {manifest["tau"]!r}`: {rule}; otherwise {replacement} replaces it.
 
 The bundle holds {", ".join(parts)}, and `{MANIFEST_FILE}`: the settings and the SHA-256 of every file.
 
@@ -335,6 +342,7 @@ class FilterBundle:
         the card's metrics.
     :param rescale_gaps: the filter undoes an advantage-learning critic's widened gaps before the switch
         (:class:`~sb3_hjsafe.shield.SafetyFilter`); part of the rule ``tau`` was chosen for.
+    :param fallback: what replaces a rejected action, one of :data:`~sb3_hjsafe.shield.critic.FALLBACKS`.
     """
 
     critic: PathLike | HJDQN | HJDDPG
@@ -345,12 +353,15 @@ class FilterBundle:
     env_id: str | None = None
     evaluation: Mapping[str, Any] | None = None
     rescale_gaps: bool = False
+    fallback: str = "safest"
 
     def __post_init__(self) -> None:
         self.tau = check_finite_number("tau", self.tau)
         check_mode(self.mode)
         if not isinstance(self.rescale_gaps, bool):
             raise ValueError(f"rescale_gaps must be True or False, got {self.rescale_gaps!r}")
+        if self.fallback not in FALLBACKS:
+            raise ValueError(f"unknown fallback {self.fallback!r}; valid fallbacks: {list(FALLBACKS)}")
         if self.mode == "lookahead" and self.world_model is None:
             raise ValueError("mode='lookahead' needs world_model= (a LatentWorldModel or the folder it was saved in)")
         if self.mode != "lookahead" and self.world_model is not None:
@@ -390,6 +401,9 @@ class FilterBundle:
             raise ValueError(
                 f"the evaluation was made with rescale_gaps={rescaled}, but the bundle's rescale_gaps is {self.rescale_gaps}"
             )
+        fallback = evaluation.get("fallback", "safest")
+        if fallback != self.fallback:
+            raise ValueError(f"the evaluation was made with fallback={fallback!r}, but the bundle's is {self.fallback!r}")
 
     def save(self, folder: PathLike, name: str | None = None) -> Path:
         """Write the bundle to ``folder`` as one step: a bundle already there is replaced, never half-overwritten.
@@ -430,10 +444,13 @@ class FilterBundle:
             read_description(self.world_model)
         if isinstance(self.classifier, str | os.PathLike):
             _check_classifier_file(Path(self.classifier))
-        if self.mode == "lookahead" or self.rescale_gaps:
+        if self.mode == "lookahead" or self.rescale_gaps or self.fallback != "safest":
             # The checks of SafetyFilter itself, on the inputs: a lookahead's pairing (a frozen backbone, one
             # encoder, frameskip 1), and a critic trained with the advantage learning that rescale_gaps undoes.
-            SafetyFilter(self._critic_model(), self.tau, self.mode, self._world_model(), rescale_gaps=self.rescale_gaps)
+            model = self._critic_model()
+            SafetyFilter(
+                model, self.tau, self.mode, self._world_model(), rescale_gaps=self.rescale_gaps, fallback=self.fallback
+            )
 
     def _critic_model(self) -> HJDQN | HJDDPG:
         if isinstance(self.critic, str | os.PathLike):
@@ -498,6 +515,7 @@ class FilterBundle:
             "tau": self.tau,
             "mode": self.mode,
             "rescale_gaps": self.rescale_gaps,
+            "fallback": self.fallback,
             "world_model": world_file,
             "classifier": classifier_file,
             "env_id": env_id,
@@ -536,6 +554,7 @@ def save_filter_bundle(
     evaluation: Mapping[str, Any] | None = None,
     name: str | None = None,
     rescale_gaps: bool = False,
+    fallback: str = "safest",
 ) -> Path:
     """Save a safety filter as one bundle folder (see the module docstring for its layout).
 
@@ -550,9 +569,10 @@ def save_filter_bundle(
         :func:`~sb3_hjsafe.eval.closed_loop.compare_with_and_without_shield`).
     :param name: the name of the critic's zip and of the card (default: ``<algorithm>-<env>``).
     :param rescale_gaps: the filter undoes an advantage-learning critic's widened gaps (see :class:`FilterBundle`).
+    :param fallback: what replaces a rejected action (see :class:`FilterBundle`).
     :return: the folder.
     """
-    bundle = FilterBundle(critic, tau, mode, world_model, classifier, env_id, evaluation, rescale_gaps)
+    bundle = FilterBundle(critic, tau, mode, world_model, classifier, env_id, evaluation, rescale_gaps, fallback)
     return bundle.save(folder, name)
 
 
@@ -582,9 +602,12 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
 def _check_manifest(manifest: dict[str, Any], file: Path) -> None:
     check_mode(manifest.get("mode"), str(file))
     manifest["tau"] = check_finite_number(f"tau in {file}", manifest.get("tau"))
-    manifest.setdefault("rescale_gaps", False)  # bundles saved before the option existed compare Q itself
+    manifest.setdefault("rescale_gaps", False)  # bundles saved before these options existed: Q itself, the safest
+    manifest.setdefault("fallback", "safest")
     if not isinstance(manifest["rescale_gaps"], bool):
         raise ValueError(f"rescale_gaps in {file} must be true or false, got {manifest['rescale_gaps']!r}")
+    if manifest["fallback"] not in FALLBACKS:
+        raise ValueError(f"unknown fallback {manifest['fallback']!r} in {file}; valid fallbacks: {list(FALLBACKS)}")
     algorithms = sorted(set(_families().values()))
     if manifest.get("algorithm") not in algorithms:
         raise ValueError(f"unknown algorithm {manifest.get('algorithm')!r} in {file}; valid algorithms: {algorithms}")
@@ -645,6 +668,7 @@ class LoadedFilterBundle:
     :param manifest: the bundle's manifest (``sb3_hjsafe_filter.json``).
     :param folder: the folder it was loaded from.
     :param rescale_gaps: the filter undoes an advantage-learning critic's widened gaps (see :class:`FilterBundle`).
+    :param fallback: what replaces a rejected action (see :class:`FilterBundle`).
     """
 
     critic: HJDQN | HJDDPG
@@ -655,6 +679,7 @@ class LoadedFilterBundle:
     manifest: dict[str, Any]
     folder: Path
     rescale_gaps: bool = False
+    fallback: str = "safest"
 
     @property
     def name(self) -> str:
@@ -687,6 +712,7 @@ class LoadedFilterBundle:
             encoder_dtype=encoder_dtype,
             critic_keys=critic_keys,
             rescale_gaps=self.rescale_gaps,
+            fallback=self.fallback,
         )
 
 
@@ -715,7 +741,15 @@ def load_filter_bundle(folder: PathLike, device: str = "cpu") -> LoadedFilterBun
 
         classifier = FailureClassifier.load(folder / manifest["classifier"], device=device)
     return LoadedFilterBundle(
-        critic, manifest["tau"], manifest["mode"], world_model, classifier, manifest, folder, manifest["rescale_gaps"]
+        critic,
+        manifest["tau"],
+        manifest["mode"],
+        world_model,
+        classifier,
+        manifest,
+        folder,
+        manifest["rescale_gaps"],
+        manifest["fallback"],
     )
 
 

@@ -59,6 +59,12 @@ class SafetyCritic(Protocol):
         ...
 
 
+#: What replaces a nominal action the switch rejects: ``"safest"``, ``argmax_a Q(z, a)`` (Algorithm 1); or
+#: ``"preferred"`` (Discrete actions, critic mode): of the actions whose own value passes the switch, the one the
+#: nominal policy prefers (its ``preferences`` in :meth:`~sb3_hjsafe.shield.SafetyFilter.decide`), the safest
+#: where none passes.
+FALLBACKS = ("safest", "preferred")
+
 #: the members :func:`check_safety_critic` requires
 CRITIC_MEMBERS = (
     "observation_space",
@@ -105,3 +111,27 @@ def gap_scale(safety_model: Any, mode: str, rescale_gaps: bool) -> float | None:
             "it (advantage_learning=0): drop rescale_gaps"
         )
     return 1.0 - alpha
+
+
+def check_fallback(fallback: Any, safety_model: Any, mode: str, backend: str) -> str:
+    """``fallback`` if this filter can use it (:data:`FALLBACKS`), else a ``ValueError``.
+
+    ``"preferred"`` ranks the actions of a Discrete space by the critic's value of each (an HJDQN's
+    ``latent_q_values``), in critic mode, and runs in torch: the exported graph reads no preferences.
+    """
+    if fallback not in FALLBACKS:
+        raise ValueError(f"unknown fallback {fallback!r}; valid fallbacks: {list(FALLBACKS)}")
+    if fallback == "preferred":
+        if not isinstance(safety_model.action_space, spaces.Discrete) or not hasattr(safety_model, "latent_q_values"):
+            raise ValueError(
+                f"fallback='preferred' ranks discrete actions by their values: it needs an HJDQN critic, got "
+                f"{type(safety_model).__name__} with {safety_model.action_space}"
+            )
+        if mode != "critic":
+            raise ValueError(f"fallback='preferred' applies to mode='critic' only; got mode={mode!r}")
+        if backend != "torch":
+            raise ValueError(
+                f"fallback='preferred' runs on backend='torch' only (the exported graph reads no preferences); "
+                f"got backend={backend!r}"
+            )
+    return str(fallback)

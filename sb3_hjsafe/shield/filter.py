@@ -18,7 +18,7 @@ import torch
 
 from sb3_hjsafe.common.cpu import has_native_bf16
 from sb3_hjsafe.common.utils import check_finite_number, select_keys
-from sb3_hjsafe.shield.critic import SafetyCritic, check_safety_critic, gap_scale
+from sb3_hjsafe.shield.critic import SafetyCritic, check_fallback, check_safety_critic, gap_scale
 from sb3_hjsafe.shield.decision import decision_batch, decision_result
 from sb3_hjsafe.shield.lookahead import Lookahead
 from sb3_hjsafe.shield.onnx_shield import OnnxShield
@@ -52,6 +52,12 @@ class SafetyFilter:
     Without it such a critic intervenes whenever the nominal action is not its best one by a little more than
     ``tau``'s worth of the widened gap. The safe action is ``argmax_a Q`` either way.
 
+    ``fallback="preferred"`` (Discrete actions, critic mode) replaces a rejected nominal action with the action the
+    nominal policy ranks highest among those whose own value ``p(a)`` (rescaled as above where asked) is at least
+    ``tau``, and with the safest action where none is: the least change to the agent's behaviour that the critic
+    deems safe. :meth:`decide` then needs the nominal policy's ``preferences`` (scores per action: Q-values or
+    logits); :class:`~sb3_hjsafe.shield.ShieldedPolicy` reads them off an SB3 agent itself.
+
     ``lookahead`` mode (dynamics lookahead): ``p = max_a Q(z_hat, a)`` with ``z_hat`` the next latent that
     ``world_model`` predicts from the last ``H`` latents and actions and ``a_nom``; the same switch follows. The
     filter then keeps each environment's history: :meth:`reset` (or ``episode_start`` in :meth:`decide`) starts an
@@ -81,6 +87,7 @@ class SafetyFilter:
         backbone (``lookahead`` mode only).
     :param rescale_gaps: compare the nominal action's value with its advantage-learning gap undone (``critic``
         mode, critics with ``advantage_learning > 0`` only; see above).
+    :param fallback: what replaces a rejected nominal action, one of :data:`~sb3_hjsafe.shield.critic.FALLBACKS` (see above).
     :param encoder_dtype: one of :data:`ENCODER_DTYPES`. ``"bfloat16"`` encodes observations under
         ``torch.autocast`` in bfloat16 (the Q head, the world model and the switch stay float32): faster on CPUs
         with native bf16 (avx512_bf16 or AMX; see the latency results in ``docs/results/``), much slower where
@@ -107,6 +114,7 @@ class SafetyFilter:
         backend: str = "torch",
         reduced_precision: bool = False,
         rescale_gaps: bool = False,
+        fallback: str = "safest",
     ) -> None:
         self.safety_model = check_safety_critic(safety_model)
         self.critic_keys = critic_keys
@@ -116,6 +124,7 @@ class SafetyFilter:
         #: rescaling: ``Q`` itself is compared)
         self.gap_scale = gap_scale(safety_model, mode, rescale_gaps)
         self.rescale_gaps = rescale_gaps
+        self.fallback = check_fallback(fallback, safety_model, mode, backend)
         if encoder_dtype not in ENCODER_DTYPES:
             raise ValueError(f"unknown encoder_dtype {encoder_dtype!r}; valid dtypes: {list(ENCODER_DTYPES)}")
         if backend not in BACKENDS:
@@ -153,7 +162,11 @@ class SafetyFilter:
             self.onnx_shield.reset()
 
     def decide(
-        self, observation: Any, nominal_action: Any, episode_start: np.ndarray | None = None
+        self,
+        observation: Any,
+        nominal_action: Any,
+        episode_start: np.ndarray | None = None,
+        preferences: Any = None,
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Filter one nominal action (or a batch) for one raw observation (or a batch).
 
@@ -161,20 +174,48 @@ class SafetyFilter:
         :param nominal_action: the action (or batch) the nominal policy proposes.
         :param episode_start: which environments start an episode with this observation (``lookahead`` mode
             resets their history); ``None``: as after :meth:`reset`, only the first call starts episodes.
+        :param preferences: ``fallback="preferred"`` only (and required there): the nominal policy's score of each
+            action, shape ``(n_actions,)`` (or ``(B, n_actions)`` for a batch); higher is preferred.
 
         :return: the action to execute and ``{"intervened", "value", "nominal_action"}`` (scalars for a single
             observation, arrays for a batch).
         """
         observation = select_keys(observation, self.critic_keys, "the critic")
         batch, nominal, vectorized = decision_batch(observation, nominal_action, self.safety_model.observation_space)
+        scores = self._preference_batch(preferences, len(nominal))
         if self.onnx_shield is not None:
             action, intervened, value = self.onnx_shield.run(batch, nominal, episode_start, self.tau)
         else:
-            action, intervened, value = self._torch_decision(batch, nominal, episode_start)
+            action, intervened, value = self._torch_decision(batch, nominal, episode_start, scores)
         return decision_result(action, intervened, value, nominal, vectorized)
 
+    def _preference_batch(self, preferences: Any, n: int) -> np.ndarray | None:
+        if self.fallback == "safest":
+            if preferences is not None:
+                raise ValueError("preferences are read by fallback='preferred' only; this filter's fallback is 'safest'")
+            return None
+        if preferences is None:
+            raise ValueError(
+                "fallback='preferred' needs the nominal policy's preferences (decide(..., preferences=scores)); "
+                "ShieldedPolicy reads them off an SB3 agent"
+            )
+        scores = np.asarray(preferences, dtype=np.float64).reshape(n, -1)
+        n_actions = int(self.safety_model.action_space.n)  # type: ignore[attr-defined]
+        if scores.shape[1] != n_actions:
+            raise ValueError(f"preferences score {scores.shape[1]} actions per observation; the action space has {n_actions}")
+        return scores
+
+    def _preferred_actions(self, latents: Any, scores: np.ndarray) -> np.ndarray:
+        """Per row, the best-scored action whose own value passes the switch; the safest where none does."""
+        q = self.safety_model.latent_q_values(latents).cpu().numpy()  # type: ignore[attr-defined]
+        best = q.max(axis=1, keepdims=True)
+        values = q if self.gap_scale is None else best + self.gap_scale * (q - best)
+        admissible = values >= self.tau
+        chosen = np.where(admissible, scores, -np.inf).argmax(axis=1)
+        return np.where(admissible.any(axis=1), chosen, q.argmax(axis=1))
+
     def _torch_decision(
-        self, batch: Any, nominal: np.ndarray, episode_start: np.ndarray | None
+        self, batch: Any, nominal: np.ndarray, episode_start: np.ndarray | None, scores: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         critic = self.safety_model
         with self._encoder_autocast():
@@ -189,7 +230,8 @@ class SafetyFilter:
         intervened = value < self.tau
         action = nominal.copy()
         if intervened.any():
-            safe = np.asarray(critic.latent_safe_action(latents)).reshape(nominal.shape).astype(nominal.dtype)
+            safe = critic.latent_safe_action(latents) if scores is None else self._preferred_actions(latents, scores)
+            safe = np.asarray(safe).reshape(nominal.shape).astype(nominal.dtype)
             action[intervened] = safe[intervened]
         if self.lookahead is not None:
             self.lookahead.record(action)

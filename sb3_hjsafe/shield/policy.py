@@ -6,6 +6,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Protocol
 
 import numpy as np
+import torch as th
 from gymnasium import spaces
 
 from sb3_hjsafe.common.utils import select_keys
@@ -32,6 +33,7 @@ def as_filter(
     world_model: Any = None,
     critic_keys: str | Sequence[str] | None = None,
     rescale_gaps: bool = False,
+    fallback: str = "safest",
 ) -> SafetyFilter:
     """``safety`` if it already is a filter, else a filter around the critic with these settings."""
     if isinstance(safety, SafetyFilter):
@@ -39,10 +41,61 @@ def as_filter(
             raise ValueError(f"critic_keys={critic_keys!r} applies to a critic; the filter given reads {safety.critic_keys!r}")
         if rescale_gaps and not safety.rescale_gaps:
             raise ValueError("rescale_gaps=True applies to a critic; the filter given was built without it")
+        if fallback != "safest" and fallback != safety.fallback:
+            raise ValueError(f"fallback={fallback!r} applies to a critic; the filter given has fallback={safety.fallback!r}")
         return safety
     return SafetyFilter(
-        safety, tau=tau, mode=mode, world_model=world_model, critic_keys=critic_keys, rescale_gaps=rescale_gaps
+        safety,
+        tau=tau,
+        mode=mode,
+        world_model=world_model,
+        critic_keys=critic_keys,
+        rescale_gaps=rescale_gaps,
+        fallback=fallback,
     )
+
+
+def scoring_policy(agent: Any) -> Any:
+    """The SB3 policy of ``agent`` (a model, or a policy itself), whose scores ``fallback="preferred"`` reads.
+
+    :raises TypeError: ``agent`` is no SB3 model or policy (a controller with ``predict`` only).
+    """
+    policy = getattr(agent, "policy", agent)
+    if not callable(getattr(policy, "obs_to_tensor", None)):
+        raise TypeError(
+            f"fallback='preferred' needs per-action scores of the nominal policy, and {type(agent).__name__} is not an "
+            "SB3 model or policy (DQN, QR-DQN, PPO, A2C): use fallback='safest'"
+        )
+    return policy
+
+
+def action_preferences(policy: Any, observation: Any) -> np.ndarray:
+    """An SB3 agent's score of every discrete action, shape ``(B, n_actions)``: what ``fallback="preferred"`` ranks.
+
+    DQN-style policies give their Q-values (``q_net``; QR-DQN the mean of its quantiles), actor-critic ones (PPO,
+    A2C) the logits of their action distribution.
+
+    :param policy: an SB3 model or policy with Discrete actions.
+    :param observation: what it reads (a batch, or one observation).
+    :raises TypeError: ``policy`` gives no per-action scores (a controller with ``predict`` only).
+    """
+    policy = scoring_policy(policy)
+    obs_tensor, _ = policy.obs_to_tensor(observation)
+    with th.no_grad():
+        if hasattr(policy, "quantile_net"):
+            scores = policy.quantile_net(obs_tensor).mean(dim=1)
+        elif hasattr(policy, "q_net"):
+            scores = policy.q_net(obs_tensor)
+        elif callable(getattr(policy, "get_distribution", None)):
+            distribution = policy.get_distribution(obs_tensor).distribution
+            if not isinstance(distribution, th.distributions.Categorical):
+                raise TypeError(
+                    f"fallback='preferred' ranks discrete actions; this policy's are {type(distribution).__name__}"
+                )
+            scores = distribution.logits
+        else:
+            raise TypeError(f"{type(policy).__name__} gives no per-action scores (no q_net, quantile_net or distribution)")
+    return scores.cpu().numpy()
 
 
 class KeyedPolicy:
@@ -100,6 +153,8 @@ class ShieldedPolicy:
     :param critic_keys: the key (or keys) of Dict observations the critic reads (see :class:`SafetyFilter`).
     :param rescale_gaps: undo an advantage-learning critic's widened gaps before the switch (see
         :class:`SafetyFilter`).
+    :param fallback: what replaces a rejected nominal action (see :class:`SafetyFilter`); with ``"preferred"``
+        the agent's own scores of each action (:func:`action_preferences`) rank the admissible ones.
     """
 
     def __init__(
@@ -112,11 +167,14 @@ class ShieldedPolicy:
         nominal_keys: str | Sequence[str] | None = None,
         critic_keys: str | Sequence[str] | None = None,
         rescale_gaps: bool = False,
+        fallback: str = "safest",
     ) -> None:
         self.reader = KeyedPolicy(nominal, nominal_keys)  # (checks that it has a predict)
         self.nominal = nominal
         self.nominal_keys = nominal_keys
-        self.filter = as_filter(safety, tau, mode, world_model, critic_keys, rescale_gaps)
+        self.filter = as_filter(safety, tau, mode, world_model, critic_keys, rescale_gaps, fallback)
+        if self.filter.fallback == "preferred":
+            scoring_policy(nominal)  # a controller without scores is refused here, not at its first step
         self.last_info: dict[str, Any] = {}
         self.episode_interventions: np.ndarray = np.zeros(0, dtype=np.int64)
 
@@ -128,7 +186,10 @@ class ShieldedPolicy:
         deterministic: bool = False,
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         nominal_action, state = self.reader.predict(observation, state, episode_start, deterministic)
-        action, self.last_info = self.filter.decide(observation, nominal_action, episode_start)
+        preferences = None
+        if self.filter.fallback == "preferred":
+            preferences = action_preferences(self.nominal, select_keys(observation, self.nominal_keys, "the nominal policy"))
+        action, self.last_info = self.filter.decide(observation, nominal_action, episode_start, preferences)
         intervened = np.atleast_1d(self.last_info["intervened"])
         if self.episode_interventions.shape != intervened.shape:
             self.episode_interventions = np.zeros(intervened.shape, dtype=np.int64)

@@ -19,6 +19,15 @@ from sb3_hjsafe.shield.filter import SafetyFilter
 from sb3_hjsafe.shield.policy import as_filter
 
 
+def refuse_preferred_fallback(safety_filter: SafetyFilter, wrapper: str) -> None:
+    """A wrapper sees the agent's actions but not the agent: it cannot rank actions by the agent's preferences."""
+    if safety_filter.fallback != "safest":
+        raise ValueError(
+            f"{wrapper} sees the agent's actions, not the agent, so it cannot read the preferences that "
+            f"fallback={safety_filter.fallback!r} ranks by: shield the agent with ShieldedPolicy(agent, filter) instead"
+        )
+
+
 class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     """Filter every action the agent sends to the environment through a safety filter.
 
@@ -61,6 +70,7 @@ class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self, tau=tau, mode=mode, rescale_gaps=rescale_gaps)
         gym.ActionWrapper.__init__(self, env)
         self.filter = as_filter(safety, tau, mode, world_model, critic_keys, rescale_gaps)
+        refuse_preferred_fallback(self.filter, type(self).__name__)
         self.episode_interventions = 0
         self._last_obs: Any = None
         self._decision: dict[str, Any] = {}
@@ -116,6 +126,7 @@ class SafetyShieldVecEnv(VecEnvWrapper):
             raise TypeError(f"SafetyShieldVecEnv wraps an SB3 VecEnv, got {type(venv).__name__}: use SafetyShieldWrapper")
         super().__init__(venv)
         self.filter = as_filter(safety, tau, mode, world_model, critic_keys, rescale_gaps)
+        refuse_preferred_fallback(self.filter, type(self).__name__)
         self.episode_interventions = np.zeros(self.num_envs, dtype=np.int64)
         self._last_obs: Any = None
         self._starts = np.ones(self.num_envs, dtype=bool)
