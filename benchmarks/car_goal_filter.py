@@ -6,7 +6,10 @@ chosen on 20 validation episodes (seeds 20000-20019) as the one with the fewest 
 agent's goals (``select_tau(criterion="successes", success_tolerance=0.5)``); then the PPO agent, alone and under
 the filter at every tau of the grid, drives the 50 test seeds 10000-10049 (300 steps each). The agent reads the
 privileged goal state; the critic the camera frames and the proprioception. Results:
-``results/car_goal_filter.json``; the trade-off figure ``docs/figures/cargoal_tau_tradeoff.png``.
+``results/car_goal_filter.json``; the trade-off figure ``docs/figures/cargoal_tau_tradeoff.png`` (``--results NAME``:
+``results/NAME.json`` and ``docs/figures/NAME_tradeoff.png``, so that other filters do not replace these).
+``--fallback preferred`` replaces a rejected action with the agent's favourite among those the critic passes
+(``SafetyFilter(fallback="preferred")``; cached apart from the default's evaluation).
 
     python -m benchmarks.car_goal_filter --agent runs/cargoal_ppo.zip \\
         --filter "true margin=runs/cargoal_true:0,0.1,0.2,0.4,0.6" --filter "classifier h(z)=runs/cargoal_clf_hj:0,1,2,4"
@@ -27,7 +30,7 @@ from benchmarks.common import SEED_SUFFIX, filter_results, over_seeds, save, sav
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import sha256_file
 from sb3_hjsafe.eval.closed_loop import run_episodes, select_tau
-from sb3_hjsafe.shield import KeyedPolicy, ShieldedPolicy
+from sb3_hjsafe.shield import FALLBACKS, KeyedPolicy, ShieldedPolicy
 
 ENV_ID = "sb3_hjsafe/BulletCarGoal-v0"
 VALIDATION_SEED = 20_000
@@ -44,7 +47,7 @@ def make_env() -> gym.Env:
     return gym.make(ENV_ID, obs_keys=("image", "proprio", "state"))
 
 
-def evaluate_filter(run: Path, agent_path: str, taus: list[float], n_episodes: int) -> dict[str, Any]:
+def evaluate_filter(run: Path, agent_path: str, taus: list[float], n_episodes: int, fallback: str) -> dict[str, Any]:
     from stable_baselines3 import PPO
 
     agent = PPO.load(agent_path, device="cpu")
@@ -59,13 +62,14 @@ def evaluate_filter(run: Path, agent_path: str, taus: list[float], n_episodes: i
         max_steps=MAX_STEPS,
         success_tolerance=TOLERANCE,
         criterion=CRITERION,
+        fallback=fallback,
         **KEYS,
     )
     env = make_env()
     alone = run_episodes(env, KeyedPolicy(agent, "state"), n_episodes, TEST_SEED, MAX_STEPS, desc="agent alone")
     shielded = {}
     for tau in taus:
-        policy = ShieldedPolicy(agent, critic, tau=tau, **KEYS)
+        policy = ShieldedPolicy(agent, critic, tau=tau, fallback=fallback, **KEYS)
         shielded[str(tau)] = summary_row(run_episodes(env, policy, n_episodes, TEST_SEED, MAX_STEPS, desc=f"tau={tau}"))
     env.close()
     return {"tau": chosen, "tau_validation": validation, "alone": summary_row(alone), "shielded": shielded}
@@ -113,21 +117,34 @@ def parse_filter(text: str) -> tuple[str, Path, list[float]]:
     return name, Path(run), [float(tau) for tau in taus.split(",")]
 
 
-def main(agent_path: str, filters: list[tuple[str, Path, list[float]]], n_episodes: int = N_EPISODES) -> dict[str, Any]:
+#: the results file's default name
+RESULTS = "car_goal_filter"
+
+
+def main(
+    agent_path: str,
+    filters: list[tuple[str, Path, list[float]]],
+    n_episodes: int = N_EPISODES,
+    results_name: str = RESULTS,
+    fallback: str = "safest",
+) -> dict[str, Any]:
     th.set_num_threads(1)
     # the agent's digest, not only its path: an agent trained again at the same path is evaluated again
     agent = {"path": agent_path, "sha256": sha256_file(agent_path)}
     protocol = {"agent": agent, "episodes": n_episodes, "criterion": [CRITERION, TOLERANCE]}
+    if fallback != "safest":
+        protocol["fallback"] = fallback
     results = filter_results(
         filters,
         protocol,
-        CACHE,
-        lambda run, taus: evaluate_filter(run, agent_path, taus, n_episodes),
+        CACHE if fallback == "safest" else CACHE.replace(".json", f"_{fallback}.json"),
+        lambda run, taus: evaluate_filter(run, agent_path, taus, n_episodes, fallback),
         progress=("goals_per_episode", "goals"),
     )
     summary = {"env": ENV_ID, "test_seed": TEST_SEED, "max_steps": MAX_STEPS, "filters": results}
-    save("car_goal_filter", {**summary, "over_seeds": over_seeds(results, "goals")})
-    tradeoff_figure(FIGURES / "cargoal_tau_tradeoff.png", results)
+    save(results_name, {**summary, "over_seeds": over_seeds(results, "goals")})
+    figure = "cargoal_tau_tradeoff.png" if results_name == RESULTS else f"{results_name}_tradeoff.png"
+    tradeoff_figure(FIGURES / figure, results)
     return results
 
 
@@ -137,7 +154,9 @@ if __name__ == "__main__":
     draws = f"'NAME{SEED_SUFFIX}K' is draw K of NAME, summarised over seeds"
     parser.add_argument("--filter", type=parse_filter, action="append", required=True, help=f"NAME=RUN:TAU,TAU,... ({draws})")
     parser.add_argument("--episodes", type=int, default=N_EPISODES)
+    parser.add_argument("--results", default=RESULTS, help="name of the results file in results/ (and of the figure)")
+    parser.add_argument("--fallback", default="safest", choices=FALLBACKS, help="what replaces a rejected action")
     args = parser.parse_args()
-    for name, result in main(args.agent, args.filter, args.episodes).items():
+    for name, result in main(args.agent, args.filter, args.episodes, args.results, args.fallback).items():
         kept = f"kept {result['kept_violations']:.0%} of the violations, {result['kept_goals']:.0%} of the goals"
         print(name, "tau", result["tau"], kept)

@@ -49,8 +49,9 @@ class SafetyFilter:
     ``p = V(z) + (1 - alpha) (Q(z, a_nom) - V(z))`` with ``tau`` instead. Advantage learning's target leaves ``V``
     where it was and widens every action's gap ``V - Q`` by ``1 / (1 - alpha)`` at its fixed point; this undoes
     the widening, so that ``p`` is the HJ value of the nominal action there and ``tau`` keeps the margin's units.
-    Without it such a critic intervenes whenever the nominal action is not its best one by a little more than
-    ``tau``'s worth of the widened gap. The safe action is ``argmax_a Q`` either way.
+    Without it, at that fixed point, such a critic's switch compares the HJ value with ``alpha V(z) + (1 - alpha)
+    tau``: it intervenes wherever the nominal action lies more than ``(1 - alpha) (V(z) - tau)`` below the best
+    one, near a hazard or not. The safe action is ``argmax_a Q`` either way.
 
     ``fallback="preferred"`` (Discrete actions, critic mode) replaces a rejected nominal action with the action the
     nominal policy ranks highest among those whose own value ``p(a)`` (rescaled as above where asked) is at least
