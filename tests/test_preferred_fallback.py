@@ -4,6 +4,8 @@ Hand-computed choices on a table critic, the scores read off SB3's DQN and PPO o
 package did not write), a shielded DQN on it, and every refusal.
 """
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -12,6 +14,7 @@ from gymnasium import spaces
 from stable_baselines3 import DQN, PPO
 
 from sb3_hjsafe import HJDDPG, HJDQN, SafetyFilter
+from sb3_hjsafe.cli import main
 from sb3_hjsafe.eval.closed_loop import select_tau
 from sb3_hjsafe.shield import ShieldedPolicy
 from sb3_hjsafe.shield.policy import action_preferences
@@ -166,3 +169,22 @@ def test_refusals_name_the_problem():
 
     with pytest.raises(ValueError, match="unknown fallback"):
         select_tau(no_env, lambda env: None, cartpole_critic, fallback="first")
+
+
+def test_evaluate_on_the_command_line_takes_both_options(tmp_path):
+    """highway-env's highway-fast-v0 (kinematics, five actions, info["crashed"]): a DQN shielded through the CLI."""
+    pytest.importorskip("highway_env")
+    env = gym.make("highway-fast-v0")
+    DQN("MlpPolicy", env, seed=0, device="cpu").save(tmp_path / "dqn.zip")
+    critic = HJDQN("MlpPolicy", env, margin=lambda obs, info: 1.0, advantage_learning=0.5, buffer_size=100, device="cpu")
+    critic.save(tmp_path / "critic.zip")
+    base = ["evaluate", "--model", str(tmp_path / "critic.zip"), "--env", "highway-fast-v0", "--gym-packages", "highway_env"]
+    base += ["--episodes", "2", "--max-steps", "3", "--failure-key", "crashed", "--success-key", "none"]
+    base += ["--output", str(tmp_path)]
+    agent = ["--nominal", str(tmp_path / "dqn.zip"), "--nominal-algo", "dqn"]
+    assert main([*base, *agent, "--rescale-gaps", "--fallback", "preferred"]) == 0
+    report = json.loads((tmp_path / "evaluation_rescaled_preferred.json").read_text())
+    assert report["rescale_gaps"] is True and report["fallback"] == "preferred"
+    assert report["shielded"]["n_episodes"] == 2
+    with pytest.raises(SystemExit):  # argparse names the valid choices
+        main([*base, *agent, "--fallback", "nearest"])
