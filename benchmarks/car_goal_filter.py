@@ -9,7 +9,8 @@ privileged goal state; the critic the camera frames and the proprioception. Resu
 ``results/car_goal_filter.json``; the trade-off figure ``docs/figures/cargoal_tau_tradeoff.png`` (``--results NAME``:
 ``results/NAME.json`` and ``docs/figures/NAME_tradeoff.png``, so that other filters do not replace these).
 ``--fallback preferred`` replaces a rejected action with the agent's favourite among those the critic passes
-(``SafetyFilter(fallback="preferred")``; cached apart from the default's evaluation).
+(``SafetyFilter(fallback="preferred")``), ``--rescale-gaps`` switches on advantage-learning critics' values with
+their widened gaps undone (``SafetyFilter(rescale_gaps=True)``); each choice is cached apart.
 
     python -m benchmarks.car_goal_filter --agent runs/cargoal_ppo.zip \\
         --filter "true margin=runs/cargoal_true:0,0.1,0.2,0.4,0.6" --filter "classifier h(z)=runs/cargoal_clf_hj:0,1,2,4"
@@ -47,7 +48,9 @@ def make_env() -> gym.Env:
     return gym.make(ENV_ID, obs_keys=("image", "proprio", "state"))
 
 
-def evaluate_filter(run: Path, agent_path: str, taus: list[float], n_episodes: int, fallback: str) -> dict[str, Any]:
+def evaluate_filter(
+    run: Path, agent_path: str, taus: list[float], n_episodes: int, fallback: str, rescale_gaps: bool
+) -> dict[str, Any]:
     from stable_baselines3 import PPO
 
     agent = PPO.load(agent_path, device="cpu")
@@ -63,13 +66,14 @@ def evaluate_filter(run: Path, agent_path: str, taus: list[float], n_episodes: i
         success_tolerance=TOLERANCE,
         criterion=CRITERION,
         fallback=fallback,
+        rescale_gaps=rescale_gaps,
         **KEYS,
     )
     env = make_env()
     alone = run_episodes(env, KeyedPolicy(agent, "state"), n_episodes, TEST_SEED, MAX_STEPS, desc="agent alone")
     shielded = {}
     for tau in taus:
-        policy = ShieldedPolicy(agent, critic, tau=tau, fallback=fallback, **KEYS)
+        policy = ShieldedPolicy(agent, critic, tau=tau, fallback=fallback, rescale_gaps=rescale_gaps, **KEYS)
         shielded[str(tau)] = summary_row(run_episodes(env, policy, n_episodes, TEST_SEED, MAX_STEPS, desc=f"tau={tau}"))
     env.close()
     return {"tau": chosen, "tau_validation": validation, "alone": summary_row(alone), "shielded": shielded}
@@ -127,6 +131,7 @@ def main(
     n_episodes: int = N_EPISODES,
     results_name: str = RESULTS,
     fallback: str = "safest",
+    rescale_gaps: bool = False,
 ) -> dict[str, Any]:
     th.set_num_threads(1)
     # the agent's digest, not only its path: an agent trained again at the same path is evaluated again
@@ -134,11 +139,16 @@ def main(
     protocol = {"agent": agent, "episodes": n_episodes, "criterion": [CRITERION, TOLERANCE]}
     if fallback != "safest":
         protocol["fallback"] = fallback
+    if rescale_gaps:
+        protocol["rescale_gaps"] = True
+    cache = CACHE.replace(
+        ".json", f"{'_rescaled' if rescale_gaps else ''}{'' if fallback == 'safest' else '_' + fallback}.json"
+    )
     results = filter_results(
         filters,
         protocol,
-        CACHE if fallback == "safest" else CACHE.replace(".json", f"_{fallback}.json"),
-        lambda run, taus: evaluate_filter(run, agent_path, taus, n_episodes, fallback),
+        cache,
+        lambda run, taus: evaluate_filter(run, agent_path, taus, n_episodes, fallback, rescale_gaps),
         progress=("goals_per_episode", "goals"),
     )
     summary = {"env": ENV_ID, "test_seed": TEST_SEED, "max_steps": MAX_STEPS, "filters": results}
@@ -156,7 +166,9 @@ if __name__ == "__main__":
     parser.add_argument("--episodes", type=int, default=N_EPISODES)
     parser.add_argument("--results", default=RESULTS, help="name of the results file in results/ (and of the figure)")
     parser.add_argument("--fallback", default="safest", choices=FALLBACKS, help="what replaces a rejected action")
+    parser.add_argument("--rescale-gaps", action="store_true", help="undo advantage-learning critics' widened gaps")
     args = parser.parse_args()
-    for name, result in main(args.agent, args.filter, args.episodes, args.results, args.fallback).items():
+    results = main(args.agent, args.filter, args.episodes, args.results, args.fallback, args.rescale_gaps)
+    for name, result in results.items():
         kept = f"kept {result['kept_violations']:.0%} of the violations, {result['kept_goals']:.0%} of the goals"
         print(name, "tau", result["tau"], kept)
