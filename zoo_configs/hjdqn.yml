@@ -111,6 +111,8 @@ sb3_hjsafe/BulletCarGoal-v0:
   train_freq: 1
   gradient_steps: 1
   target_update_interval: 1000
+  # each target loses 0.9 of its action's gap to the best one: the gaps between the six actions widen tenfold
+  advantage_learning: 0.9
   exploration_fraction: 0.3
   exploration_final_eps: 0.1
 
