@@ -669,14 +669,7 @@ def _export(args: argparse.Namespace) -> int:
 
     args.env = None  # the graph does not depend on the environment
     source = _shield_critic(args)
-    critic, tau, mode, world_model, rescale_gaps = (
-        source.critic,
-        source.tau,
-        source.mode,
-        source.world_model,
-        source.rescale_gaps,
-    )
-    if mode == "lookahead" and world_model is None:
+    if source.mode == "lookahead" and source.world_model is None:
         raise ValueError("--mode lookahead needs --world-model (a trained world model folder)")
     if source.fallback != "safest":
         raise ValueError(
@@ -684,11 +677,17 @@ def _export(args: argparse.Namespace) -> int:
             "no input for: only the safest fallback exports"
         )
     data = export_decision(
-        critic, args.output, tau=tau, mode=mode, world_model=world_model, int8=args.int8, rescale_gaps=rescale_gaps
+        source.critic,
+        args.output,
+        tau=source.tau,
+        mode=source.mode,
+        world_model=source.world_model,
+        int8=args.int8,
+        rescale_gaps=source.rescale_gaps,
     )
     precision = "int8 weights" if args.int8 else "float32"
     print(
-        f"wrote {args.output} ({len(data) / 1e6:.1f} MB, {mode} mode, {precision}, tau={tau}); run it with "
+        f"wrote {args.output} ({len(data) / 1e6:.1f} MB, {source.mode} mode, {precision}, tau={source.tau}); run it with "
         "sb3_hjsafe.shield.onnx_shield.OnnxShield or SafetyFilter(..., backend='onnxruntime')"
     )
     return 0
