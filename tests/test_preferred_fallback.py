@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from gymnasium import spaces
+from helpers import TableCritic, cartpole_observations, pole_margin
 from stable_baselines3 import DQN, PPO
 
 from sb3_hjsafe import HJDDPG, HJDQN, SafetyFilter
@@ -21,32 +21,6 @@ from sb3_hjsafe.shield.policy import action_preferences
 from sb3_hjsafe.wrappers import SafetyShieldWrapper
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-class TableCritic:
-    """Q(z, .) = (3, 1, 2) in every state, trained with advantage learning ``alpha``."""
-
-    observation_space, action_space = spaces.Box(-1, 1, (1,)), spaces.Discrete(3)
-    latent_encoder = backbone_spec = None
-    q = np.array([3.0, 1.0, 2.0])
-
-    def __init__(self, alpha: float = 0.0) -> None:
-        self.advantage_learning = alpha
-
-    def encode_batch(self, batch):
-        return batch
-
-    def latent_q_values(self, z):
-        return th.as_tensor(np.tile(self.q, (len(z), 1)))
-
-    def latent_q_value(self, z, actions):
-        return self.q[np.asarray(actions).reshape(-1)]
-
-    def latent_value(self, z):
-        return np.full(len(z), self.q.max())
-
-    def latent_safe_action(self, z):
-        return np.zeros(len(z), dtype=int)
 
 
 OBS = np.zeros(1, dtype=np.float32)
@@ -78,22 +52,6 @@ def test_a_batch_ranks_each_row_by_its_own_preferences():
     # rows 0 and 1 rejected (Q(1) = 1): 2 and 0 by their preferences; row 2 keeps its admissible nominal action 0
     np.testing.assert_array_equal(actions, [2, 0, 0])
     np.testing.assert_array_equal(info["intervened"], [True, True, False])
-
-
-def pole_margin(obs, info):  # the pole within 0.2 rad of upright
-    return 0.2 - abs(float(obs[2]))
-
-
-def cartpole_observations(n: int = 32) -> np.ndarray:
-    env = gym.make("CartPole-v1")
-    obs, _ = env.reset(seed=0)
-    rng, observations = np.random.default_rng(0), []
-    while len(observations) < n:
-        observations.append(obs)
-        obs, _, terminated, truncated, _ = env.step(int(rng.integers(2)))
-        if terminated or truncated:
-            obs, _ = env.reset()
-    return np.stack(observations)
 
 
 def test_scores_are_read_off_sb3_agents_and_refused_for_controllers():

@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from gymnasium import spaces
+from helpers import TableCritic, cartpole_observations, pole_margin
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_hjsafe import HJDQN, SafetyFilter
@@ -25,29 +25,6 @@ from sb3_hjsafe.wrappers import SafetyShieldVecEnv, SafetyShieldWrapper
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 ALPHA = 0.9
-
-
-class TableCritic:
-    """Q(z, .) = (3, 1, 2) in every state, as if trained with advantage learning ``alpha``."""
-
-    observation_space, action_space = spaces.Box(-1, 1, (1,)), spaces.Discrete(3)
-    latent_encoder = backbone_spec = None
-    q = np.array([3.0, 1.0, 2.0])
-
-    def __init__(self, alpha: float) -> None:
-        self.advantage_learning = alpha
-
-    def encode_batch(self, batch):
-        return batch
-
-    def latent_q_value(self, z, actions):
-        return self.q[np.asarray(actions).reshape(-1)]
-
-    def latent_value(self, z):
-        return np.full(len(z), self.q.max())
-
-    def latent_safe_action(self, z):
-        return np.zeros(len(z), dtype=int)
 
 
 def test_the_nominal_value_gets_a_share_one_minus_alpha_of_its_gap():
@@ -94,29 +71,12 @@ def test_rescaling_gives_the_plain_hj_values_at_the_fixed_point():
     assert th.allclose(v + (1 - 0.8) * (q_al - v), q_star, atol=1e-4)  # and undone by the rescaling
 
 
-def pole_margin(obs, info):  # the pole within 0.2 rad of upright
-    return 0.2 - abs(float(obs[2]))
-
-
 @pytest.fixture(scope="module")
 def cartpole_critic(one_thread):
     model = HJDQN("MlpPolicy", gym.make("CartPole-v1"), margin=pole_margin, advantage_learning=ALPHA, learning_starts=200,
                   buffer_size=5000, batch_size=32, target_update_interval=200, gamma=0.9,
                   policy_kwargs={"net_arch": [32, 32]}, seed=0, device="cpu")  # fmt: skip
     return model.learn(2000)
-
-
-def cartpole_observations(n: int = 64) -> np.ndarray:
-    env = gym.make("CartPole-v1")
-    observations = []
-    obs, _ = env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    while len(observations) < n:
-        observations.append(obs)
-        obs, _, terminated, truncated, _ = env.step(int(rng.integers(2)))
-        if terminated or truncated:
-            obs, _ = env.reset()
-    return np.stack(observations)
 
 
 def test_a_trained_critic_on_cartpole_switches_on_the_rescaled_values(cartpole_critic):
