@@ -446,11 +446,10 @@ class FilterBundle:
             _check_classifier_file(Path(self.classifier))
         if self.mode == "lookahead" or self.rescale_gaps or self.fallback != "safest":
             # The checks of SafetyFilter itself, on the inputs: a lookahead's pairing (a frozen backbone, one
-            # encoder, frameskip 1), and a critic trained with the advantage learning that rescale_gaps undoes.
-            model = self._critic_model()
-            SafetyFilter(
-                model, self.tau, self.mode, self._world_model(), rescale_gaps=self.rescale_gaps, fallback=self.fallback
-            )
+            # encoder, frameskip 1), a critic trained with the advantage learning that rescale_gaps undoes, an
+            # HJDQN for the preferred fallback.
+            critic, world_model = self._critic_model(), self._world_model()
+            SafetyFilter(critic, self.tau, self.mode, world_model, rescale_gaps=self.rescale_gaps, fallback=self.fallback)
 
     def _critic_model(self) -> HJDQN | HJDDPG:
         if isinstance(self.critic, str | os.PathLike):
