@@ -27,7 +27,7 @@ import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_car_goal import FIGURES, TEST_SEED, summary_row
-from benchmarks.common import SEED_SUFFIX, filter_results, over_seeds, save, save_figure
+from benchmarks.common import SEED_SUFFIX, filter_results, over_seeds, save, save_figure, shield_rule
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import sha256_file
 from sb3_hjsafe.eval.closed_loop import run_episodes, select_tau
@@ -137,13 +137,9 @@ def main(
     # the agent's digest, not only its path: an agent trained again at the same path is evaluated again
     agent = {"path": agent_path, "sha256": sha256_file(agent_path)}
     protocol = {"agent": agent, "episodes": n_episodes, "criterion": [CRITERION, TOLERANCE]}
-    if fallback != "safest":
-        protocol["fallback"] = fallback
-    if rescale_gaps:
-        protocol["rescale_gaps"] = True
-    cache = CACHE.replace(
-        ".json", f"{'_rescaled' if rescale_gaps else ''}{'' if fallback == 'safest' else '_' + fallback}.json"
-    )
+    rule, suffix = shield_rule(rescale_gaps, fallback)
+    protocol.update(rule)
+    cache = CACHE.replace(".json", f"{suffix}.json")
     results = filter_results(
         filters,
         protocol,

@@ -82,6 +82,22 @@ def cached_evaluation(path: Path, protocol: dict[str, Any], evaluate: Callable[[
     return result
 
 
+def shield_rule(rescale_gaps: bool, fallback: str) -> tuple[dict[str, Any], str]:
+    """What a shield rule other than the default adds to an evaluation's protocol, and to its cache file's name.
+
+    :param rescale_gaps: ``SafetyFilter(rescale_gaps=...)``.
+    :param fallback: ``SafetyFilter(fallback=...)``.
+    :return: the protocol entries (none for the default rule) and the suffix ``[_rescaled][_<fallback>]``.
+    """
+    entries: dict[str, Any] = {}
+    suffix = ""
+    if rescale_gaps:
+        entries["rescale_gaps"], suffix = True, "_rescaled"
+    if fallback != "safest":
+        entries["fallback"], suffix = fallback, f"{suffix}_{fallback}"
+    return entries, suffix
+
+
 def filter_results(
     filters: list[tuple[str, Path, list[float]]],
     protocol: dict[str, Any],

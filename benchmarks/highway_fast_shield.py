@@ -34,7 +34,7 @@ import torch as th
 import yaml
 
 from benchmarks.bench_highway import TEST_SEED
-from benchmarks.common import cached_evaluation, save, spread
+from benchmarks.common import cached_evaluation, save, shield_rule, spread
 from sb3_hjsafe.cli import NOMINAL_ALGOS
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, select_tau
@@ -183,16 +183,16 @@ def main(
     th.set_num_threads(1)
     module, name = NOMINAL_ALGOS[algo]
     agent = getattr(importlib.import_module(module), name).load(agent_path, device="cpu")
+    rule, suffix = shield_rule(rescale_gaps, fallback)
     protocol = {
         "agent": str(Path(agent_path).resolve()),
         "episodes": n_episodes,
         "validation_episodes": n_validation,
         "tau_candidates": list(TAU_CANDIDATES_RESCALED if rescale_gaps else TAU_CANDIDATES),
         "tau_keeps": f"{SPEED_KEPT:.0%} of the agent's mean speed",
-        **({"rescale_gaps": True} if rescale_gaps else {}),
-        **({"fallback": fallback} if fallback != "safest" else {}),
+        **rule,
     }
-    cache = f"{CACHE}{'_rescaled' if rescale_gaps else ''}{'' if fallback == 'safest' else '_' + fallback}.json"
+    cache = f"{CACHE}{suffix}.json"
     results = [
         cached_evaluation(
             run / cache,

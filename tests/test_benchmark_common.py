@@ -34,3 +34,11 @@ def test_one_draw_has_no_spread() -> None:
     group = over_seeds({"a, seed 3": draw(0.25, 0.75)}, "goals")["a"]
     assert group["kept_violations"]["mean"] == 0.25
     assert math.isnan(group["kept_violations"]["sd"])
+
+
+def test_shield_rule_names_only_what_differs_from_the_default():
+    from benchmarks.common import shield_rule
+
+    assert shield_rule(False, "safest") == ({}, "")
+    assert shield_rule(True, "safest") == ({"rescale_gaps": True}, "_rescaled")
+    assert shield_rule(True, "preferred") == ({"rescale_gaps": True, "fallback": "preferred"}, "_rescaled_preferred")
