@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from benchmarks.common import over_seeds
+from benchmarks.common import over_seeds, shield_rule
 
 
 def draw(violations: float, goals: float) -> dict[str, float]:
@@ -37,8 +37,6 @@ def test_one_draw_has_no_spread() -> None:
 
 
 def test_shield_rule_names_only_what_differs_from_the_default():
-    from benchmarks.common import shield_rule
-
     assert shield_rule(False, "safest") == ({}, "")
     assert shield_rule(True, "safest") == ({"rescale_gaps": True}, "_rescaled")
     assert shield_rule(True, "preferred") == ({"rescale_gaps": True, "fallback": "preferred"}, "_rescaled_preferred")
