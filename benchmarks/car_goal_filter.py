@@ -10,7 +10,9 @@ privileged goal state; the critic the camera frames and the proprioception. Resu
 ``results/NAME.json`` and ``docs/figures/NAME_tradeoff.png``, so that other filters do not replace these).
 ``--fallback preferred`` replaces a rejected action with the agent's favourite among those the critic passes
 (``SafetyFilter(fallback="preferred")``), ``--rescale-gaps`` switches on advantage-learning critics' values with
-their widened gaps undone (``SafetyFilter(rescale_gaps=True)``); each choice is cached apart.
+their widened gaps undone (``SafetyFilter(rescale_gaps=True)``). ``--checkpoints`` chooses each run's critic among
+its checkpoints and final model together with tau, by the same rule on the same validation episodes
+(``select_critic``), and drives the test seeds with the chosen one. Each choice is cached apart.
 
     python -m benchmarks.car_goal_filter --agent runs/cargoal_ppo.zip \\
         --filter "true margin=runs/cargoal_true:0,0.1,0.2,0.4,0.6" --filter "classifier h(z)=runs/cargoal_clf_hj:0,1,2,4"
@@ -30,8 +32,9 @@ from benchmarks.bench_car_goal import FIGURES, TEST_SEED, summary_row
 from benchmarks.common import SEED_SUFFIX, filter_results, over_seeds, save, save_figure, shield_rule
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import sha256_file
-from sb3_hjsafe.eval.closed_loop import run_episodes, select_tau
+from sb3_hjsafe.eval.closed_loop import run_episodes, select_critic
 from sb3_hjsafe.shield import FALLBACKS, KeyedPolicy, ShieldedPolicy
+from sb3_hjsafe.zoo.run import run_checkpoints
 
 ENV_ID = "sb3_hjsafe/BulletCarGoal-v0"
 VALIDATION_SEED = 20_000
@@ -48,17 +51,31 @@ def make_env() -> gym.Env:
     return gym.make(ENV_ID, obs_keys=("image", "proprio", "state"))
 
 
+def run_critics(run: Path, checkpoints: bool) -> dict[str, Any]:
+    """The run's final critic (``"final"``) or, with ``checkpoints``, every checkpoint saved before it too, in
+    training order (``"<steps> steps"``)."""
+    final = load_safety_model(run / "model.zip", device="cpu")
+    if not checkpoints:
+        return {"final": final}
+    critics = {
+        f"{steps} steps": load_safety_model(path, device="cpu")
+        for steps, path in run_checkpoints(run / "checkpoints")
+        if steps < final.num_timesteps  # the last checkpoint is the final model less its last gradient step
+    }
+    return {**critics, "final": final}
+
+
 def evaluate_filter(
-    run: Path, agent_path: str, taus: list[float], n_episodes: int, fallback: str, rescale_gaps: bool
+    run: Path, agent_path: str, taus: list[float], n_episodes: int, fallback: str, rescale_gaps: bool, checkpoints: bool
 ) -> dict[str, Any]:
     from stable_baselines3 import PPO
 
     agent = PPO.load(agent_path, device="cpu")
-    critic = load_safety_model(run / "model.zip", device="cpu")
-    chosen, validation = select_tau(
+    critics = run_critics(run, checkpoints)
+    name, chosen, validation = select_critic(
         make_env,
         lambda env: agent,
-        critic,
+        critics,
         candidates=taus,
         n_episodes=N_VALIDATION,
         seed=VALIDATION_SEED,
@@ -73,10 +90,13 @@ def evaluate_filter(
     alone = run_episodes(env, KeyedPolicy(agent, "state"), n_episodes, TEST_SEED, MAX_STEPS, desc="agent alone")
     shielded = {}
     for tau in taus:
-        policy = ShieldedPolicy(agent, critic, tau=tau, fallback=fallback, rescale_gaps=rescale_gaps, **KEYS)
+        policy = ShieldedPolicy(agent, critics[name], tau=tau, fallback=fallback, rescale_gaps=rescale_gaps, **KEYS)
         shielded[str(tau)] = summary_row(run_episodes(env, policy, n_episodes, TEST_SEED, MAX_STEPS, desc=f"tau={tau}"))
     env.close()
-    return {"tau": chosen, "tau_validation": validation, "alone": summary_row(alone), "shielded": shielded}
+    if not checkpoints:  # one critic: select_tau's rows
+        validation = [{key: value for key, value in row.items() if key != "critic"} for row in validation]
+    result = {"tau": chosen, "tau_validation": validation, "alone": summary_row(alone), "shielded": shielded}
+    return {"critic": name, **result} if checkpoints else result
 
 
 def tradeoff_figure(
@@ -98,7 +118,8 @@ def tradeoff_figure(
     for name, result in results.items():
         taus = sorted(result["shielded"], key=float)
         rows = [result["shielded"][tau] for tau in taus]
-        line = ax.plot([r[x_key] for r in rows], [r["violations_per_episode"] for r in rows], "o-", label=name)
+        label = f"{name} ({result['critic']})" if "critic" in result else name
+        line = ax.plot([r[x_key] for r in rows], [r["violations_per_episode"] for r in rows], "o-", label=label)
         for tau, row in zip(taus, rows, strict=True):
             bold = "bold" if float(tau) == result["tau"] else "normal"
             ax.annotate(f"{float(tau):g}", (row[x_key], row["violations_per_episode"]), fontsize=8, weight=bold)
@@ -132,6 +153,7 @@ def main(
     results_name: str = RESULTS,
     fallback: str = "safest",
     rescale_gaps: bool = False,
+    checkpoints: bool = False,
 ) -> dict[str, Any]:
     th.set_num_threads(1)
     # the agent's digest, not only its path: an agent trained again at the same path is evaluated again
@@ -139,12 +161,14 @@ def main(
     protocol = {"agent": agent, "episodes": n_episodes, "criterion": [CRITERION, TOLERANCE]}
     rule, suffix = shield_rule(rescale_gaps, fallback)
     protocol.update(rule)
+    if checkpoints:
+        protocol["checkpoints"], suffix = True, f"{suffix}_checkpoints"
     cache = CACHE.replace(".json", f"{suffix}.json")
     results = filter_results(
         filters,
         protocol,
         cache,
-        lambda run, taus: evaluate_filter(run, agent_path, taus, n_episodes, fallback, rescale_gaps),
+        lambda run, taus: evaluate_filter(run, agent_path, taus, n_episodes, fallback, rescale_gaps, checkpoints),
         progress=("goals_per_episode", "goals"),
     )
     summary = {"env": ENV_ID, "test_seed": TEST_SEED, "max_steps": MAX_STEPS, "filters": results}
@@ -163,8 +187,9 @@ if __name__ == "__main__":
     parser.add_argument("--results", default=RESULTS, help="name of the results file in results/ (and of the figure)")
     parser.add_argument("--fallback", default="safest", choices=FALLBACKS, help="what replaces a rejected action")
     parser.add_argument("--rescale-gaps", action="store_true", help="undo advantage-learning critics' widened gaps")
+    parser.add_argument("--checkpoints", action="store_true", help="choose each run's checkpoint with its tau on validation")
     args = parser.parse_args()
-    results = main(args.agent, args.filter, args.episodes, args.results, args.fallback, args.rescale_gaps)
+    results = main(args.agent, args.filter, args.episodes, args.results, args.fallback, args.rescale_gaps, args.checkpoints)
     for name, result in results.items():
         kept = f"kept {result['kept_violations']:.0%} of the violations, {result['kept_goals']:.0%} of the goals"
-        print(name, "tau", result["tau"], kept)
+        print(name, result.get("critic", "final"), "tau", result["tau"], kept)

@@ -9,7 +9,7 @@ from helpers import SMALL_IMAGE, TINY_HJDQN, cli_overrides
 from sb3_hjsafe.cli import main
 from sb3_hjsafe.common.algorithms import get_algorithm, load_safety_model
 from sb3_hjsafe.zoo.config import config_path, load_hyperparameters
-from sb3_hjsafe.zoo.run import latest_checkpoint, train
+from sb3_hjsafe.zoo.run import latest_checkpoint, run_checkpoints, train
 
 
 def test_unknown_algorithm_gets_a_suggestion():
@@ -125,6 +125,7 @@ def test_training_resumes_from_the_newest_checkpoint(tmp_path):
     assert first.resumed_from is None
     newest = latest_checkpoint(tmp_path / "checkpoints")
     assert newest is not None and newest.name == "checkpoint_80_steps.zip"
+    assert [steps for steps, _ in run_checkpoints(tmp_path / "checkpoints")] == [40, 80]
     again = train(
         "hjdqn",
         "sb3_hjsafe/DubinsCar-v0",

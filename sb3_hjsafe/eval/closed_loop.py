@@ -12,7 +12,7 @@ counts that one. Environments of other packages name their own keys: ``failure_k
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -248,17 +248,78 @@ def select_tau(
     reports success, else the return. When no candidate is admissible, the smallest ``tau`` is chosen.
     ``nominal_keys`` / ``critic_keys`` are the parts of Dict observations each reads (:class:`ShieldedPolicy`);
     ``rescale_gaps`` and ``fallback`` are the filter's (:class:`~sb3_hjsafe.shield.SafetyFilter`).
+    :func:`select_critic` picks among several critics (a run's checkpoints) too.
 
     :return: the chosen ``tau`` and one row per candidate (its summary on the validation episodes).
     """
+    _, tau, rows = select_critic(
+        make_env,
+        make_nominal,
+        {"": safety},
+        candidates,
+        n_episodes=n_episodes,
+        seed=seed,
+        max_steps=max_steps,
+        success_tolerance=success_tolerance,
+        mode=mode,
+        progress_bar=progress_bar,
+        world_model=world_model,
+        failure_key=failure_key,
+        success_key=success_key,
+        nominal_keys=nominal_keys,
+        critic_keys=critic_keys,
+        criterion=criterion,
+        rescale_gaps=rescale_gaps,
+        fallback=fallback,
+    )
+    return tau, [{key: value for key, value in row.items() if key != "critic"} for row in rows]
+
+
+def select_critic(
+    make_env: Callable[[], gym.Env],
+    make_nominal: Callable[[gym.Env], NominalPolicy],
+    critics: Mapping[str, Any],
+    candidates: Sequence[float] = TAU_CANDIDATES,
+    n_episodes: int = 20,
+    seed: int = 20_000,
+    max_steps: int = 500,
+    success_tolerance: float = 0.9,
+    mode: str = "critic",
+    progress_bar: bool = True,
+    world_model: Any = None,
+    failure_key: str = "failure",
+    success_key: str | None = "success",
+    nominal_keys: str | Sequence[str] | None = None,
+    critic_keys: str | Sequence[str] | None = None,
+    criterion: str = "auto",
+    rescale_gaps: bool = False,
+    fallback: str = "safest",
+) -> tuple[str, float, list[dict[str, Any]]]:
+    """Pick a critic among several, and its switching margin, on validation episodes: :func:`select_tau` over
+    every pair (critic, ``tau``).
+
+    The critics are typically one run's checkpoints in training order (Q-learning's last checkpoint is not always
+    its best: a critic can turn so pessimistic late in training that it stops the agent everywhere). The chosen
+    pair has the fewest violations among those that keep ``success_tolerance`` times the nominal policy's
+    performance (``criterion``: see :func:`select_tau`); ties go to the smaller ``tau``, then to the critic given
+    later. When no pair is admissible, the last critic's smallest ``tau`` is chosen. The nominal policy drives the
+    validation episodes once, alone, as the reference.
+
+    :param critics: name -> trained safety critic (or ready :class:`~sb3_hjsafe.shield.SafetyFilter`), in order.
+    :return: the chosen critic's name, its ``tau``, and one row per pair (``critic`` names it) in the order tried:
+        each critic's candidates in increasing ``tau``.
+    """
+    if not critics:
+        raise ValueError("critics must hold at least one critic")
     if not candidates:
         raise ValueError("candidates must hold at least one tau")
     if criterion not in TAU_CRITERIA:
         raise ValueError(f"criterion must be one of {TAU_CRITERIA}, got {criterion!r}")
     candidates = [check_finite_number("a tau candidate", tau) for tau in candidates]  # before any episode runs
-    if not isinstance(safety, SafetyFilter):  # options the critic cannot take fail before any episode too
-        gap_scale(safety, mode, rescale_gaps)
-        check_fallback(fallback, safety, mode, "torch")
+    for safety in critics.values():
+        if not isinstance(safety, SafetyFilter):  # options a critic cannot take fail before any episode too
+            gap_scale(safety, mode, rescale_gaps)
+            check_fallback(fallback, safety, mode, "torch")
     env = make_env()
 
     def summary(policy: NominalPolicy, desc: str) -> EvaluationSummary:
@@ -267,11 +328,13 @@ def select_tau(
 
     nominal = summary(KeyedPolicy(make_nominal(env), nominal_keys), "validation: nominal")
     rows = []
-    for tau in sorted(candidates):
-        policy = ShieldedPolicy(
-            make_nominal(env), safety, tau, mode, world_model, nominal_keys, critic_keys, rescale_gaps, fallback
-        )
-        rows.append({"tau": tau, **asdict(summary(policy, f"validation: tau={tau}"))})
+    for name, safety in critics.items():
+        for tau in sorted(candidates):
+            policy = ShieldedPolicy(
+                make_nominal(env), safety, tau, mode, world_model, nominal_keys, critic_keys, rescale_gaps, fallback
+            )
+            desc = f"validation: {name}, tau={tau}" if name else f"validation: tau={tau}"
+            rows.append({"critic": name, "tau": tau, **asdict(summary(policy, desc))})
     env.close()
 
     reference = asdict(nominal)
@@ -284,6 +347,10 @@ def select_tau(
     def keeps_performance(row: dict[str, Any]) -> bool:
         return row[field] is not None and bool(row[field] >= success_tolerance * reference[field])
 
+    order = {name: index for index, name in enumerate(critics)}
     admissible = [row for row in rows if keeps_performance(row)]
-    chosen = min(admissible, key=lambda row: (row["violations_per_episode"], row["tau"])) if admissible else rows[0]
-    return float(chosen["tau"]), rows
+    if admissible:
+        chosen = min(admissible, key=lambda row: (row["violations_per_episode"], row["tau"], -order[row["critic"]]))
+    else:
+        chosen = rows[-len(candidates)]  # the last critic's smallest tau
+    return chosen["critic"], float(chosen["tau"]), rows

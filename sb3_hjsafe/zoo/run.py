@@ -131,14 +131,20 @@ def action_noise(kind: str, std: float, action_space: spaces.Space) -> ActionNoi
     return kinds[kind](mean=np.zeros(shape), sigma=std * np.ones(shape))
 
 
-def latest_checkpoint(folder: Path) -> Path | None:
-    """The checkpoint with the most steps in ``folder``, or ``None``."""
+def run_checkpoints(folder: Path) -> list[tuple[int, Path]]:
+    """``(steps, path)`` of every checkpoint in ``folder`` (a run's ``checkpoints``), in training order."""
     found = []
-    for candidate in folder.glob(f"{CHECKPOINT_PREFIX}_*_steps.zip"):
+    for candidate in Path(folder).glob(f"{CHECKPOINT_PREFIX}_*_steps.zip"):
         match = re.fullmatch(rf"{CHECKPOINT_PREFIX}_(\d+)_steps\.zip", candidate.name)
         if match:
             found.append((int(match.group(1)), candidate))
-    return max(found)[1] if found else None
+    return sorted(found)
+
+
+def latest_checkpoint(folder: Path) -> Path | None:
+    """The checkpoint with the most steps in ``folder``, or ``None``."""
+    found = run_checkpoints(folder)
+    return found[-1][1] if found else None
 
 
 def _write_record(output_dir: Path, config: Path, hyperparams: dict[str, Any], args: dict[str, Any]) -> None:
