@@ -34,7 +34,7 @@ from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import sha256_file
 from sb3_hjsafe.eval.closed_loop import run_episodes, select_critic
 from sb3_hjsafe.shield import FALLBACKS, KeyedPolicy, ShieldedPolicy
-from sb3_hjsafe.zoo.run import run_checkpoints
+from sb3_hjsafe.zoo.run import run_critics
 
 ENV_ID = "sb3_hjsafe/BulletCarGoal-v0"
 VALIDATION_SEED = 20_000
@@ -51,27 +51,14 @@ def make_env() -> gym.Env:
     return gym.make(ENV_ID, obs_keys=("image", "proprio", "state"))
 
 
-def run_critics(run: Path, checkpoints: bool) -> dict[str, Any]:
-    """The run's final critic (``"final"``) or, with ``checkpoints``, every checkpoint saved before it too, in
-    training order (``"<steps> steps"``)."""
-    final = load_safety_model(run / "model.zip", device="cpu")
-    if not checkpoints:
-        return {"final": final}
-    critics = {
-        f"{steps} steps": load_safety_model(path, device="cpu")
-        for steps, path in run_checkpoints(run / "checkpoints")
-        if steps < final.num_timesteps  # the last checkpoint is the final model less its last gradient step
-    }
-    return {**critics, "final": final}
-
-
 def evaluate_filter(
     run: Path, agent_path: str, taus: list[float], n_episodes: int, fallback: str, rescale_gaps: bool, checkpoints: bool
 ) -> dict[str, Any]:
     from stable_baselines3 import PPO
 
     agent = PPO.load(agent_path, device="cpu")
-    critics = run_critics(run, checkpoints)
+    model = run / "model.zip"
+    critics = run_critics(model) if checkpoints else {"final": load_safety_model(model, device="cpu")}
     name, chosen, validation = select_critic(
         make_env,
         lambda env: agent,
@@ -93,10 +80,7 @@ def evaluate_filter(
         policy = ShieldedPolicy(agent, critics[name], tau=tau, fallback=fallback, rescale_gaps=rescale_gaps, **KEYS)
         shielded[str(tau)] = summary_row(run_episodes(env, policy, n_episodes, TEST_SEED, MAX_STEPS, desc=f"tau={tau}"))
     env.close()
-    if not checkpoints:  # one critic: select_tau's rows
-        validation = [{key: value for key, value in row.items() if key != "critic"} for row in validation]
-    result = {"tau": chosen, "tau_validation": validation, "alone": summary_row(alone), "shielded": shielded}
-    return {"critic": name, **result} if checkpoints else result
+    return {"critic": name, "tau": chosen, "tau_validation": validation, "alone": summary_row(alone), "shielded": shielded}
 
 
 def tradeoff_figure(
@@ -118,7 +102,8 @@ def tradeoff_figure(
     for name, result in results.items():
         taus = sorted(result["shielded"], key=float)
         rows = [result["shielded"][tau] for tau in taus]
-        label = f"{name} ({result['critic']})" if "critic" in result else name
+        critic = result.get("critic", "final")  # (a run evaluated before checkpoints could be chosen names none)
+        label = name if critic == "final" else f"{name} ({critic})"
         line = ax.plot([r[x_key] for r in rows], [r["violations_per_episode"] for r in rows], "o-", label=label)
         for tau, row in zip(taus, rows, strict=True):
             bold = "bold" if float(tau) == result["tau"] else "normal"

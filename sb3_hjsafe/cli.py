@@ -128,6 +128,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.9,
         help="the share of that performance a chosen tau keeps (default: 0.9)",
     )
+    ev.add_argument(
+        "--checkpoints",
+        action="store_true",
+        help="with --tau auto: choose the critic too, among the model's run checkpoints (its folder's checkpoints/) "
+        "and the model itself, by the same rule on the same validation episodes",
+    )
     ev.add_argument("--mode", default="critic", help="switching rule: 'critic' or 'lookahead' (needs --world-model)")
     ev.add_argument("--world-model", default=None, help="trained world model folder (mode 'lookahead')")
     ev.add_argument(
@@ -422,9 +428,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         TAU_CRITERIA,
         compare_with_and_without_shield,
         markdown_table,
-        select_tau,
+        select_critic,
     )
-    from sb3_hjsafe.zoo.run import trained_observation_options
+    from sb3_hjsafe.zoo.run import run_critics, trained_observation_options
 
     check_env_id(args.env, args.gym_packages)
     starts = _starts(args.starts, args.env)
@@ -472,6 +478,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise ValueError(f"--tau-criterion and --tau-tolerance need --tau auto (got --tau {args.tau}): they choose tau")
     if args.tau_candidates is not None and args.tau != "auto":
         raise ValueError(f"--tau-candidates needs --tau auto (got --tau {args.tau}): they are the values it chooses from")
+    if args.checkpoints and args.tau != "auto":
+        raise ValueError(f"--checkpoints needs --tau auto (got --tau {args.tau}): the critic is chosen with tau")
+    critic_name = None
     if args.tau != "auto":
         tau = float(args.tau)
     else:
@@ -480,10 +489,11 @@ def _evaluate(args: argparse.Namespace) -> int:
                 f"the validation seeds {args.validation_seed}..{args.validation_seed + 19} overlap the test seeds "
                 f"{args.seed}..{args.seed + args.episodes - 1}: tau must not be chosen on test episodes"
             )
-        tau, validation = select_tau(
+        critics = run_critics(args.model) if args.checkpoints else {"final": model}
+        critic_name, tau, validation = select_critic(
             make_env,
             make_nominal,
-            model,
+            critics,
             candidates=args.tau_candidates or TAU_CANDIDATES,
             seed=args.validation_seed,
             max_steps=args.max_steps,
@@ -495,6 +505,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             fallback=args.fallback or "safest",
             **keys,
         )
+        model = critics[critic_name]
     report = compare_with_and_without_shield(
         make_env,
         make_nominal,
@@ -510,10 +521,13 @@ def _evaluate(args: argparse.Namespace) -> int:
         **keys,
     )
     report["tau_validation"] = validation
+    if args.checkpoints:
+        report["critic"] = critic_name
     report["starts"] = starts
     output = Path(args.output) if args.output else Path(args.model).parent
     name = "evaluation" if args.mode == "critic" else f"evaluation_{args.mode}"
     name += ("_rescaled" if args.rescale_gaps else "") + ("_preferred" if args.fallback == "preferred" else "")
+    name += "_checkpoints" if args.checkpoints else ""
     write_json_atomic(output / f"{name}.json", report)
     table = markdown_table(report)
     write_text_atomic(output / f"{name}.md", table)

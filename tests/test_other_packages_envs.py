@@ -212,3 +212,38 @@ def test_a_margin_function_named_in_a_config_is_saved_by_name(toy_package, tmp_p
         make_margin_source("toy_follow_envs:rear_gap").reset_margins(np.zeros((1, 1)), [{}])
     with pytest.raises(ValueError, match="a margin function is named 'module:function', got ':gap'"):
         make_margin_source(":gap")
+
+
+def test_cli_chooses_a_checkpoint_with_tau_on_another_packages_env(toy_package, tmp_path, capsys):
+    from sb3_hjsafe.zoo.run import train
+
+    entry = {"policy": "MlpPolicy", "margin_key": "gap", "buffer_size": 200, "learning_starts": 20, "batch_size": 8}
+    overrides = {**entry, "policy_kwargs": {"net_arch": [8]}}
+    run = tmp_path / "run"
+    train(
+        "hjdqn",
+        "ToyFollow-v0",
+        run,
+        n_timesteps=60,
+        overrides=overrides,
+        checkpoint_freq=20,
+        gym_packages=[toy_package],
+        progress_bar=False,
+    )
+    DQN("MlpPolicy", gym.make("toy_follow_envs:ToyFollow-v0"), buffer_size=100).save(tmp_path / "nominal")
+    args = ["evaluate", "--model", str(run / "model.zip"), "--env", "ToyFollow-v0", "--gym-packages", toy_package]
+    args += ["--nominal", str(tmp_path / "nominal.zip"), "--nominal-algo", "dqn", "--episodes", "2", "--max-steps", "20"]
+    args += ["--failure-key", "crashed", "--success-key", "none"]
+    auto = ["--tau", "auto", "--tau-candidates", "-1000000000", "1000000000", "--checkpoints"]
+    assert main([*args, *auto]) == 0, capsys.readouterr().err
+    report = json.loads((run / "evaluation_checkpoints.json").read_text())
+    # checkpoints at 20 and 40 steps; the one at 60 is the final model less its last gradient step
+    pairs = [(row["critic"], row["tau"]) for row in report["tau_validation"]]
+    assert pairs == [(critic, tau) for critic in ("20 steps", "40 steps", "final") for tau in (-1e9, 1e9)]
+    assert report["critic"] in {"20 steps", "40 steps", "final"} and report["tau"] in (-1e9, 1e9)
+
+    assert main([*args, "--tau", "0", "--checkpoints"]) == 2
+    assert "--checkpoints needs --tau auto (got --tau 0.0)" in capsys.readouterr().err
+    HJDQN.load(run / "model.zip").save(tmp_path / "alone" / "model.zip")  # a model without its run's checkpoints
+    assert main([*args[:2], str(tmp_path / "alone" / "model.zip"), *args[3:], *auto]) == 2
+    assert f"no checkpoints beside {tmp_path / 'alone' / 'model.zip'}" in capsys.readouterr().err

@@ -17,7 +17,7 @@ from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
-from sb3_hjsafe.common.algorithms import get_algorithm
+from sb3_hjsafe.common.algorithms import get_algorithm, load_safety_model
 from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic, write_text_atomic
 from sb3_hjsafe.envs import check_env_id, observation_options
 from sb3_hjsafe.zoo.config import config_path, env_wrapper, load_hyperparameters, split_hyperparameters
@@ -139,6 +139,25 @@ def run_checkpoints(folder: Path) -> list[tuple[int, Path]]:
         if match:
             found.append((int(match.group(1)), candidate))
     return sorted(found)
+
+
+def run_critics(model_path: str | Path, device: str = "cpu") -> dict[str, Any]:
+    """A run's critics in training order, loaded: every checkpoint saved before its final model (``"<steps>
+    steps"``), then the final model (``"final"``); the candidates of
+    :func:`~sb3_hjsafe.eval.closed_loop.select_critic`.
+
+    The last checkpoint is left out where it is the final model less its last gradient step.
+    """
+    final = load_safety_model(model_path, device=device)
+    folder = Path(model_path).parent / "checkpoints"
+    if not folder.is_dir():
+        raise FileNotFoundError(f"no checkpoints beside {model_path} (expected the run's {folder}): train it with `train`")
+    critics = {
+        f"{steps} steps": load_safety_model(path, device=device)
+        for steps, path in run_checkpoints(folder)
+        if steps < final.num_timesteps
+    }
+    return {**critics, "final": final}
 
 
 def latest_checkpoint(folder: Path) -> Path | None:
