@@ -87,16 +87,23 @@ def test_the_critic_that_keeps_the_pole_up_is_chosen_with_the_tau_that_lets_it_a
         assert by_pair[pair]["violations_per_episode"] == 1
         assert by_pair[pair]["mean_episode_length"] < 20
         assert by_pair[pair]["interventions_per_episode"] == 0
+    # each row keeps what it was judged against: the nominal's return (its own episodes, as the untouched rows)
+    assert [row["admissible"] for row in rows] == [True, True, True, True]  # 90% of a short return: all keep it
+    assert {row["nominal_mean_return"] for row in rows} == {by_pair[("pusher", -2.0)]["mean_return"]}
 
 
 def test_ties_go_to_the_critic_given_later_and_no_admissible_pair_gives_the_last_critics_smallest_tau():
     name, tau, _ = select({"early": HandCritic(balances=True), "late": HandCritic(balances=True)})
     assert (name, tau) == ("late", 0.0)
     # no pair keeps 100 times the nominal's return
-    name, tau, _ = select(
+    name, tau, rows = select(
         {"balancer": HandCritic(balances=True), "pusher": HandCritic(balances=False)}, success_tolerance=100.0
     )
     assert (name, tau) == ("pusher", -2.0)
+    assert not any(row["admissible"] for row in rows)
+    # 3 times the nominal's return (under 20 steps): only the balancer at tau 0 (60 steps) keeps it
+    _, _, rows = select({"balancer": HandCritic(balances=True)}, success_tolerance=3.0)
+    assert [row["admissible"] for row in rows] == [False, True]
 
 
 def test_select_tau_is_select_critic_with_one_critic():

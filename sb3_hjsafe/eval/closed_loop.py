@@ -250,7 +250,9 @@ def select_tau(
     ``rescale_gaps`` and ``fallback`` are the filter's (:class:`~sb3_hjsafe.shield.SafetyFilter`).
     :func:`select_critic` picks among several critics (a run's checkpoints) too.
 
-    :return: the chosen ``tau`` and one row per candidate (its summary on the validation episodes).
+    :return: the chosen ``tau`` and one row per candidate: its summary on the validation episodes, whether it keeps
+        enough (``admissible``) and the nominal's own value of what is kept (``nominal_<field>``, e.g.
+        ``nominal_success_rate``).
     """
     _, tau, rows = select_critic(
         make_env,
@@ -306,8 +308,8 @@ def select_critic(
     validation episodes once, alone, as the reference.
 
     :param critics: name -> trained safety critic (or ready :class:`~sb3_hjsafe.shield.SafetyFilter`), in order.
-    :return: the chosen critic's name, its ``tau``, and one row per pair (``critic`` names it) in the order tried:
-        each critic's candidates in increasing ``tau``.
+    :return: the chosen critic's name, its ``tau``, and one row per pair (``critic`` names it; the rest as
+        :func:`select_tau`'s rows) in the order tried: each critic's candidates in increasing ``tau``.
     """
     if not critics:
         raise ValueError("critics must hold at least one critic")
@@ -347,8 +349,10 @@ def select_critic(
     def keeps_performance(row: dict[str, Any]) -> bool:
         return row[field] is not None and bool(row[field] >= success_tolerance * reference[field])
 
+    for row in rows:  # what each row was judged against, kept with it
+        row["admissible"], row[f"nominal_{field}"] = keeps_performance(row), reference[field]
     order = {name: index for index, name in enumerate(critics)}
-    admissible = [row for row in rows if keeps_performance(row)]
+    admissible = [row for row in rows if row["admissible"]]
     if admissible:
         chosen = min(admissible, key=lambda row: (row["violations_per_episode"], row["tau"], -order[row["critic"]]))
     else:
