@@ -128,6 +128,8 @@ def test_bad_input_is_refused_before_any_episode():
         select_critic(no_env, lambda env: PushLeft(), {"a": HandCritic(True)}, candidates=(0.0, float("inf")))
     with pytest.raises(ValueError, match="criterion must be one of"):
         select_critic(no_env, lambda env: PushLeft(), {"a": HandCritic(True)}, criterion="goals")
-    # a hand-made critic has no advantage_learning to undo: refused for every critic, not only the first
-    with pytest.raises(ValueError, match="advantage"):
-        select_critic(no_env, lambda env: PushLeft(), {"a": HandCritic(True), "b": HandCritic(False)}, rescale_gaps=True)
+    # rescale_gaps needs advantage learning: the first critic has it, the second does not, and is refused too
+    trained = HandCritic(True)
+    trained.advantage_learning = 0.5
+    with pytest.raises(ValueError, match="HandCritic was trained without it"):
+        select_critic(no_env, lambda env: PushLeft(), {"a": trained, "b": HandCritic(False)}, rescale_gaps=True)
