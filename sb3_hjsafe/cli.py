@@ -73,6 +73,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_gym_packages(tr)
     tr.add_argument("--config", default=None, help="YAML file (default: zoo_configs/<algo>.yml)")
     tr.add_argument("--n-timesteps", type=int, default=None)
+    tr.add_argument(
+        "--checkpoint-freq",
+        type=int,
+        default=10_000,
+        help="environment steps between resume points (model, replay buffer, random states; default: 10000)",
+    )
+    tr.add_argument(
+        "--save-replay-buffer",
+        action="store_true",
+        help="keep the final replay buffer as replay_buffer.pkl beside the model (as rl-zoo3's flag)",
+    )
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--output", default=None, help="output folder (default: runs/<algo>/<env>)")
     tr.add_argument(
@@ -371,19 +382,25 @@ def _quickstart(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from sb3_hjsafe.zoo.run import train
+    from sb3_hjsafe.zoo.run import TrainingStopped, train
 
     output = args.output or f"runs/{args.algo.lower()}/{args.env.replace('/', '_')}"
-    result = train(
-        args.algo,
-        args.env,
-        output,
-        config=args.config,
-        n_timesteps=args.n_timesteps,
-        seed=args.seed,
-        overrides=dict(args.hyperparams),
-        gym_packages=args.gym_packages,
-    )
+    try:
+        result = train(
+            args.algo,
+            args.env,
+            output,
+            config=args.config,
+            n_timesteps=args.n_timesteps,
+            seed=args.seed,
+            overrides=dict(args.hyperparams),
+            checkpoint_freq=args.checkpoint_freq,
+            gym_packages=args.gym_packages,
+            save_replay_buffer=args.save_replay_buffer,
+        )
+    except TrainingStopped as stop:
+        print(f"sb3-hjsafe train: {stop} (the same command)", file=sys.stderr)
+        return 130  # the shell's code for a run ended by a signal
     if result.resumed_from is not None:
         print(f"resumed from {result.resumed_from}")
     print(f"saved {result.model_path}")

@@ -95,6 +95,8 @@ def _cell_steps(
         argv += ["--config", entry.config]
     if spec.n_timesteps:
         argv += ["--n-timesteps", str(spec.n_timesteps)]
+    if spec.checkpoint_freq:
+        argv += ["--checkpoint-freq", str(spec.checkpoint_freq)]
     if spec.gym_packages:
         argv += ["--gym-packages", *spec.gym_packages]
     argv += ["--hyperparams", *_key_values(hyperparams)]

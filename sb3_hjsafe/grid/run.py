@@ -59,10 +59,22 @@ def run_step(
             f"step failed (exit {result.returncode}): sb3-hjsafe {' '.join(argv)}\nlog {log}:\n" + "\n".join(tail)
         )
     seconds = time.time() - start
+    record: dict[str, Any] = {"argv": list(argv), "seconds": seconds, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
     if cell is not None and folder:
-        write_json_atomic(Path(folder) / "cell.json", {key: value for key, value in cell.items() if key != "mode"})
-    write_json_atomic(done, {"argv": list(argv), "seconds": seconds, "finished": time.strftime("%Y-%m-%d %H:%M:%S")})
+        cell_record = {key: value for key, value in cell.items() if key != "mode"}
+        resumed = resumed_from_steps(Path(folder))
+        if resumed:  # the training spanned several processes: say from which steps it went on
+            cell_record["resumed_from_steps"] = resumed
+        write_json_atomic(Path(folder) / "cell.json", cell_record)
+    write_json_atomic(done, record)
     return seconds
+
+
+def resumed_from_steps(folder: Path) -> list[int]:
+    """The steps a cell's training was resumed from (its ``training.json``), in order; ``[]`` for one run whole."""
+    from sb3_hjsafe.zoo.run import training_parts
+
+    return [part["start_step"] for part in training_parts(folder)[1:]]
 
 
 def run_grid(

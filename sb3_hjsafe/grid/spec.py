@@ -25,6 +25,7 @@ TOP_FIELDS = {
     "gym_packages",
     "seeds",
     "n_timesteps",
+    "checkpoint_freq",
     "hyperparams",
     "training",
     "partial_blocks",
@@ -86,6 +87,7 @@ class GridSpec:
     modes: tuple[str, ...]
     partial_blocks: int
     n_timesteps: int | None = None
+    checkpoint_freq: int | None = None
     hyperparams: dict[str, Any] = field(default_factory=dict)
     gym_packages: tuple[str, ...] = ()
     dataset: dict[str, Any] = field(default_factory=dict)
@@ -122,6 +124,8 @@ def parse_grid(data: Any, source: str = "grid") -> GridSpec:
     modes = check.choices(top.get("modes", ["critic"]), "modes", MODES)
     partial_blocks = check.positive_int(top.get("partial_blocks", 1), "partial_blocks")
     n_timesteps = None if top.get("n_timesteps") is None else check.positive_int(top["n_timesteps"], "n_timesteps")
+    checkpoint_freq = top.get("checkpoint_freq")
+    checkpoint_freq = None if checkpoint_freq is None else check.positive_int(checkpoint_freq, "checkpoint_freq")
     backbones_data = check.mapping(top.get("backbones"), "backbones", None, required=True)
     if not backbones_data:
         raise GridError(f"{source}: backbones: at least one backbone is needed (e.g. scratch_cnn, dinov2_cls)")
@@ -182,6 +186,7 @@ def parse_grid(data: Any, source: str = "grid") -> GridSpec:
         modes=modes,
         partial_blocks=partial_blocks,
         n_timesteps=n_timesteps,
+        checkpoint_freq=checkpoint_freq,
         hyperparams=top_hyperparams,
         gym_packages=tuple(check.string_list(top.get("gym_packages", []), "gym_packages")),
         dataset=dataset,

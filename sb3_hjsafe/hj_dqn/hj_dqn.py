@@ -118,8 +118,12 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
 
     def _setup_model(self) -> None:
         self._setup_margin_buffer()
+        # SB3's load sets the saved attributes and then calls this, where DQN restarts its count of steps: a loaded
+        # model that trains on would move its target updates out of phase. The saved count is kept.
+        n_calls = vars(self).get("_n_calls", 0)
         with self._backbone_setup():
             super()._setup_model()
+        self._n_calls = n_calls
         if self.finetune:
             self.policy.optimizer = self._finetune_optimizer(self.q_net)
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shlex
 import sys
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +15,6 @@ from typing import Any
 import numpy as np
 import yaml
 from gymnasium import spaces
-from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, OrnsteinUhlenbeckActionNoise
 
@@ -21,8 +22,17 @@ from sb3_hjsafe.common.algorithms import get_algorithm, load_safety_model
 from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic, write_text_atomic
 from sb3_hjsafe.envs import check_env_id, observation_options
 from sb3_hjsafe.zoo.config import config_path, env_wrapper, load_hyperparameters, split_hyperparameters
+from sb3_hjsafe.zoo.resume import (
+    ResumePointCallback,
+    discard_resume_point,
+    load_resume_point,
+    read_resume_point,
+    run_logger,
+    stop_on_signals,
+)
 
 CHECKPOINT_PREFIX = "checkpoint"
+TRAINING_FILE = "training.json"
 
 
 @dataclass
@@ -45,14 +55,22 @@ def train(
     verbose: int = 0,
     device: str = "auto",
     gym_packages: Sequence[str] = (),
+    save_replay_buffer: bool = False,
 ) -> TrainResult:
     """Train ``algo`` on ``env_id`` with the config's hyperparameters and save ``<output_dir>/model.zip``.
 
     The run writes ``config.yml`` (the hyperparameters used), ``args.yml``, ``command.txt`` and
-    ``versions.json`` beside the model, and checkpoints into ``<output_dir>/checkpoints`` every
-    ``checkpoint_freq`` steps. Started again on the same ``output_dir``, it resumes from the newest checkpoint
-    (the replay buffer starts empty again: it is not checkpointed, to keep checkpoints small). ``gym_packages``
-    are imported first, so that ids of other packages (``highway-v0`` with ``["highway_env"]``) are known.
+    ``versions.json`` beside the model, its log to ``progress.csv``, and every ``checkpoint_freq`` steps a resume
+    point into ``<output_dir>/checkpoints`` (:mod:`sb3_hjsafe.zoo.resume`: the model as
+    ``checkpoint_<steps>_steps.zip``, the replay buffer and the random states). Started again on the same
+    ``output_dir``, it resumes from the newest resume point: the step count, schedules, buffer and log go on, and
+    the envs are reset (seeded with ``seed`` plus the step count). SIGTERM or SIGINT stops the run at its next rollout
+    start with a resume point there; a killed process loses the steps since its last point. Each part of the
+    run is recorded in ``training.json`` (the step it started from, the step it reached, whether it was stopped).
+    A finished run keeps its checkpoints but not its last resume point (the replay buffer is the largest file of a
+    run): ``save_replay_buffer`` keeps the final buffer as ``replay_buffer.pkl`` beside the model, as rl-zoo3's
+    ``--save-replay-buffer`` does. ``gym_packages`` are imported first, so that ids of other packages
+    (``highway-v0`` with ``["highway_env"]``) are known.
     """
     cls = get_algorithm(algo)
     check_env_id(env_id, gym_packages)
@@ -62,6 +80,8 @@ def train(
     total = int(n_timesteps if n_timesteps is not None else run.get("n_timesteps", 100_000))
     if total < 1:
         raise ValueError(f"n_timesteps must be positive, got {total}")
+    if checkpoint_freq < 1:
+        raise ValueError(f"checkpoint_freq must be a positive number of steps, got {checkpoint_freq}")
     wrapper = env_wrapper(run.get("env_wrapper"))  # a bad one is refused before the run folder is written
     output_dir = Path(output_dir)
     checkpoints = output_dir / "checkpoints"
@@ -71,31 +91,80 @@ def train(
         hyperparams,
         dict(algo=algo, env=env_id, n_timesteps=total, seed=seed, gym_packages=list(gym_packages)),
     )
-
+    point = read_resume_point(checkpoints)
+    resumed_at = None if point is None else int(point["num_timesteps"])
     env = make_vec_env(
         env_id,
         n_envs=int(run.get("n_envs", 1)),
-        seed=seed,
+        seed=seed + (resumed_at or 0),
         env_kwargs=run.get("env_kwargs"),
         wrapper_class=wrapper,
     )
-    latest = latest_checkpoint(checkpoints)
-    if latest is not None:
-        model = cls.load(latest, env=env, device=device)
-        remaining = max(total - model.num_timesteps, 0)
+    older = latest_checkpoint(checkpoints) if point is None else None
+    if point is not None:
+        model = load_resume_point(cls, checkpoints, env, device=device)
+        resumed_from = checkpoints / point["model"]
+    elif older is not None:  # a finished run's checkpoint, or one written before resume points existed
+        warnings.warn(
+            f"{checkpoints} has no resume point: training goes on from {older.name} with an empty replay buffer", stacklevel=2
+        )
+        model = cls.load(older, env=env, device=device)
+        resumed_at, resumed_from = model.num_timesteps, older
     else:
         if "noise_type" in run:
             algo_kwargs["action_noise"] = action_noise(run["noise_type"], float(run.get("noise_std", 0.1)), env.action_space)
         model = cls(run.get("policy", "CnnPolicy"), env, seed=seed, verbose=verbose, device=device, **algo_kwargs)
-        remaining = total
-    callback = CheckpointCallback(max(checkpoint_freq // env.num_envs, 1), str(checkpoints), name_prefix=CHECKPOINT_PREFIX)
+        resumed_from = None
+    model.set_logger(run_logger(output_dir, resumed_at, verbose))
+    remaining = max(total - model.num_timesteps, 0)
+    callback = ResumePointCallback(checkpoint_freq, checkpoints, prefix=CHECKPOINT_PREFIX)
+    part = _start_part(output_dir, model.num_timesteps, total)
     if remaining > 0:
-        model.learn(remaining, callback=callback, progress_bar=progress_bar, reset_num_timesteps=latest is None)
+        with stop_on_signals(callback):
+            model.learn(remaining, callback=callback, progress_bar=progress_bar, reset_num_timesteps=resumed_at is None)
+    stopped_at = callback.stopped_at
+    _end_part(output_dir, part, model.num_timesteps if stopped_at is None else stopped_at, stopped_at is not None)
+    env.close()
+    if stopped_at is not None:
+        raise TrainingStopped(f"stopped at step {stopped_at} of {total}; run it again to resume", stopped_at)
     model_path = output_dir / "model.zip"
     with atomic_path(model_path) as tmp:
         model.save(tmp)  # the temporary name has a suffix, so SB3 writes to it as is
-    env.close()
-    return TrainResult(model_path, hyperparams, latest)
+    if save_replay_buffer:
+        with atomic_path(output_dir / "replay_buffer.pkl") as tmp:
+            model.save_replay_buffer(tmp)  # type: ignore[attr-defined]
+    discard_resume_point(checkpoints)  # the run is whole: its buffer would only take disk space
+    return TrainResult(model_path, hyperparams, resumed_from)
+
+
+class TrainingStopped(RuntimeError):
+    """A run stopped by a signal before its last step, with a resume point where it stopped.
+
+    :param steps: the step count it reached.
+    """
+
+    def __init__(self, message: str, steps: int):
+        super().__init__(message)
+        self.steps = steps
+
+
+def training_parts(output_dir: str | Path) -> list[dict[str, Any]]:
+    """The parts a run was trained in (``training.json``): each part's ``start_step``, ``end_step`` (``None`` for
+    one killed before it ended) and whether it was ``stopped`` by a signal; ``[]`` for a folder with none."""
+    path = Path(output_dir) / TRAINING_FILE
+    return json.loads(path.read_text())["parts"] if path.is_file() else []
+
+
+def _start_part(output_dir: Path, start_step: int, total: int) -> int:
+    parts = [*training_parts(output_dir), {"start_step": start_step, "end_step": None, "n_timesteps": total}]
+    write_json_atomic(output_dir / TRAINING_FILE, {"parts": parts})
+    return len(parts) - 1
+
+
+def _end_part(output_dir: Path, index: int, end_step: int, stopped: bool) -> None:
+    parts = training_parts(output_dir)
+    parts[index].update(end_step=end_step, stopped=stopped)
+    write_json_atomic(output_dir / TRAINING_FILE, {"parts": parts})
 
 
 def trained_observation_options(model_path: str | Path, env_id: str) -> dict[str, Any]:
