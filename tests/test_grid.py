@@ -95,6 +95,18 @@ def test_plan_of_the_paper_grid_shape(tmp_path):
     assert "--env-kwargs image_size=32" in " ".join(steps["dataset"].argv)
 
 
+def test_checkpoint_choice_and_resume_points_reach_the_cells_commands(tmp_path):
+    grid = {**copy.deepcopy(TINY_GRID), "checkpoint_freq": 500}
+    grid["evaluate"] = {**grid["evaluate"], "tau": "auto", "checkpoints": True}
+    steps = {step.name: step for step in plan_grid(parse_grid(grid), tmp_path).steps}
+    train, evaluate = steps["train/scratch_cnn-finetuned-seed0"], steps["evaluate/scratch_cnn-finetuned-seed0/critic"]
+    assert train.argv[train.argv.index("--checkpoint-freq") + 1] == "500"
+    assert "--checkpoints" in evaluate.argv and "True" not in evaluate.argv
+    grid["evaluate"]["checkpoints"] = False
+    steps = {step.name: step for step in plan_grid(parse_grid(grid), tmp_path).steps}
+    assert "--checkpoints" not in steps["evaluate/scratch_cnn-finetuned-seed0/critic"].argv
+
+
 def test_world_model_placeholder_makes_the_training_wait(tmp_path):
     grid = copy.deepcopy(TINY_GRID)
     grid["backbones"] = {
@@ -133,6 +145,8 @@ def test_world_model_placeholder_makes_the_training_wait(tmp_path):
         ),
         ({"modes": ["lookahead"], "training": ["frozen"]}, r"backbones.scratch_cnn.world_model: the lookahead mode needs"),
         ({"evaluate": {"tau_auto": 1}}, r"evaluate.tau_auto: unknown field"),
+        ({"evaluate": {"checkpoints": "yes"}}, r"evaluate.checkpoints: must be true or false, got 'yes'"),
+        ({"checkpoint_freq": 0}, "checkpoint_freq: must be an integer >= 1"),
         ({"resources": {"cpus": -1}}, r"resources.cpus: must be a number >= 0"),
         ({"resources": {"memory": 1}}, r"resources.memory: unknown field"),
     ],
@@ -376,6 +390,10 @@ def test_closed_loop_rows_over_seeds(tmp_path):
     assert (row["seeds"], row["violations"], row["nominal"]) == (3, "2.00 ± 1.00", "4.33 ± 0.58")
     assert (row["share"], row["success"], row["tau"]) == ("45% ± 18%", "0.70 ± 0.20", "0, 0.1, 0.2")
     assert closed_loop_rows(cells[:1])[0]["violations"] == "1.00"  # one draw: no spread to show
+    # a critic chosen among the run's checkpoints (evaluate --checkpoints) is the cell's evaluation where there is one
+    chosen = {**report, "shielded": {**report["shielded"], "violations_per_episode": 0.5}}
+    (tmp_path / "c0" / "evaluation_checkpoints.json").write_text(json.dumps(chosen))
+    assert closed_loop_rows(cells[:1])[0]["violations"] == "0.50"
     expected = "| b | frozen | 3 | 2.00 ± 1.00 | 45% ± 18% | 0.70 ± 0.20 | | | | 4.33 ± 0.58 | 1.00 |"
     assert expected in closed_loop_markdown([row])
 

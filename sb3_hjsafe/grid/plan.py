@@ -148,12 +148,15 @@ def _training_options(training: str, partial_blocks: int) -> dict[str, Any]:
 
 
 def _options(options: dict[str, Any]) -> list[str]:
-    """``{"tau_candidates": [0, 0.1], "env_kwargs": {"a": 1}}`` -> ``--tau-candidates 0 0.1 --env-kwargs a=1``."""
+    """``{"tau_candidates": [0, 0.1], "env_kwargs": {"a": 1}, "checkpoints": True}`` -> ``--tau-candidates 0 0.1
+    --env-kwargs a=1 --checkpoints`` (``True`` is a flag alone; ``False`` and ``None`` give nothing)."""
     argv: list[str] = []
     for key, value in options.items():
-        if value is None:
+        if value is None or value is False:
             continue
         argv.append("--" + key.replace("_", "-"))
+        if value is True:
+            continue
         if isinstance(value, dict):
             argv += _key_values(value)
         elif isinstance(value, list):

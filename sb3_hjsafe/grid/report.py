@@ -27,6 +27,14 @@ from sb3_hjsafe.common.utils import write_text_atomic
 from sb3_hjsafe.eval.closed_loop import format_rate
 
 EVALUATION_FILES = {"critic": "evaluation.json", "lookahead": "evaluation_lookahead.json"}
+
+
+def evaluation_file(folder: Path, mode: str) -> Path:
+    """A cell's evaluation in ``mode``: the one whose critic was chosen among the run's checkpoints
+    (``evaluate --checkpoints``, a grid's ``evaluate.checkpoints``) where there is one, else the final model's."""
+    plain = Path(folder) / EVALUATION_FILES[mode]
+    chosen = plain.with_name(f"{plain.stem}_checkpoints.json")
+    return chosen if chosen.is_file() else plain
 SALIENCY_FRAMES = 2
 
 
@@ -54,8 +62,8 @@ def closed_loop_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (backbone, training, mode): the seeds' evaluations gathered."""
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for cell in cells:
-        for mode, file_name in EVALUATION_FILES.items():
-            path = Path(cell["folder"]) / file_name
+        for mode in EVALUATION_FILES:
+            path = evaluation_file(cell["folder"], mode)
             if path.is_file():
                 groups.setdefault((cell["backbone"], cell["training"], mode), []).append(json.loads(path.read_text()))
     rows = []
@@ -126,7 +134,7 @@ def model_table(critics: list[tuple[dict[str, Any], Any]]) -> str:
         backbone = getattr(model, "backbone", None)  # a frozen one sits outside the policy
         tensors = {id(p): p for p in [*model.policy.parameters(), *(backbone.parameters() if backbone is not None else [])]}
         params = sum(p.numel() for p in tensors.values())
-        evaluation = Path(cell["folder"]) / EVALUATION_FILES["critic"]
+        evaluation = evaluation_file(cell["folder"], "critic")
         decision = json.loads(evaluation.read_text())["shielded"]["mean_decision_ms"] if evaluation.is_file() else None
         ms = f"{decision:.1f}" if decision is not None else ""
         lines.append(f"| {Path(cell['folder']).name} | {params / 1e6:.2f} | {model_file.stat().st_size / 1e6:.1f} | {ms} |")

@@ -47,6 +47,7 @@ EVALUATE_FIELDS = {
     "tau_candidates",
     "tau_criterion",
     "tau_tolerance",
+    "checkpoints",
     "validation_seed",
     "starts",
     "nominal",
@@ -173,6 +174,9 @@ def parse_grid(data: Any, source: str = "grid") -> GridSpec:
             f"{source}: dataset: world models and the failure classifier are trained on a collected dataset; "
             "give dataset: {episodes: N}"
         )
+    evaluate = check.mapping(top.get("evaluate", {}), "evaluate", EVALUATE_FIELDS)
+    if not isinstance(evaluate.get("checkpoints", False), bool):
+        raise GridError(f"{source}: evaluate.checkpoints: must be true or false, got {evaluate['checkpoints']!r}")
     resources = check.mapping(top.get("resources", {}), "resources", RESOURCE_FIELDS)
     for key, value in resources.items():
         if not isinstance(value, (int, float)) or isinstance(value, bool) or value < 0:
@@ -191,7 +195,7 @@ def parse_grid(data: Any, source: str = "grid") -> GridSpec:
         gym_packages=tuple(check.string_list(top.get("gym_packages", []), "gym_packages")),
         dataset=dataset,
         classifier=classifier,
-        evaluate=check.mapping(top.get("evaluate", {}), "evaluate", EVALUATE_FIELDS),
+        evaluate=evaluate,
         resources={"cpus": 1, "gpus": 0, **resources},
         raw=top,
     )
