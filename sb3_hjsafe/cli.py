@@ -8,11 +8,14 @@ import dataclasses
 import difflib
 import json
 import sys
+import traceback
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import yaml
+
+from sb3_hjsafe.cli_errors import DEBUG_VARIABLE, debug_requested, describe
 
 #: the algorithms a saved nominal agent may come from: Stable-Baselines3's and sb3-contrib's (installed with rl-zoo3)
 NOMINAL_ALGOS = {
@@ -54,6 +57,9 @@ def _add_gym_packages(command: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sb3-hjsafe", description="Latent HJ safety filters for Stable-Baselines3.")
+    parser.add_argument(
+        "--debug", action="store_true", help=f"print the whole traceback of a failure (or set {DEBUG_VARIABLE}=1)"
+    )
     commands = parser.add_subparsers(dest="command", required=True)
 
     quick = commands.add_parser("quickstart", help="train, shield and evaluate an image-based filter on the Dubins car")
@@ -359,8 +365,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     try:
         return handlers[args.command](args)
-    except (ValueError, TypeError, FileNotFoundError, ImportError) as error:  # ImportError: an extra not installed
-        print(f"sb3-hjsafe {args.command}: error: {error}", file=sys.stderr)
+    except Exception as error:  # every failure is reported with its cause (cli_errors), never as a bare traceback
+        if debug_requested(args.debug):
+            traceback.print_exc()
+        else:
+            print(f"sb3-hjsafe {args.command}: error: {describe(error)}", file=sys.stderr)
         return 2
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import os
+import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -54,16 +56,60 @@ def register_envs() -> None:
             gym.register(env_id, entry_point=entry_point, kwargs=kwargs, max_episode_steps=max_steps)
 
 
-def import_env_packages(packages: Sequence[str]) -> None:
+def import_env_packages(packages: Sequence[str]) -> dict[str, str]:
     """Import the packages that register environments (as rl-zoo3's ``--gym-packages``): ``highway_env``, ...
 
+    Modules in the current folder are found too, as ``python -m`` finds them (a console script does not put the
+    current folder on ``sys.path``).
+
     :param packages: module names.
+    :return: each package's name -> the file it was imported from (``"built-in"`` for one without a file).
     """
+    if packages and os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.append(os.getcwd())  # after the installed packages: a local file never shadows one
+    imported = {}
     for package in packages:
         try:
-            importlib.import_module(package)
+            module = importlib.import_module(package)
         except ImportError as error:
-            raise ValueError(f"cannot import the environment package {package!r}: {error}") from error
+            raise ValueError(
+                f"cannot import the environment package {package!r} ({type(error).__name__}: {error}); it must be "
+                f"installed, in the current folder ({os.getcwd()}) or on PYTHONPATH"
+            ) from error
+        imported[package] = str(getattr(module, "__file__", None) or "built-in")
+    return imported
+
+
+#: the spaces SB3's VecEnvs and buffers hold, alone or as the values of a ``Dict`` observation
+BATCHABLE_SPACES = (gym.spaces.Box, gym.spaces.Discrete, gym.spaces.MultiDiscrete, gym.spaces.MultiBinary)
+
+
+def check_observation_space(space: gym.Space, env_id: str) -> None:
+    """Refuse, naming the key and the fix, an observation space that SB3 cannot batch (before its VecEnv fails on it).
+
+    :param space: the env's observation space.
+    :param env_id: the env's id, for the message.
+    :raises ValueError: a ``Text``, ``Graph``, ``Sequence``, nested ``Dict`` or ``Tuple`` space, or a ``Dict`` holding one.
+    """
+    named = dict(space.spaces) if isinstance(space, gym.spaces.Dict) else {None: space}
+    for key, subspace in named.items():
+        if isinstance(subspace, BATCHABLE_SPACES):
+            continue
+        kind = type(subspace).__name__
+        valid = [cls.__name__ for cls in BATCHABLE_SPACES]
+        if key is None:
+            raise ValueError(
+                f"the observations of {env_id} are a {kind} space ({subspace}), which Stable-Baselines3 cannot batch "
+                f"(it holds {valid}, or a Dict of them): wrap the env in an ObservationWrapper that encodes them as a "
+                "Box (env_wrapper in the config)"
+            )
+        kept = [k for k, s in named.items() if isinstance(s, BATCHABLE_SPACES)]
+        raise ValueError(
+            f"observation key {key!r} of {env_id} is a {kind} space ({subspace}), which Stable-Baselines3's VecEnvs "
+            f"cannot batch (they hold {valid}): drop it with gymnasium.wrappers.FilterObservation (config: "
+            f"env_wrapper: {{gymnasium.wrappers.FilterObservation: {{filter_keys: {kept}}}}}), or encode it as a Box "
+            "with an ObservationWrapper of your own"
+        )
 
 
 def check_env_id(env_id: str, packages: Sequence[str] = ()) -> str:

@@ -35,6 +35,8 @@ def evaluation_file(folder: Path, mode: str) -> Path:
     plain = Path(folder) / EVALUATION_FILES[mode]
     chosen = plain.with_name(f"{plain.stem}_checkpoints.json")
     return chosen if chosen.is_file() else plain
+
+
 SALIENCY_FRAMES = 2
 
 

@@ -3,24 +3,27 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import yaml
 from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, OrnsteinUhlenbeckActionNoise
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_hjsafe.common.algorithms import get_algorithm, load_safety_model
 from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic, write_text_atomic
-from sb3_hjsafe.envs import check_env_id, observation_options
+from sb3_hjsafe.envs import check_env_id, check_observation_space, import_env_packages, observation_options
 from sb3_hjsafe.zoo.config import config_path, env_wrapper, load_hyperparameters, split_hyperparameters
 from sb3_hjsafe.zoo.resume import (
     ResumePointCallback,
@@ -73,7 +76,8 @@ def train(
     (``highway-v0`` with ``["highway_env"]``) are known.
     """
     cls = get_algorithm(algo)
-    check_env_id(env_id, gym_packages)
+    imported = import_env_packages(gym_packages)
+    check_env_id(env_id)
     path = config_path(algo, config)
     hyperparams = {**load_hyperparameters(path, env_id), **(overrides or {})}
     run, algo_kwargs = split_hyperparameters(hyperparams)
@@ -89,17 +93,11 @@ def train(
         output_dir,
         path,
         hyperparams,
-        dict(algo=algo, env=env_id, n_timesteps=total, seed=seed, gym_packages=list(gym_packages)),
+        dict(algo=algo, env=env_id, n_timesteps=total, seed=seed, gym_packages=list(gym_packages), gym_package_files=imported),
     )
     point = read_resume_point(checkpoints)
     resumed_at = None if point is None else int(point["num_timesteps"])
-    env = make_vec_env(
-        env_id,
-        n_envs=int(run.get("n_envs", 1)),
-        seed=seed + (resumed_at or 0),
-        env_kwargs=run.get("env_kwargs"),
-        wrapper_class=wrapper,
-    )
+    env = _vec_env(env_id, int(run.get("n_envs", 1)), seed + (resumed_at or 0), run.get("env_kwargs"), wrapper)
     older = latest_checkpoint(checkpoints) if point is None else None
     if point is not None:
         model = load_resume_point(cls, checkpoints, env, device=device)
@@ -165,6 +163,21 @@ def _end_part(output_dir: Path, index: int, end_step: int, stopped: bool) -> Non
     parts = training_parts(output_dir)
     parts[index].update(end_step=end_step, stopped=stopped)
     write_json_atomic(output_dir / TRAINING_FILE, {"parts": parts})
+
+
+def _vec_env(
+    env_id: str, n_envs: int, seed: int, env_kwargs: dict[str, Any] | None, wrapper: Callable[[gym.Env], gym.Env] | None
+) -> VecEnv:
+    """SB3's ``make_vec_env``; where it fails, an observation space it cannot batch is named as the cause."""
+    try:
+        return make_vec_env(env_id, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, wrapper_class=wrapper)
+    except Exception:
+        probe = gym.make(env_id, **(env_kwargs or {}))
+        try:
+            check_observation_space((wrapper(probe) if wrapper else probe).observation_space, env_id)
+        finally:
+            probe.close()
+        raise
 
 
 def trained_observation_options(model_path: str | Path, env_id: str) -> dict[str, Any]:
@@ -241,5 +254,8 @@ def _write_record(output_dir: Path, config: Path, hyperparams: dict[str, Any], a
 
     write_text_atomic(output_dir / "config.yml", yaml.safe_dump({k: plain(v) for k, v in hyperparams.items()}, sort_keys=True))
     write_text_atomic(output_dir / "args.yml", yaml.safe_dump({**args, "config": str(config)}, sort_keys=True))
-    write_text_atomic(output_dir / "command.txt", shlex.join([sys.executable, *sys.argv]) + "\n")
+    # the module search path the run's imports (its --gym-packages, margin functions) were found on
+    search_path = f"PYTHONPATH={shlex.quote(os.environ['PYTHONPATH'])} " if os.environ.get("PYTHONPATH") else ""
+    command = f"cd {shlex.quote(os.getcwd())} && {search_path}{shlex.join([sys.executable, *sys.argv])}\n"
+    write_text_atomic(output_dir / "command.txt", command)
     write_json_atomic(output_dir / "versions.json", package_versions())
