@@ -118,6 +118,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="'pid' (the env's reference controller: Dubins, HighwayFollow, CarGoal) or a saved SB3 agent (.zip)",
     )
     ev.add_argument("--nominal-algo", default=None, help=f"algorithm of the saved nominal agent: {list(NOMINAL_ALGOS)}")
+    ev.add_argument(
+        "--nominal-mode",
+        default="deterministic",
+        help="how the nominal acts: 'deterministic' (SB3's greedy action, the default), 'sampled' (drawn from its policy) "
+        "or 'epsilon:<rate>' (a uniform random action at that rate); recorded in the results file",
+    )
     ev.add_argument("--nominal-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the agent")
     ev.add_argument("--critic-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the critic")
     ev.add_argument(
@@ -456,6 +462,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         markdown_table,
         select_critic,
     )
+    from sb3_hjsafe.eval.nominal_mode import acting, parse_nominal_mode
     from sb3_hjsafe.zoo.run import run_critics, trained_observation_options
 
     check_env_id(args.env, args.gym_packages)
@@ -466,7 +473,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         from sb3_hjsafe.world_model import LatentWorldModel
 
         world_model = LatentWorldModel.load(args.world_model).eval()
-    make_nominal = _make_nominal(args)
+    nominal_mode = parse_nominal_mode(args.nominal_mode)
+    make_nominal = acting(_make_nominal(args), nominal_mode, seed=args.seed)
 
     # The package's environments run through failures for evaluation; another package's env keeps its own options.
     defaults = {"terminate_on_failure": False} if is_package_env(args.env) else {}
@@ -532,6 +540,8 @@ def _evaluate(args: argparse.Namespace) -> int:
             **keys,
         )
         model = critics[critic_name]
+        for warning in _low_nominal_warnings(validation, args.tau_tolerance):
+            print(f"warning: {warning}", file=sys.stderr)
     report = compare_with_and_without_shield(
         make_env,
         make_nominal,
@@ -550,15 +560,32 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.checkpoints:
         report["critic"] = critic_name
     report["starts"] = starts
+    report["nominal_mode"] = str(nominal_mode)
     output = Path(args.output) if args.output else Path(args.model).parent
     name = "evaluation" if args.mode == "critic" else f"evaluation_{args.mode}"
     name += ("_rescaled" if args.rescale_gaps else "") + ("_preferred" if args.fallback == "preferred" else "")
     name += "_checkpoints" if args.checkpoints else ""
+    name += "" if nominal_mode.kind == "deterministic" else "_" + str(nominal_mode).replace(":", "")
     write_json_atomic(output / f"{name}.json", report)
     table = markdown_table(report)
     write_text_atomic(output / f"{name}.md", table)
     print(table)
     return 0
+
+
+def _low_nominal_warnings(validation: list[dict[str, Any]], tolerance: float) -> list[str]:
+    """What ``--tau auto`` should say when the nominal's own value of the kept quantity is too low to mean anything."""
+    if not validation:
+        return []
+    warnings = []
+    for key, value in validation[0].items():
+        if key.startswith("nominal_") and isinstance(value, int | float) and value <= 0.05:
+            warnings.append(
+                f"--tau auto keeps {tolerance:g} of the nominal's own {key.removeprefix('nominal_')}, which is {value:g} on "
+                "the validation episodes: every tau keeps that, so tau was chosen on violations alone (check the "
+                "nominal: its mode, --nominal-mode sampled for a stochastic agent, or --tau-criterion)"
+            )
+    return warnings
 
 
 #: the start sets of ``evaluate --starts``

@@ -9,6 +9,7 @@ import textwrap
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3 import DQN
 
 from sb3_hjsafe import HJDQN
@@ -247,3 +248,33 @@ def test_cli_chooses_a_checkpoint_with_tau_on_another_packages_env(toy_package, 
     HJDQN.load(run / "model.zip").save(tmp_path / "alone" / "model.zip")  # a model without its run's checkpoints
     assert main([*args[:2], str(tmp_path / "alone" / "model.zip"), *args[3:], *auto]) == 2
     assert f"no checkpoints beside {tmp_path / 'alone' / 'model.zip'}" in capsys.readouterr().err
+
+
+def test_cli_evaluates_a_ppo_agent_as_it_acts_sampled_or_greedy(toy_package, tmp_path, capsys):
+    from stable_baselines3 import PPO
+
+    env = gym.make("toy_follow_envs:ToyFollow-v0")
+    HJDQN("MlpPolicy", env, margin="info", margin_key="gap", buffer_size=100).save(tmp_path / "safety")
+    agent = PPO("MlpPolicy", env, n_steps=64, batch_size=32)
+    with th.no_grad():  # the greedy action brakes (never crashes); a sampled one closes in 39% of the time
+        agent.policy.action_net.weight.zero_()
+        agent.policy.action_net.bias.copy_(th.tensor([1.0, 0.0, 0.9]))
+    agent.save(tmp_path / "ppo")
+    args = ["evaluate", "--model", str(tmp_path / "safety.zip"), "--env", "ToyFollow-v0", "--gym-packages", toy_package]
+    args += ["--nominal", str(tmp_path / "ppo.zip"), "--nominal-algo", "ppo", "--episodes", "20", "--max-steps", "20"]
+    args += ["--failure-key", "crashed", "--success-key", "none", "--output", str(tmp_path / "eval"), "--tau=-1e9"]
+    assert main(args) == 0, capsys.readouterr().err
+    assert main([*args, "--nominal-mode", "sampled"]) == 0, capsys.readouterr().err
+    greedy = json.loads((tmp_path / "eval" / "evaluation.json").read_text())
+    sampled = json.loads((tmp_path / "eval" / "evaluation_sampled.json").read_text())
+    assert (greedy["nominal_mode"], sampled["nominal_mode"]) == ("deterministic", "sampled")
+    # greedy, it never crashes; sampled, some of its 20 episodes end in a crash (all but surely: 0.6 ** 20 = 4e-5 not)
+    assert greedy["unshielded"]["violations_per_episode"] == 0 and sampled["unshielded"]["violations_per_episode"] > 0
+    assert main([*args, "--nominal-mode", "epsilon:2"]) == 2
+    assert "the epsilon of nominal mode 'epsilon:2' must be a number in [0, 1]" in capsys.readouterr().err
+    # the greedy agent brakes: its return (what tau keeps where the env reports no success) is 0, so any tau keeps it
+    auto = [a for a in args if a != "--tau=-1e9"] + ["--tau", "auto", "--tau-candidates", "0", "0.1"]
+    assert main(auto) == 0
+    err = capsys.readouterr().err
+    assert "warning: --tau auto keeps 0.9 of the nominal's own mean_return, which is 0 on the validation episodes" in err
+    assert main([*auto, "--nominal-mode", "sampled"]) == 0 and "warning" not in capsys.readouterr().err
