@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export PYTHONHASHSEED := 0
 export HF_HUB_OFFLINE := 1
 
-.PHONY: quickstart test test-all lint type format bench check-codestyle clean
+.PHONY: quickstart test test-all test-gpu test-network lint type format bench check-codestyle clean
 
 # The virtual environment is created and filled on first use, from the pinned versions in constraints.txt.
 $(STAMP): setup.py constraints.txt
@@ -29,8 +29,15 @@ test: $(STAMP)  ## the default test run (skips the long learning tests)
 test-all: $(STAMP)  ## every CPU test, the expensive learning tests included
 	$(BIN)/python -m pytest tests sb3_hjsafe -m "not gpu and not network"
 
+test-gpu: $(STAMP)  ## the CUDA tests (skipped where torch sees no CUDA device)
+	$(BIN)/python -m pytest tests -m gpu
+
+test-network: $(STAMP)  ## real downloads from the model hubs (skipped offline)
+	HF_HUB_OFFLINE=0 $(BIN)/python -m pytest tests -m network
+
 lint: $(STAMP)
 	$(BIN)/ruff check sb3_hjsafe tests benchmarks
+	$(BIN)/ruff format --check sb3_hjsafe tests benchmarks
 
 format: $(STAMP)
 	$(BIN)/ruff format sb3_hjsafe tests benchmarks
