@@ -22,7 +22,7 @@ SMALL = {"buffer_size": 300, "learning_starts": 32, "batch_size": 16, "policy_kw
     "options",
     [
         {"backbone": "scratch_cnn", "finetune": True, "backbone_kwargs": {"size": "tiny", "image_size": 32}},
-        {"backbone": "dinov2_cls", "finetune": True, "finetune_blocks": 1, "backbone_kwargs": {"size": "tiny", "image_size": 28}},
+        dict(backbone="dinov2_cls", finetune=True, finetune_blocks=1, backbone_kwargs={"size": "tiny", "image_size": 28}),
         {"backbone": "dinov2_cls", "backbone_kwargs": {"size": "tiny", "image_size": 28}},
     ],
     ids=["fine-tuned", "last block", "frozen"],
