@@ -275,6 +275,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     gr.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray; default: start a local one)")
     gr.add_argument("--dry-run", action="store_true", help="list the steps, done or not, with their commands; run nothing")
+    gr.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        metavar="PATTERN",
+        help="run only the steps matching these shell patterns (a step's name or its cell: 'dinov2_cls-frozen-*'), "
+        "with the steps they need",
+    )
 
     rep = commands.add_parser(
         "report", help="a grid folder's tables and figures, or the closed-loop table of several evaluated training runs"
@@ -773,7 +781,7 @@ def _grid(args: argparse.Namespace) -> int:
             print(f"left out: {reason}")
         return 0
     try:
-        plan = run_grid(spec, output, backend=args.backend, address=args.address)
+        plan = run_grid(spec, output, backend=args.backend, address=args.address, only=args.only or ())
     except GridStepError as error:
         print(
             f"sb3-hjsafe grid: {error}\nfix the cause and run the same command again: finished steps are skipped",

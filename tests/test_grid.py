@@ -241,6 +241,20 @@ def test_an_interrupted_training_resumes_from_its_checkpoint(finished_grid, tmp_
     assert done_file(out, train).is_file() and done_file(out, evaluate).is_file()
 
 
+def test_only_runs_the_matching_steps_and_what_they_need(monkeypatch, tmp_path):
+    grid = {**copy.deepcopy(TINY_GRID), "training": ["frozen", "finetuned"], "seeds": [0, 1]}
+    spec = parse_grid(grid)
+    ran = []
+    monkeypatch.setattr("sb3_hjsafe.grid.run.run_step", lambda argv, log, *rest: ran.append(Path(log).stem))
+    run_grid(spec, tmp_path / "out", progress_bar=False, echo=quiet, only=["scratch_cnn-frozen-seed1"])
+    assert ran == ["train__scratch_cnn-frozen-seed1", "evaluate__scratch_cnn-frozen-seed1__critic"]
+    ran.clear()  # an evaluation alone brings its (pending) training along
+    run_grid(spec, tmp_path / "out", progress_bar=False, echo=quiet, only=["evaluate/*-finetuned-seed0/*"])
+    assert ran == ["train__scratch_cnn-finetuned-seed0", "evaluate__scratch_cnn-finetuned-seed0__critic"]
+    with pytest.raises(ValueError, match=r"--only \['nothing-\*'\] matches no pending step"):
+        run_grid(spec, tmp_path / "out", progress_bar=False, echo=quiet, only=["nothing-*"])
+
+
 def test_a_failing_step_is_named_and_marks_nothing(tmp_path):
     grid = copy.deepcopy(TINY_GRID)
     grid["seeds"] = [0]

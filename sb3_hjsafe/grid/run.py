@@ -8,6 +8,7 @@ With Ray, steps whose needs are met run at once as tasks, each declaring the gri
 
 from __future__ import annotations
 
+import fnmatch
 import os
 import subprocess
 import sys
@@ -84,6 +85,7 @@ def run_grid(
     address: str | None = None,
     progress_bar: bool = True,
     echo: Callable[[str], None] = print,
+    only: Sequence[str] = (),
 ) -> Plan:
     """Run every step of the grid not yet done, in dependency order.
 
@@ -91,6 +93,9 @@ def run_grid(
     :param output: the grid's folder (a copy of the grid file is kept there as ``grid.yml``).
     :param backend: ``"local"`` (steps one after another here) or ``"ray"``.
     :param address: with ``"ray"``: the cluster to join (``ray.init(address=...)``); ``None`` starts a local one.
+    :param only: shell patterns (``fnmatch``) of the steps to run, matched against a step's name
+        (``train/dinov2_cls-frozen-seed0``, ``evaluate/dinov2_cls-frozen-seed0/critic``) or its cell's part
+        (``dinov2_cls-frozen-seed0``); the steps they need that are not done run too. Empty: every step.
     """
     if backend not in BACKENDS:
         raise ValueError(f"unknown grid backend {backend!r}; valid backends: {list(BACKENDS)}")
@@ -102,7 +107,10 @@ def run_grid(
     for reason in plan.skipped:
         echo(f"left out: {reason}")
     pending = [step for step in plan.steps if not done_file(output, step).is_file()]
-    if len(pending) < len(plan.steps):
+    if only:
+        pending = selected_steps(pending, only)
+        echo(f"--only {' '.join(only)}: {len(pending)} steps to run")
+    if len(pending) < len(plan.steps) and not only:
         echo(f"{len(plan.steps) - len(pending)} of {len(plan.steps)} steps already done: skipped")
     bar = tqdm(total=len(pending), desc="grid steps", unit="step", disable=not progress_bar or not pending)
     try:
@@ -116,6 +124,26 @@ def run_grid(
     finally:
         bar.close()
     return plan
+
+
+def selected_steps(pending: list[Step], patterns: Sequence[str]) -> list[Step]:
+    """The pending steps that match one of ``patterns`` (see :func:`run_grid`), with the pending steps they need."""
+    by_name = {step.name: step for step in pending}
+
+    def matches(name: str) -> bool:
+        cell = name.split("/")[1] if "/" in name else name
+        return any(fnmatch.fnmatchcase(name, p) or fnmatch.fnmatchcase(cell, p) for p in patterns)
+
+    chosen = {name for name in by_name if matches(name)}
+    frontier = list(chosen)
+    while frontier:  # what a chosen step needs, and is not done, runs too
+        for need in by_name[frontier.pop()].needs:
+            if need in by_name and need not in chosen:
+                chosen.add(need)
+                frontier.append(need)
+    if not chosen:
+        raise ValueError(f"--only {list(patterns)} matches no pending step; pending: {sorted(by_name)[:8]} ...")
+    return [step for step in pending if step.name in chosen]
 
 
 def _arguments(step: Step, output: Path) -> tuple[Any, ...]:
