@@ -383,6 +383,9 @@ def test_report_of_a_grid_folder(finished_grid, tmp_path, capsys):
         p.name for p in report.iterdir()
     }
     assert "scratch_cnn-finetuned-seed0" in (report / "models.md").read_text()
+    for seed in (0, 1):  # each cell's learned BRS against both ground truths, kept beside it
+        brs = json.loads((out / "cells" / f"scratch_cnn-finetuned-seed{seed}" / "brs.json").read_text())
+        assert brs["gamma"] == 0.95 and 0 <= brs["discounted"]["iou"] <= 1 and 0 <= brs["undiscounted"]["iou"] <= 1
     assert "![saliency](saliency.png)" in (report / "README.md").read_text()
 
 
@@ -408,8 +411,24 @@ def test_closed_loop_rows_over_seeds(tmp_path):
     chosen = {**report, "shielded": {**report["shielded"], "violations_per_episode": 0.5}}
     (tmp_path / "c0" / "evaluation_checkpoints.json").write_text(json.dumps(chosen))
     assert closed_loop_rows(cells[:1])[0]["violations"] == "0.50"
-    expected = "| b | frozen | 3 | 2.00 ± 1.00 | 45% ± 18% | 0.70 ± 0.20 | | | | 4.33 ± 0.58 | 1.00 |"
+    expected = (
+        "| b | frozen | 3 | 2.00 ± 1.00 | 45% ± 18% | 0.70 ± 0.20 | 2.00 ± 0.00 | | | | | 4.33 ± 0.58 | 1.00 |  |  |  |  |"
+    )
     assert expected in closed_loop_markdown([row])
+    # the BRS IoU of each cell (brs.json), the decision time and the saved size, over the seeds
+    for seed, (discounted, undiscounted) in enumerate([(0.8, 0.7), (0.6, 0.5), (0.7, 0.9)]):
+        folder = tmp_path / f"c{seed}"
+        brs = {"gamma": 0.95, "discounted": {"iou": discounted}, "undiscounted": {"iou": undiscounted}}
+        (folder / "brs.json").write_text(json.dumps(brs))
+        (folder / "model.zip").write_bytes(b"0" * 2_000_000 * (seed + 1))  # 2, 4, 6 MB
+        evaluation = json.loads((folder / "evaluation.json").read_text())
+        evaluation["shielded"]["mean_decision_ms"] = 10.0 * (seed + 1)
+        (folder / "evaluation.json").write_text(json.dumps(evaluation))
+    (tmp_path / "c0" / "evaluation_checkpoints.json").unlink()
+    (row,) = closed_loop_rows(cells)
+    assert (row["brs_iou_discounted"], row["brs_iou"]) == ("0.70 ± 0.10", "0.70 ± 0.20")
+    assert (row["decision_ms"], row["size_mb"]) == ("20.0", "4.0")
+    assert "| 1.00 | 0.70 ± 0.10 | 0.70 ± 0.20 | 20.0 | 4.0 |" in closed_loop_markdown([row])
 
 
 def test_saliency_leaves_out_a_critic_without_images(tmp_path):

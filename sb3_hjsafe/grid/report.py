@@ -2,7 +2,9 @@
 
 * ``closed_loop.md``: one row per backbone and training variant, critic-only and lookahead side by side, each the
   mean and standard deviation over the seeds of the shielded violations per episode, their share of the nominal's,
-  and the success rate; with the seeds counted, so a single draw shows as one.
+  the success rate and the interventions per episode; with the seeds counted, so a single draw shows as one; then
+  (Dubins cars) the learned BRS's IoU with the ground truth discounted at the training gamma and undiscounted,
+  the decision time and the saved size, each over the seeds. A cell's BRS IoU is kept in its ``brs.json``.
 * ``classifier.md`` and ``classifier_accuracy.png``: the failure classifiers' probe table and accuracy figure.
 * ``saliency.png``: occlusion saliency maps of each backbone's first-seed critic on the same evaluation frames.
 * ``brs_<cell>.png``: learned vs ground-truth BRS of each first-seed critic (Dubins cars only).
@@ -23,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_hjsafe.common.utils import write_text_atomic
+from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
 from sb3_hjsafe.eval.closed_loop import format_rate
 
 EVALUATION_FILES = {"critic": "evaluation.json", "lookahead": "evaluation_lookahead.json"}
@@ -61,15 +63,21 @@ def _share(values: list[float]) -> str:
 
 
 def closed_loop_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (backbone, training, mode): the seeds' evaluations gathered."""
+    """One row per (backbone, training, mode): the seeds' evaluations gathered (and their ``brs.json`` where written)."""
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    folders: dict[tuple[str, str, str], list[Path]] = {}
     for cell in cells:
         for mode in EVALUATION_FILES:
             path = evaluation_file(cell["folder"], mode)
             if path.is_file():
                 groups.setdefault((cell["backbone"], cell["training"], mode), []).append(json.loads(path.read_text()))
+                folders.setdefault((cell["backbone"], cell["training"], mode), []).append(Path(cell["folder"]))
     rows = []
     for (backbone, training, mode), reports in sorted(groups.items()):
+        cell_folders = folders[(backbone, training, mode)]
+        brs = [json.loads((f / BRS_FILE).read_text()) for f in cell_folders if (f / BRS_FILE).is_file()]
+        decision = [r["shielded"]["mean_decision_ms"] for r in reports if r["shielded"].get("mean_decision_ms") is not None]
+        sizes = [(f / "model.zip").stat().st_size / 1e6 for f in cell_folders if (f / "model.zip").is_file()]
         shielded = [r["shielded"]["violations_per_episode"] for r in reports]
         nominal = [r["unshielded"]["violations_per_episode"] for r in reports]
         shares = [s / n for s, n in zip(shielded, nominal, strict=True) if n > 0]
@@ -87,6 +95,10 @@ def closed_loop_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "nominal_success": format_rate(reports[0]["unshielded"].get("success_rate")),
                 "interventions": _mean_std([r["shielded"]["interventions_per_episode"] for r in reports]),
                 "tau": ", ".join(f"{r['tau']:g}" for r in reports),
+                "brs_iou_discounted": _mean_std([b["discounted"]["iou"] for b in brs]) if brs else "",
+                "brs_iou": _mean_std([b["undiscounted"]["iou"] for b in brs]) if brs else "",
+                "decision_ms": f"{statistics.mean(decision):.1f}" if decision else "",
+                "size_mb": f"{statistics.mean(sizes):.1f}" if sizes else "",
             }
         )
     return rows
@@ -99,11 +111,14 @@ def closed_loop_markdown(rows: list[dict[str, Any]]) -> str:
         by_cell.setdefault((row["backbone"], row["training"]), {})[row["mode"]] = row
     lines = [
         "Mean ± standard deviation over the seeds (a single seed shows one number: one draw). Violations per episode "
-        "of the shielded nominal, their share of the nominal's own, and its success rate.",
+        "of the shielded nominal, their share of the nominal's own, its success rate and the interventions per "
+        "episode; the critic's learned BRS against the ground truth discounted at its training gamma and undiscounted "
+        "(IoU, Dubins cars), its decision time and saved size.",
         "",
-        "| backbone | training | seeds | critic-only: violations | share | success | lookahead: violations | share | "
-        "success | nominal: violations | success |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| backbone | training | seeds | critic-only: violations | share | success | interventions | lookahead: "
+        "violations | share | success | interventions | nominal: violations | success | BRS IoU (training gamma) | "
+        "BRS IoU (gamma 1) | decision (ms) | size (MB) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for (backbone, training), modes in by_cell.items():
         critic, lookahead = modes.get("critic"), modes.get("lookahead")
@@ -112,11 +127,14 @@ def closed_loop_markdown(rows: list[dict[str, Any]]) -> str:
         seeds = "/".join(str(row["seeds"]) for row in (critic, lookahead) if row is not None)
 
         def cells(row: dict[str, Any] | None) -> str:
-            return "| | |" if row is None else f"{row['violations']} | {row['share']} | {row['success']} |"
+            if row is None:
+                return "| | | |"
+            return f"{row['violations']} | {row['share']} | {row['success']} | {row['interventions']} |"
 
         lines.append(
             f"| {backbone} | {training} | {seeds} | {cells(critic)} {cells(lookahead)} {first['nominal']} | "
-            f"{first['nominal_success']} |"
+            f"{first['nominal_success']} | {first['brs_iou_discounted']} | {first['brs_iou']} | {first['decision_ms']} | "
+            f"{first['size_mb']} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -217,6 +235,49 @@ def brs_report(critics: list[tuple[dict[str, Any], Any]], env_id: str, output: P
     return figures
 
 
+BRS_FILE = "brs.json"
+
+
+def is_dubins(env_id: str) -> bool:
+    """Whether ``env_id`` is one of the Dubins cars, whose BRS the grid solver gives (read off its entry point)."""
+    import gymnasium as gym
+
+    return gym.spec(env_id.rpartition(":")[2]).entry_point == "sb3_hjsafe.envs.dubins:DubinsCarEnv"
+
+
+def cell_brs(folder: Path, env_id: str, truths: dict[float, Any], model: Any = None) -> dict[str, Any] | None:
+    """A Dubins cell's learned BRS against the ground truth discounted at its training gamma and undiscounted, at
+    theta = 0 (``brs.json`` in its folder, computed once); ``None`` for another env or a cell not yet trained.
+
+    :param folder: the cell's folder (``model.zip``, ``config.yml``).
+    :param env_id: the grid's env.
+    :param truths: solved ground truths by gamma, shared between cells (filled here).
+    :param model: the cell's critic where it is already loaded.
+    """
+    import gymnasium as gym
+    import yaml
+
+    from sb3_hjsafe.common.algorithms import load_safety_model
+    from sb3_hjsafe.envs.dubins import DubinsCarEnv
+    from sb3_hjsafe.eval.brs import brs_comparison, solve_dubins_brs
+
+    if (folder / BRS_FILE).is_file():
+        return json.loads((folder / BRS_FILE).read_text())
+    if not (folder / "model.zip").is_file() or not is_dubins(env_id):
+        return None
+    env = gym.make(env_id, **_observation_options(folder, env_id)).unwrapped
+    assert isinstance(env, DubinsCarEnv)
+    gamma = float((yaml.safe_load((folder / "config.yml").read_text()) or {}).get("gamma", 0.99))
+    model = model if model is not None else load_safety_model(folder / "model.zip", device="cpu")
+    result: dict[str, Any] = {"gamma": gamma}
+    for name, value in (("discounted", gamma), ("undiscounted", 1.0)):
+        if value not in truths:
+            truths[value] = solve_dubins_brs(env, gamma=value, progress_bar=False)
+        result[name] = brs_comparison(model, env, truth=truths[value], progress_bar=False)
+    write_json_atomic(folder / BRS_FILE, result)
+    return result
+
+
 def grid_report(folder: str | Path, output: str | Path | None = None, echo: Callable[[str], None] = print) -> Path:
     """Write the report of a grid folder (see the module docstring) into ``output`` (default ``<folder>/report``).
 
@@ -236,6 +297,11 @@ def grid_report(folder: str | Path, output: str | Path | None = None, echo: Call
         raise FileNotFoundError(f"{folder} has no trained cell yet: run sb3-hjsafe grid first")
     env_id = grid["env"]
     sections = [f"# Grid report: {env_id}", ""]
+    if is_dubins(env_id):
+        echo("BRS IoU of every cell ...")
+        truths: dict[float, Any] = {}
+        for cell in cells:
+            cell_brs(Path(cell["folder"]), env_id, truths)
     rows = closed_loop_rows(cells)
     if rows:
         write_text_atomic(output / "closed_loop.md", closed_loop_markdown(rows))
