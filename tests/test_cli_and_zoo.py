@@ -112,7 +112,7 @@ def test_cli_train_evaluate_brs(tmp_path, capsys):
     assert 0.0 <= metrics["iou"] <= 1.0 and (tmp_path / "brs.png").stat().st_size > 10_000
 
 
-def test_training_resumes_from_the_newest_checkpoint(tmp_path):
+def test_a_finished_training_goes_on_from_its_final_model(tmp_path):
     first = train(
         "hjdqn",
         "sb3_hjsafe/DubinsCar-v0",
@@ -135,8 +135,10 @@ def test_training_resumes_from_the_newest_checkpoint(tmp_path):
         checkpoint_freq=40,
         progress_bar=False,
     )
-    assert again.resumed_from == tmp_path / "checkpoints" / "checkpoint_80_steps.zip"
+    assert again.resumed_from == tmp_path / "model.zip"  # the finished run goes on from its final model
     assert load_safety_model(again.model_path).num_timesteps == 160
+    done = train("hjdqn", "sb3_hjsafe/DubinsCar-v0", tmp_path, n_timesteps=160, overrides=TINY_HJDQN, progress_bar=False)
+    assert done.resumed_from is None and done.model_path == tmp_path / "model.zip"  # nothing left to train
 
 
 def test_config_files_are_read_safely(tmp_path):

@@ -72,8 +72,9 @@ def train(
     run is recorded in ``training.json`` (the step it started from, the step it reached, whether it was stopped).
     A finished run keeps its checkpoints but not its last resume point (the replay buffer is the largest file of a
     run): ``save_replay_buffer`` keeps the final buffer as ``replay_buffer.pkl`` beside the model, as rl-zoo3's
-    ``--save-replay-buffer`` does. ``gym_packages`` are imported first, so that ids of other packages
-    (``highway-v0`` with ``["highway_env"]``) are known.
+    ``--save-replay-buffer`` does. Started again, a finished run trains no more (its model is returned), or, with
+    more ``n_timesteps``, goes on from its final model with an empty replay buffer. ``gym_packages`` are imported
+    first, so that ids of other packages (``highway-v0`` with ``["highway_env"]``) are known.
     """
     cls = get_algorithm(algo)
     imported = import_env_packages(gym_packages)
@@ -98,15 +99,23 @@ def train(
     point = read_resume_point(checkpoints)
     resumed_at = None if point is None else int(point["num_timesteps"])
     env = _vec_env(env_id, int(run.get("n_envs", 1)), seed + (resumed_at or 0), run.get("env_kwargs"), wrapper)
-    older = latest_checkpoint(checkpoints) if point is None else None
+    model_path = output_dir / "model.zip"
+    # without a resume point: a finished run's final model (trained further, or already done), else the newest
+    # checkpoint of a run written before resume points existed
+    older = None if point is not None else (model_path if model_path.is_file() else latest_checkpoint(checkpoints))
     if point is not None:
         model = load_resume_point(cls, checkpoints, env, device=device)
         resumed_from = checkpoints / point["model"]
-    elif older is not None:  # a finished run's checkpoint, or one written before resume points existed
-        warnings.warn(
-            f"{checkpoints} has no resume point: training goes on from {older.name} with an empty replay buffer", stacklevel=2
-        )
+    elif older is not None:
         model = cls.load(older, env=env, device=device)
+        if model.num_timesteps >= total:  # nothing left to train: the run is done
+            env.close()
+            return TrainResult(older, hyperparams, None)
+        warnings.warn(
+            f"{output_dir} has no resume point: training goes on from {older.name} ({model.num_timesteps} steps) with an "
+            "empty replay buffer",
+            stacklevel=2,
+        )
         resumed_at, resumed_from = model.num_timesteps, older
     else:
         if "noise_type" in run:
@@ -125,7 +134,6 @@ def train(
     env.close()
     if stopped_at is not None:
         raise TrainingStopped(f"stopped at step {stopped_at} of {total}; run it again to resume", stopped_at)
-    model_path = output_dir / "model.zip"
     with atomic_path(model_path) as tmp:
         model.save(tmp)  # the temporary name has a suffix, so SB3 writes to it as is
     if save_replay_buffer:
