@@ -88,7 +88,8 @@ def test_plan_of_the_paper_grid_shape(tmp_path):
     partial = " ".join(steps["train/dinov2_cls-partial-seed1"].argv)
     assert "--seed 1" in partial and "backbone=dinov2_cls" in partial
     assert "finetune=true" in partial and "finetune_blocks=2" in partial and "lr=1" in partial
-    assert "finetune=false" in " ".join(steps["train/dinov2_cls-frozen-seed0"].argv)
+    frozen = " ".join(steps["train/dinov2_cls-frozen-seed0"].argv)
+    assert "finetune=false" in frozen and "finetune_blocks=null" in frozen  # a partial recipe's blocks are cleared
     lookahead = steps["evaluate/dinov2_cls-frozen-seed0/lookahead"]
     assert set(lookahead.needs) == {"train/dinov2_cls-frozen-seed0", "world_model/dinov2_cls"}
     assert lookahead.argv[-4:] == ("--mode", "lookahead", "--world-model", str(tmp_path / "world_models/dinov2_cls/model"))

@@ -139,12 +139,13 @@ def _classifier_step(spec: GridSpec, entry: BackboneEntry, dataset: Path, root: 
 
 def _training_options(training: str, partial_blocks: int) -> dict[str, Any]:
     # compile_backbone compiles a whole fine-tuned backbone: a config that asks for it (the Dubins quickstart's)
-    # keeps it in the cells that fine-tune the whole backbone, and drops it in the others
+    # keeps it in the cells that fine-tune the whole backbone, and drops it in the others; a config's
+    # finetune_blocks (a recipe written for partial fine-tuning) is cleared where the cell trains no or every block
     if training == "frozen":
-        return {"finetune": False, "compile_backbone": False}
+        return {"finetune": False, "finetune_blocks": None, "compile_backbone": False}
     if training == "partial":
         return {"finetune": True, "finetune_blocks": partial_blocks, "compile_backbone": False}
-    return {"finetune": True}
+    return {"finetune": True, "finetune_blocks": None}
 
 
 def _options(options: dict[str, Any]) -> list[str]:
