@@ -287,7 +287,11 @@ def build_parser() -> argparse.ArgumentParser:
     rep = commands.add_parser(
         "report", help="a grid folder's tables and figures, or the closed-loop table of several evaluated training runs"
     )
-    rep.add_argument("runs", nargs="+", help="a grid folder (sb3-hjsafe grid), or training folders holding evaluation.json")
+    rep.add_argument(
+        "runs",
+        nargs="+",
+        help="a grid folder (sb3-hjsafe grid), a grid's results.json, or training folders holding evaluation.json",
+    )
     rep.add_argument(
         "--output",
         default=None,
@@ -801,7 +805,15 @@ def _report(args: argparse.Namespace) -> int:
 
         grid_report(args.runs[0], args.output)
         return 0
-    table = closed_loop_table(args.runs)
+    if len(args.runs) == 1 and args.runs[0].endswith(".json"):  # a grid's results file (report's results.json)
+        from sb3_hjsafe.grid.report import closed_loop_markdown, closed_loop_rows
+
+        cells = json.loads(Path(args.runs[0]).read_text()).get("cells")
+        if not isinstance(cells, list):
+            raise ValueError(f"{args.runs[0]} is not a grid's results file (no 'cells' list; written by report <grid>)")
+        table = closed_loop_markdown(closed_loop_rows(cells))
+    else:
+        table = closed_loop_table(args.runs)
     if args.output:
         write_text_atomic(args.output, table)
     print(table)

@@ -384,6 +384,16 @@ def test_report_of_a_grid_folder(finished_grid, tmp_path, capsys):
         p.name for p in report.iterdir()
     }
     assert "scratch_cnn-finetuned-seed0" in (report / "models.md").read_text()
+    # the results file holds every cell, and gives the same table without the folders
+    results = json.loads((report / "results.json").read_text())
+    assert [c["cell"] for c in results["cells"]] == ["scratch_cnn-finetuned-seed0", "scratch_cnn-finetuned-seed1"]
+    assert results["grid"] == TINY_GRID and results["machine"]["cpu"]
+    capsys.readouterr()
+    assert main(["report", str(report / "results.json")]) == 0
+    assert capsys.readouterr().out.strip() == table.strip()
+    (tmp_path / "other.json").write_text("{}")
+    assert main(["report", str(tmp_path / "other.json")]) == 2
+    assert "is not a grid's results file" in capsys.readouterr().err
     for seed in (0, 1):  # each cell's learned BRS against both ground truths, kept beside it
         brs = json.loads((out / "cells" / f"scratch_cnn-finetuned-seed{seed}" / "brs.json").read_text())
         assert brs["gamma"] == 0.95 and 0 <= brs["discounted"]["iou"] <= 1 and 0 <= brs["undiscounted"]["iou"] <= 1

@@ -10,6 +10,8 @@
 * ``brs_<cell>.png``: learned vs ground-truth BRS of each first-seed critic (Dubins cars only).
 * ``world_model_<backbone>.png``: the world models' decoded rollouts (written by ``train-wm``).
 * ``models.md``: parameters, saved size and the evaluation's decision time of each first-seed critic.
+* ``results.json``: the grid and every trained cell's results in one file (:func:`grid_results`), from which
+  ``sb3-hjsafe report results.json`` prints the closed-loop table again, models and folders aside.
 
 The report's ``README.md`` links them all.
 """
@@ -62,22 +64,62 @@ def _share(values: list[float]) -> str:
     return f"{statistics.mean(values):.0%} ± {statistics.stdev(values):.0%}"
 
 
+def cell_record(cell: dict[str, Any]) -> dict[str, Any]:
+    """What a grid's results file keeps of one trained cell (``cell`` as :func:`grid_cells` lists it): its
+    ``cell.json``, its evaluations by switching rule, its ``brs.json``, its training's parts and its saved size."""
+    from sb3_hjsafe.zoo.run import training_parts
+
+    folder = Path(cell["folder"])
+    evaluations = {}
+    for mode in EVALUATION_FILES:
+        path = evaluation_file(folder, mode)
+        if path.is_file():
+            evaluations[mode] = json.loads(path.read_text())
+    model = folder / "model.zip"
+    return {
+        **{key: value for key, value in cell.items() if key != "folder"},
+        "cell": folder.name,
+        "evaluations": evaluations,
+        "brs": json.loads((folder / BRS_FILE).read_text()) if (folder / BRS_FILE).is_file() else None,
+        "training_parts": training_parts(folder),
+        "model_mb": model.stat().st_size / 1e6 if model.is_file() else None,
+    }
+
+
+def grid_results(folder: str | Path) -> dict[str, Any]:
+    """A grid folder's results in one value (what ``report`` writes as ``results.json``): the grid, the machine and
+    every trained cell's :func:`cell_record`; :func:`closed_loop_rows` reads it as it reads the folder."""
+    import yaml
+
+    from sb3_hjsafe.common.cpu import cpu_flags, cpu_model
+    from sb3_hjsafe.common.utils import package_versions
+
+    folder = Path(folder)
+    return {
+        "grid": yaml.safe_load((folder / "grid.yml").read_text()),
+        "machine": {"cpu": cpu_model(), "cpu_flags": cpu_flags()},
+        "versions": package_versions(),
+        "cells": [cell_record(cell) for cell in grid_cells(folder)],
+    }
+
+
 def closed_loop_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (backbone, training, mode): the seeds' evaluations gathered (and their ``brs.json`` where written)."""
-    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
-    folders: dict[tuple[str, str, str], list[Path]] = {}
+    """One row per (backbone, training, mode): the seeds' evaluations gathered.
+
+    :param cells: cells as :func:`grid_cells` lists them (read from their folders), or the ``cells`` of a results
+        file (:func:`grid_results`).
+    """
+    groups: dict[tuple[str, str, str], list[tuple[dict[str, Any], dict[str, Any]]]] = {}
     for cell in cells:
-        for mode in EVALUATION_FILES:
-            path = evaluation_file(cell["folder"], mode)
-            if path.is_file():
-                groups.setdefault((cell["backbone"], cell["training"], mode), []).append(json.loads(path.read_text()))
-                folders.setdefault((cell["backbone"], cell["training"], mode), []).append(Path(cell["folder"]))
+        record = cell if "evaluations" in cell else cell_record(cell)
+        for mode, report in record["evaluations"].items():
+            groups.setdefault((record["backbone"], record["training"], mode), []).append((report, record))
     rows = []
-    for (backbone, training, mode), reports in sorted(groups.items()):
-        cell_folders = folders[(backbone, training, mode)]
-        brs = [json.loads((f / BRS_FILE).read_text()) for f in cell_folders if (f / BRS_FILE).is_file()]
+    for (backbone, training, mode), pairs in sorted(groups.items()):
+        reports, records = [report for report, _ in pairs], [record for _, record in pairs]
+        brs = [record["brs"] for record in records if record["brs"] is not None]
         decision = [r["shielded"]["mean_decision_ms"] for r in reports if r["shielded"].get("mean_decision_ms") is not None]
-        sizes = [(f / "model.zip").stat().st_size / 1e6 for f in cell_folders if (f / "model.zip").is_file()]
+        sizes = [record["model_mb"] for record in records if record["model_mb"] is not None]
         shielded = [r["shielded"]["violations_per_episode"] for r in reports]
         nominal = [r["unshielded"]["violations_per_episode"] for r in reports]
         shares = [s / n for s, n in zip(shielded, nominal, strict=True) if n > 0]
@@ -302,7 +344,9 @@ def grid_report(folder: str | Path, output: str | Path | None = None, echo: Call
         truths: dict[float, Any] = {}
         for cell in cells:
             cell_brs(Path(cell["folder"]), env_id, truths)
-    rows = closed_loop_rows(cells)
+    results = grid_results(folder)
+    write_json_atomic(output / "results.json", results)
+    rows = closed_loop_rows(results["cells"])
     if rows:
         write_text_atomic(output / "closed_loop.md", closed_loop_markdown(rows))
         sections += ["## Closed loop", "", closed_loop_markdown(rows)]
