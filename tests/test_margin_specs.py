@@ -61,7 +61,9 @@ def classifier_file(tmp_path):
 def test_an_object_offering_a_margin_source_is_one():
     assert isinstance(make_margin_source(OffersAMargin()), ConstantMargin)
     assert isinstance(make_margin_source("info", key="gap"), InfoMargin)
-    with pytest.raises(ValueError, match=r"unknown margin source 'distance'; valid: 'info', 'reward', 'module:function'"):
+    with pytest.raises(
+        ValueError, match=r"unknown margin source 'distance'; valid: 'info', 'reward', 'cost', 'module:function'"
+    ):
         make_margin_source("distance")
     with pytest.raises(TypeError, match=r"margin must be 'info', 'reward'.*got int"):
         make_margin_source(3)
@@ -144,3 +146,36 @@ def test_a_margin_function_of_three_arguments_gets_the_env_index():
     assert make_margin_source(per_env).step_margins(np.zeros((3, 1)), np.zeros(3), [{}] * 3).tolist() == [-0.5, 0.5, 1.5]
     assert seen == [0, 1, 2]
     assert make_margin_source(lambda *args: len(args)).reset_margins(np.zeros((1, 1)), [{}]).tolist() == [2.0]
+
+
+class CostWalk(gym.Env):
+    """Safety-Gymnasium's conventions: no cost at reset; each step's ``info["cost"]`` is 1 in the hazard (x > 1)."""
+
+    observation_space = gym.spaces.Box(-5.0, 5.0, (1,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = 0.0
+        return np.array([self.x], np.float32), {}
+
+    def step(self, action):
+        self.x += 0.5 if action == 1 else -0.5
+        cost = float(self.x > 1.0)
+        return np.array([self.x], np.float32), 0.0, False, abs(self.x) >= 3, {"cost": cost, "cost_hazards": cost}
+
+
+def test_safety_gymnasium_costs_are_failure_labels():
+    source = make_margin_source("cost")
+    assert source.name == "cost info['cost']" and make_margin_source("cost", "cost_hazards").key == "cost_hazards"
+    assert np.isnan(source.reset_margins(None, [{}])).all()  # the first state takes its successor's label
+    assert source.step_margins(None, np.zeros(3), [{"cost": 0.0}, {"cost": 2.5}, {"cost": 0}]).tolist() == [1, -1, 1]
+    with pytest.raises(ValueError, match=r"env 0 returned no info\['cost'\] with a step .*'cost_hazards'"):
+        source.step_margins(None, np.zeros(1), [{"cost_hazards": 1.0}])
+    model = HJDQN("MlpPolicy", CostWalk(), margin="cost", buffer_size=200, learning_starts=20, batch_size=8, seed=0)
+    model.learn(120)
+    buffer = model.replay_buffer
+    margins, next_margins = buffer.margins[: buffer.pos, 0], buffer.next_margins[: buffer.pos, 0]
+    assert set(np.unique(margins)) <= {-1.0, 1.0} and (next_margins == -1).any() and (next_margins == 1).any()
+    x_next = buffer.next_observations[: buffer.pos, 0, 0]
+    assert np.array_equal(next_margins == -1, x_next > 1.0)  # unsafe exactly where the env charged a cost

@@ -119,6 +119,41 @@ class RewardMargin(MarginSource):
         return margins
 
 
+class CostMargin(MarginSource):
+    """Failure labels as a margin: ``info[key]``, a cost that is positive in unsafe states (Safety-Gymnasium's and
+    OmniSafe's ``info["cost"]``), gives ``h = -1`` where the cost is positive and ``h = +1`` where it is not.
+
+    A label says which side of the failure set a state is on, not how far from it: the critic's values then lie in
+    ``[-1, 1]`` and grow from the labels alone, as a failure classifier's ``h`` would let them grow more smoothly. A
+    first state whose ``info`` carries no cost (Safety-Gymnasium's ``reset`` gives none) takes the label of its
+    successor, as :class:`RewardMargin` does.
+    """
+
+    def __init__(self, key: str = "cost") -> None:
+        self.key = key
+        self.name = f"cost info[{key!r}]"
+
+    def _labels(self, infos: Sequence[dict[str, Any]], at_reset: bool) -> np.ndarray:
+        labels = []
+        for index, info in enumerate(infos):
+            if self.key not in info:
+                if at_reset:
+                    labels.append(np.nan)
+                    continue
+                raise ValueError(
+                    f"env {index} returned no info[{self.key!r}] with a step (its info keys: {sorted(info)}): margin="
+                    "'cost' reads a cost there; give the key with margin_key=..."
+                )
+            labels.append(-1.0 if float(info[self.key]) > 0 else 1.0)
+        return np.asarray(labels, dtype=np.float32)
+
+    def reset_margins(self, observations: Any, infos: Sequence[dict[str, Any]]) -> np.ndarray:
+        return self._labels(infos, at_reset=True)
+
+    def step_margins(self, observations: Any, rewards: np.ndarray, infos: Sequence[dict[str, Any]]) -> np.ndarray:
+        return self._labels(infos, at_reset=False)
+
+
 #: how many non-negative reward margins :class:`RewardMargin` sees before it warns that no state is a failure
 NEVER_NEGATIVE_STEPS = 1_000
 
@@ -249,7 +284,8 @@ class UnsavedMargin(MarginSource):
 def make_margin_source(spec: Any, key: str = "margin") -> MarginSource:
     """The one resolver of margin specs, for the Python API and for configs alike.
 
-    :param spec: ``"info"`` (``info[key]``), ``"reward"``, ``"module:function"`` (a margin function by name, as
+    :param spec: ``"info"`` (``info[key]``), ``"reward"``, ``"cost"`` (failure labels from ``info["cost"]``, or
+        ``info[key]``: :class:`CostMargin`), ``"module:function"`` (a margin function by name, as
         configs give one), a callable ``fn(obs, info) -> float``, a
         :class:`MarginSource`, an object offering one (:class:`ProvidesMargin`, such as a trained
         :class:`~sb3_hjsafe.classifier.FailureClassifier`: its ``h(z)``), or a config's mapping
@@ -269,6 +305,8 @@ def make_margin_source(spec: Any, key: str = "margin") -> MarginSource:
             return InfoMargin(key)
         if spec == "reward":
             return RewardMargin()
+        if spec == "cost":  # the key defaults to the cost's own, not the margin's
+            return CostMargin("cost" if key == "margin" else key)
         if ":" in spec:
             return NamedMargin(spec)
         raise ValueError(f"unknown margin source {spec!r}; valid: {VALID_SPECS}")
@@ -278,7 +316,9 @@ def make_margin_source(spec: Any, key: str = "margin") -> MarginSource:
 
 
 #: the margin specs :func:`make_margin_source` takes, in words
-VALID_SPECS = "'info', 'reward', 'module:function', a callable, a MarginSource, a FailureClassifier, or {classifier: PATH}"
+VALID_SPECS = (
+    "'info', 'reward', 'cost', 'module:function', a callable, a MarginSource, a FailureClassifier, or {classifier: PATH}"
+)
 
 
 def load_margin_file(spec: Mapping[str, Any]) -> ProvidesMargin:
