@@ -256,6 +256,20 @@ def test_only_runs_the_matching_steps_and_what_they_need(monkeypatch, tmp_path):
         run_grid(spec, tmp_path / "out", progress_bar=False, echo=quiet, only=["nothing-*"])
 
 
+def test_a_step_another_process_is_running_is_refused(tmp_path):
+    import fcntl
+
+    from sb3_hjsafe.grid.run import run_step
+
+    log = tmp_path / "logs" / "train__cell.log"
+    log.parent.mkdir()
+    with open(log.with_suffix(".lock"), "a") as held:  # another grid process, running this step
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(GridStepError, match="another process is running this step"):
+            run_step(["--version"], str(log), str(tmp_path / "done.json"), None, "")
+    assert not (tmp_path / "done.json").exists()
+
+
 def test_a_failing_step_is_named_and_marks_nothing(tmp_path):
     grid = copy.deepcopy(TINY_GRID)
     grid["seeds"] = [0]

@@ -8,12 +8,14 @@ With Ray, steps whose needs are met run at once as tasks, each declaring the gri
 
 from __future__ import annotations
 
+import fcntl
 import fnmatch
 import os
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +40,24 @@ def log_file(output: Path, step: Step) -> Path:
     return output / "logs" / f"{step.name.replace('/', '__')}.log"
 
 
+@contextmanager
+def step_lock(path: Path, argv: Sequence[str]) -> Iterator[None]:
+    """Hold an exclusive lock on ``path`` while a step runs: two grid processes on one folder (``--only`` lets a
+    user start several) never run the same step at once. Released when the process ends, however it ends."""
+    handle = open(path, "a")
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise GridStepError(
+                f"another process is running this step (it holds {path}): sb3-hjsafe {' '.join(argv)}; run the grid "
+                "again once it has finished, or give the other process other steps (--only)"
+            ) from None
+        yield
+    finally:
+        handle.close()
+
+
 def run_step(
     argv: Sequence[str], log: str, done: str, cell: dict[str, Any] | None, folder: str, cwd: str | None = None
 ) -> float:
@@ -48,7 +68,7 @@ def run_step(
     """
     start = time.time()
     Path(log).parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "w") as handle:
+    with step_lock(Path(log).with_suffix(".lock"), argv), open(log, "w") as handle:
         handle.write("sb3-hjsafe " + " ".join(argv) + "\n")
         handle.flush()
         where = cwd if cwd is not None and Path(cwd).is_dir() else None
