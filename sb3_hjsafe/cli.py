@@ -25,6 +25,12 @@ NOMINAL_ALGOS = {
 }
 
 
+NOMINAL_MODE_HELP = (
+    "how the nominal acts: 'deterministic' (SB3's greedy action, the default), 'sampled' (drawn from its policy) or "
+    "'epsilon:<rate>' (a uniform random action at that rate)"
+)
+
+
 def _key_value(text: str) -> tuple[str, Any]:
     if "=" not in text:
         raise argparse.ArgumentTypeError(f"expected key=value, got {text!r}")
@@ -118,12 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="'pid' (the env's reference controller: Dubins, HighwayFollow, CarGoal) or a saved SB3 agent (.zip)",
     )
     ev.add_argument("--nominal-algo", default=None, help=f"algorithm of the saved nominal agent: {list(NOMINAL_ALGOS)}")
-    ev.add_argument(
-        "--nominal-mode",
-        default="deterministic",
-        help="how the nominal acts: 'deterministic' (SB3's greedy action, the default), 'sampled' (drawn from its policy) "
-        "or 'epsilon:<rate>' (a uniform random action at that rate); recorded in the results file",
-    )
+    ev.add_argument("--nominal-mode", default="deterministic", help=NOMINAL_MODE_HELP + "; recorded in the results file")
     ev.add_argument("--nominal-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the agent")
     ev.add_argument("--critic-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the critic")
     ev.add_argument(
@@ -198,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a saved SB3 / sb3-contrib agent (.zip, its class in --algo), or 'pid' (the env's reference controller)",
     )
     sh.add_argument("--algo", default=None, help=f"algorithm of the saved agent: {list(NOMINAL_ALGOS)}")
+    sh.add_argument("--nominal-mode", default="deterministic", help=NOMINAL_MODE_HELP)
     sh.add_argument(
         "--filter",
         required=True,
@@ -695,6 +697,7 @@ def _shield_agent(args: argparse.Namespace, env_id: str) -> Any:
 
 def _shield(args: argparse.Namespace) -> int:
     from sb3_hjsafe.envs import check_env_id, is_package_env
+    from sb3_hjsafe.eval.nominal_mode import acting
     from sb3_hjsafe.eval.video import check_video_path, make_recording_env, record_shielded_episodes
     from sb3_hjsafe.shield import SafetyFilter
     from sb3_hjsafe.zoo.run import trained_observation_options
@@ -707,7 +710,7 @@ def _shield(args: argparse.Namespace) -> int:
     check_env_id(env_id, args.gym_packages)
     if source.mode == "lookahead" and source.world_model is None:
         raise ValueError("--mode lookahead needs --world-model (a trained world model folder)")
-    nominal = _shield_agent(args, env_id)
+    nominal = acting(_shield_agent(args, env_id), args.nominal_mode, seed=args.seed)
     critic_keys = _keys(args.critic_keys)
     safety_filter = SafetyFilter(
         source.critic,

@@ -98,11 +98,12 @@ def test_plan_of_the_paper_grid_shape(tmp_path):
 
 def test_checkpoint_choice_and_resume_points_reach_the_cells_commands(tmp_path):
     grid = {**copy.deepcopy(TINY_GRID), "checkpoint_freq": 500}
-    grid["evaluate"] = {**grid["evaluate"], "tau": "auto", "checkpoints": True}
+    grid["evaluate"] = {**grid["evaluate"], "tau": "auto", "checkpoints": True, "nominal_mode": "epsilon:0.1"}
     steps = {step.name: step for step in plan_grid(parse_grid(grid), tmp_path).steps}
     train, evaluate = steps["train/scratch_cnn-finetuned-seed0"], steps["evaluate/scratch_cnn-finetuned-seed0/critic"]
     assert train.argv[train.argv.index("--checkpoint-freq") + 1] == "500"
     assert "--checkpoints" in evaluate.argv and "True" not in evaluate.argv
+    assert evaluate.argv[evaluate.argv.index("--nominal-mode") + 1] == "epsilon:0.1"
     grid["evaluate"]["checkpoints"] = False
     steps = {step.name: step for step in plan_grid(parse_grid(grid), tmp_path).steps}
     assert "--checkpoints" not in steps["evaluate/scratch_cnn-finetuned-seed0/critic"].argv

@@ -204,6 +204,9 @@ def test_cli_records_a_critic_zip_a_saved_agent_and_a_bundle(critic, tau, tmp_pa
     argv = ["shield", "--agent", str(tmp_path / "dqn.zip"), "--algo", "dqn", "--filter", str(critic_zip)]
     assert main([*argv, "--tau", str(tau), "--mode", "critic", *env, *common, "--video", str(video)]) == 0
     assert video.is_file() and len(iio.imread(video, index=None)) == 5
+    noisy = tmp_path / "dqn_epsilon.gif"  # the agent as it is deployed, with exploration noise
+    assert main([*argv, "--tau", str(tau), *env, *common, "--nominal-mode", "epsilon:0.5", "--video", str(noisy)]) == 0
+    assert len(iio.imread(noisy, index=None)) == 5
 
     bundle = save_filter_bundle(tmp_path / "bundle", HJDQN.load(critic_zip, device="cpu"), tau=tau, env_id=ENV_ID)
     video = tmp_path / "bundle.gif"  # tau, mode and env come from the bundle
@@ -230,4 +233,6 @@ def test_cli_refuses_bad_input(critic, tmp_path, capsys):
     assert "Did you mean 'ppo'?" in capsys.readouterr().err
     assert main([*base, "--tau", "0", "--mode", "lookahead", "--video", str(tmp_path / "out.mp4")]) == 2
     assert "--mode lookahead needs --world-model" in capsys.readouterr().err
+    assert main([*base, "--tau", "0", "--nominal-mode", "greedy", "--video", str(tmp_path / "out.mp4")]) == 2
+    assert "unknown nominal mode 'greedy'" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())

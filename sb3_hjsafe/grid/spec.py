@@ -52,6 +52,7 @@ EVALUATE_FIELDS = {
     "starts",
     "nominal",
     "nominal_algo",
+    "nominal_mode",
     "max_steps",
     "failure_key",
     "success_key",
