@@ -457,6 +457,16 @@ def test_closed_loop_rows_over_seeds(tmp_path):
     assert "| 1.00 | 0.70 ± 0.10 | 0.70 ± 0.20 | 20.0 | 4.0 |" in closed_loop_markdown([row])
 
 
+def test_the_brs_is_that_of_the_critic_the_evaluation_chose(tmp_path):
+    from sb3_hjsafe.grid.report import evaluated_critic
+
+    assert evaluated_critic(tmp_path) == tmp_path / "model.zip"  # no evaluation: the final model
+    (tmp_path / "evaluation_checkpoints.json").write_text(json.dumps({"critic": "40000 steps"}))
+    assert evaluated_critic(tmp_path) == tmp_path / "checkpoints" / "checkpoint_40000_steps.zip"
+    (tmp_path / "evaluation_checkpoints.json").write_text(json.dumps({"critic": "final"}))
+    assert evaluated_critic(tmp_path) == tmp_path / "model.zip"
+
+
 def test_saliency_leaves_out_a_critic_without_images(tmp_path):
     """A critic on gymnasium's CartPole state: nothing to occlude, so no map, and the reason is said."""
     from sb3_hjsafe import HJDQN

@@ -287,14 +287,24 @@ def is_dubins(env_id: str) -> bool:
     return gym.spec(env_id.rpartition(":")[2]).entry_point == "sb3_hjsafe.envs.dubins:DubinsCarEnv"
 
 
-def cell_brs(folder: Path, env_id: str, truths: dict[float, Any], model: Any = None) -> dict[str, Any] | None:
+def evaluated_critic(folder: Path) -> Path:
+    """The critic file a cell's critic-only evaluation used: the checkpoint it chose (``evaluate --checkpoints``:
+    ``"40000 steps"`` is ``checkpoints/checkpoint_40000_steps.zip``), else the final ``model.zip``."""
+    chosen = evaluation_file(folder, "critic")
+    name = json.loads(chosen.read_text()).get("critic", "final") if chosen.is_file() else "final"
+    if name == "final":
+        return folder / "model.zip"
+    return folder / "checkpoints" / f"checkpoint_{name.removesuffix(' steps')}_steps.zip"
+
+
+def cell_brs(folder: Path, env_id: str, truths: dict[float, Any]) -> dict[str, Any] | None:
     """A Dubins cell's learned BRS against the ground truth discounted at its training gamma and undiscounted, at
-    theta = 0 (``brs.json`` in its folder, computed once); ``None`` for another env or a cell not yet trained.
+    theta = 0 (``brs.json`` in its folder, computed once), for the critic its evaluation chose
+    (:func:`evaluated_critic`); ``None`` for another env or a cell not yet trained.
 
     :param folder: the cell's folder (``model.zip``, ``config.yml``).
     :param env_id: the grid's env.
     :param truths: solved ground truths by gamma, shared between cells (filled here).
-    :param model: the cell's critic where it is already loaded.
     """
     import gymnasium as gym
     import yaml
@@ -305,13 +315,14 @@ def cell_brs(folder: Path, env_id: str, truths: dict[float, Any], model: Any = N
 
     if (folder / BRS_FILE).is_file():
         return json.loads((folder / BRS_FILE).read_text())
-    if not (folder / "model.zip").is_file() or not is_dubins(env_id):
+    critic_file = evaluated_critic(folder)
+    if not critic_file.is_file() or not is_dubins(env_id):
         return None
     env = gym.make(env_id, **_observation_options(folder, env_id)).unwrapped
     assert isinstance(env, DubinsCarEnv)
     gamma = float((yaml.safe_load((folder / "config.yml").read_text()) or {}).get("gamma", 0.99))
-    model = model if model is not None else load_safety_model(folder / "model.zip", device="cpu")
-    result: dict[str, Any] = {"gamma": gamma}
+    model = load_safety_model(critic_file, device="cpu")
+    result: dict[str, Any] = {"gamma": gamma, "critic": critic_file.name}
     for name, value in (("discounted", gamma), ("undiscounted", 1.0)):
         if value not in truths:
             truths[value] = solve_dubins_brs(env, gamma=value, progress_bar=False)
