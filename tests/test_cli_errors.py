@@ -148,3 +148,12 @@ def test_the_console_script_imports_an_env_module_from_the_current_folder_and_re
     assert args["gym_package_files"] == {"mission_grid": str(tmp_path / "mission_grid.py")}
     assert (tmp_path / "run" / "command.txt").read_text().startswith(f"cd {tmp_path} && ")
     assert json.loads((tmp_path / "run" / "training.json").read_text())["parts"][0]["end_step"] == 20
+
+
+def test_minigrids_mission_is_named_as_the_key_sb3_cannot_batch(tmp_path, capsys):
+    pytest.importorskip("minigrid")
+    args = ["train", "--algo", "hjdqn", "--env", "MiniGrid-LavaGapS7-v0", "--gym-packages", "minigrid"]
+    assert main([*args, "--output", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "observation key 'mission' of MiniGrid-LavaGapS7-v0 is a MissionSpace space" in err
+    assert "filter_keys: ['direction', 'image']" in err and "Traceback" not in err
