@@ -76,9 +76,9 @@ def run_step(
         result = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, cwd=where)
     if result.returncode != 0:
         tail = Path(log).read_text().splitlines()[-5:]
-        raise GridStepError(
-            f"step failed (exit {result.returncode}): sb3-hjsafe {' '.join(argv)}\nlog {log}:\n" + "\n".join(tail)
-        )
+        # 130: a training stopped by SIGTERM / SIGINT at a resume point (sb3-hjsafe train's exit code for it)
+        how = "stopped by a signal, with a resume point" if result.returncode == 130 else f"failed (exit {result.returncode})"
+        raise GridStepError(f"step {how}: sb3-hjsafe {' '.join(argv)}\nlog {log}:\n" + "\n".join(tail))
     seconds = time.time() - start
     record: dict[str, Any] = {"argv": list(argv), "seconds": seconds, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
     if cell is not None and folder:
