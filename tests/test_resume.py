@@ -15,7 +15,6 @@ import sys
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -255,7 +254,6 @@ def test_a_killed_train_on_another_packages_env_loses_only_the_steps_since_its_l
     assert [part["start_step"] for part in training_parts(out)] == [0, killed_at]
     steps = progress_steps(out)
     assert steps == sorted(steps) and len(set(steps)) == len(steps)
-    assert isinstance(gym.make("CartPole-v1").observation_space, gym.spaces.Box)
 
 
 def test_a_killed_grid_cell_resumes_from_its_last_point_and_says_so(tmp_path):
