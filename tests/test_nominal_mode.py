@@ -63,3 +63,23 @@ def test_epsilon_replaces_the_greedy_action_at_its_rate_with_uniform_draws():
     assert 150 < changed < 250
     again = ActingNominal(Recorder(), "epsilon:1", spaces.Discrete(3), seed=0)
     assert [int(again.predict(None)[0]) for _ in range(300)] == draws  # seeded: the same draws again
+
+
+def test_epsilon_draws_leave_the_envs_own_space_alone_and_each_row_of_a_batch_draws_on_its_own():
+    space = spaces.Discrete(3, seed=7)
+    twin = spaces.Discrete(3, seed=7)
+    expected = [int(twin.sample()) for _ in range(20)]
+    always = ActingNominal(Recorder(), "epsilon:1", space, seed=0)
+    always.predict(None)
+    assert [int(space.sample()) for _ in range(20)] == expected  # the env's generator was neither reseeded nor drawn
+
+    class Batch(Recorder):
+        def predict(self, observation, state=None, episode_start=None, deterministic=False):
+            return np.ones(len(observation), dtype=int), state
+
+    half = ActingNominal(Batch(), "epsilon:0.5", spaces.Discrete(3), seed=0)
+    actions = np.stack([half.predict(np.zeros((4, 2)))[0] for _ in range(300)])
+    assert actions.shape == (300, 4)
+    changed = (actions != 1).mean(axis=0)  # half drawn, two thirds of those not 1, in every row
+    assert np.all((changed > 0.22) & (changed < 0.45))
+    assert len({tuple(row) for row in actions}) > 20  # rows draw apart, not one draw for the batch

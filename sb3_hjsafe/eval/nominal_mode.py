@@ -9,11 +9,13 @@ chosen:
 * ``"deterministic"``: ``predict(..., deterministic=True)``, SB3's greedy action (the default);
 * ``"sampled"``: ``predict(..., deterministic=False)``, an action drawn from the agent's policy (torch's RNG);
 * ``"epsilon:<rate>"``: the greedy action, replaced with probability ``rate`` by a uniform draw of the action
-  space (a generator seeded with ``seed``), as SB3's DQN explores.
+  space (a copy of the env's space, seeded with ``seed``: the env's own space and its generator are left as they
+  are), as SB3's DQN explores; in a batch of observations each row draws on its own.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Any
 
@@ -69,17 +71,22 @@ class ActingNominal:
     def __init__(self, agent: Any, mode: str | NominalMode, action_space: spaces.Space, seed: int = 0) -> None:
         self.agent = agent
         self.mode = parse_nominal_mode(mode)
-        self.action_space = action_space
         self.rng = np.random.default_rng(seed)
-        action_space.seed(int(self.rng.integers(2**31)))
+        self.action_space = copy.deepcopy(action_space)  # seeding the env's own space would change its draws
+        self.action_space.seed(int(self.rng.integers(2**31)))
 
     def predict(
         self, observation: Any, state: Any = None, episode_start: np.ndarray | None = None, deterministic: bool = True
     ) -> tuple[np.ndarray, Any]:
         action, state = self.agent.predict(observation, state, episode_start, self.mode.kind != "sampled")
-        if self.mode.kind == "epsilon" and self.rng.random() < self.mode.epsilon:
-            action = np.asarray(self.action_space.sample()).reshape(np.shape(action))
-        return action, state
+        if self.mode.kind != "epsilon":
+            return action, state
+        action = np.array(action)
+        one_shape = np.shape(self.action_space.sample())
+        rows = action.reshape((-1, *one_shape)) if action.ndim > len(one_shape) else action.reshape((1, *one_shape))
+        for row in np.flatnonzero(self.rng.random(len(rows)) < self.mode.epsilon):
+            rows[row] = self.action_space.sample()
+        return rows.reshape(action.shape), state
 
     def __getattr__(self, name: str) -> Any:  # only for names not set in __init__: the agent's own
         return getattr(self.__dict__["agent"], name)
