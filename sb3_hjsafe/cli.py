@@ -132,6 +132,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--validation-seed", type=int, default=20_000, help="first seed of the 20 episodes that choose tau")
     ev.add_argument(
+        "--validation-side-by-side",
+        type=int,
+        default=1,
+        metavar="N",
+        help="with --tau auto: run N validation episodes at a time, each in its own env, the critic deciding for all "
+        "in one batch (the same episodes, faster for a vision backbone; default 1)",
+    )
+    ev.add_argument(
         "--tau-candidates",
         type=float,
         nargs="+",
@@ -471,7 +479,6 @@ def _evaluate(args: argparse.Namespace) -> int:
     from sb3_hjsafe.envs import check_env_id, is_package_env
     from sb3_hjsafe.eval.closed_loop import (
         TAU_CANDIDATES,
-        TAU_CRITERIA,
         compare_with_and_without_shield,
         markdown_table,
         select_critic,
@@ -520,14 +527,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     }
 
     validation: list[dict[str, Any]] = []
-    if args.tau_criterion not in TAU_CRITERIA:
-        raise ValueError(f"--tau-criterion {args.tau_criterion!r} is not one of {list(TAU_CRITERIA)}")
-    if args.tau != "auto" and (args.tau_criterion != "auto" or args.tau_tolerance != 0.9):
-        raise ValueError(f"--tau-criterion and --tau-tolerance need --tau auto (got --tau {args.tau}): they choose tau")
-    if args.tau_candidates is not None and args.tau != "auto":
-        raise ValueError(f"--tau-candidates needs --tau auto (got --tau {args.tau}): they are the values it chooses from")
-    if args.checkpoints and args.tau != "auto":
-        raise ValueError(f"--checkpoints needs --tau auto (got --tau {args.tau}): the critic is chosen with tau")
+    _check_tau_options(args)
     critic_name = None
     if args.tau != "auto":
         tau = float(args.tau)
@@ -551,6 +551,7 @@ def _evaluate(args: argparse.Namespace) -> int:
             criterion=args.tau_criterion,
             rescale_gaps=args.rescale_gaps,
             fallback=args.fallback or "safest",
+            side_by_side=args.validation_side_by_side,
             **keys,
         )
         model = critics[critic_name]
@@ -571,6 +572,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         **keys,
     )
     report["tau_validation"] = validation
+    if args.validation_side_by_side != 1:
+        report["validation_side_by_side"] = args.validation_side_by_side
     if args.checkpoints:
         report["critic"] = critic_name
     report["starts"] = starts
@@ -585,6 +588,24 @@ def _evaluate(args: argparse.Namespace) -> int:
     write_text_atomic(output / f"{name}.md", table)
     print(table)
     return 0
+
+
+def _check_tau_options(args: argparse.Namespace) -> None:
+    """``evaluate``'s options of the tau choice: refused before anything is loaded or run where they do not apply."""
+    from sb3_hjsafe.eval.closed_loop import TAU_CRITERIA
+
+    if args.tau_criterion not in TAU_CRITERIA:
+        raise ValueError(f"--tau-criterion {args.tau_criterion!r} is not one of {list(TAU_CRITERIA)}")
+    if args.tau != "auto" and (args.tau_criterion != "auto" or args.tau_tolerance != 0.9):
+        raise ValueError(f"--tau-criterion and --tau-tolerance need --tau auto (got --tau {args.tau}): they choose tau")
+    if args.tau_candidates is not None and args.tau != "auto":
+        raise ValueError(f"--tau-candidates needs --tau auto (got --tau {args.tau}): they are the values it chooses from")
+    if args.validation_side_by_side < 1:
+        raise ValueError(f"--validation-side-by-side must be a number of episodes, at least 1; got {args.validation_side_by_side}")
+    if args.validation_side_by_side != 1 and args.tau != "auto":
+        raise ValueError(f"--validation-side-by-side needs --tau auto (got --tau {args.tau}): it runs the validation episodes")
+    if args.checkpoints and args.tau != "auto":
+        raise ValueError(f"--checkpoints needs --tau auto (got --tau {args.tau}): the critic is chosen with tau")
 
 
 def _low_nominal_warnings(validation: list[dict[str, Any]], tolerance: float) -> list[str]:

@@ -93,6 +93,18 @@ def test_cli_train_evaluate_brs(tmp_path, capsys):
     assert "--tau-candidates needs --tau auto (got --tau 0.1)" in capsys.readouterr().err
     assert main(["evaluate", "--model", model, *small, "--tau", "auto", "--tau-candidates", "0", "nan"]) == 2
     assert "a tau candidate must be a finite number, got nan" in capsys.readouterr().err
+    # validation episodes side by side: the same episodes, so the same choice and rows
+    assert main(["evaluate", "--model", model, *small, *own_grid, "--validation-side-by-side", "7"]) == 0
+    batched = json.loads((run / "evaluation.json").read_text())
+    assert batched["validation_side_by_side"] == 7 and batched["tau"] == report["tau"]
+    for rows in (batched["tau_validation"], report["tau_validation"]):
+        for row in rows:
+            row.pop("mean_decision_ms")
+    assert batched["tau_validation"] == report["tau_validation"]
+    assert main(["evaluate", "--model", model, *small, "--tau", "0.1", "--validation-side-by-side", "4"]) == 2
+    assert "--validation-side-by-side needs --tau auto (got --tau 0.1)" in capsys.readouterr().err
+    assert main(["evaluate", "--model", model, *small, "--tau", "auto", "--validation-side-by-side", "0"]) == 2
+    assert "--validation-side-by-side must be a number of episodes, at least 1; got 0" in capsys.readouterr().err
     assert main(["report", str(run), "--output", str(tmp_path / "table.md")]) == 0
     table = (tmp_path / "table.md").read_text()
     assert "| critic-only |" in table and f"| {report['tau']:g} |" in table

@@ -3,6 +3,7 @@ import math
 import gymnasium as gym
 import numpy as np
 import pytest
+from stable_baselines3.common.vec_env import DummyVecEnv
 from test_shield import LineCritic
 
 from sb3_hjsafe import DubinsCarEnv, DubinsPID
@@ -12,8 +13,10 @@ from sb3_hjsafe.eval.closed_loop import (
     compare_with_and_without_shield,
     markdown_table,
     run_episodes,
+    run_episodes_side_by_side,
     select_tau,
 )
+from sb3_hjsafe.shield import ShieldedPolicy
 
 
 def eval_env():
@@ -33,6 +36,25 @@ def test_fixed_seeds_give_identical_episodes():
     first = run_episodes(env, DubinsPID(env), n_episodes=5, seed=3, progress_bar=False)
     second = run_episodes(env, DubinsPID(env), n_episodes=5, seed=3, progress_bar=False)
     assert [(e.steps, e.violations, e.success) for e in first] == [(e.steps, e.violations, e.success) for e in second]
+
+
+def test_episodes_side_by_side_are_the_episodes_run_one_at_a_time():
+    env = eval_env()
+    alone = run_episodes(env, DubinsPID(env), n_episodes=7, seed=3, progress_bar=False)
+    envs = DummyVecEnv([eval_env] * 3)  # batches of 3, 3 and 1; the PID reads each car and keeps its integral
+    together = run_episodes_side_by_side(envs, DubinsPID(envs), n_episodes=7, seed=3, progress_bar=False)
+
+    def untimed(episodes):
+        return [(e.seed, e.steps, e.violations, e.success, e.episode_return) for e in episodes]
+
+    assert untimed(together) == untimed(alone)
+    assert len({e.steps for e in alone}) > 1  # episodes of different lengths: finished ones wait for the others
+    alone = run_episodes(env, ShieldedPolicy(DubinsPID(env), LineCritic(), tau=0.0), n_episodes=4, progress_bar=False)
+    shielded = ShieldedPolicy(DubinsPID(envs), LineCritic(), tau=0.0)
+    together = run_episodes_side_by_side(envs, shielded, n_episodes=4, progress_bar=False)
+    assert [e.interventions for e in together] == [e.interventions for e in alone] and sum(e.interventions for e in alone) > 0
+    with pytest.raises(ValueError, match="envs must hold at least one environment"):
+        run_episodes_side_by_side([], DubinsPID(env))
 
 
 def test_episodes_stop_at_max_steps():

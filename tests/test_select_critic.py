@@ -116,6 +116,18 @@ def test_select_tau_is_select_critic_with_one_critic():
     assert all("critic" not in row for row in rows)
 
 
+def test_episodes_side_by_side_are_the_same_episodes_in_batches():
+    critics = {"pusher": HandCritic(balances=False), "balancer": HandCritic(balances=True)}
+    one_at_a_time = select(critics)
+    for side_by_side in (2, 3, 8):  # 3 episodes: batches of 2 + 1, one batch, one batch (more envs than episodes)
+        batched = select(critics, side_by_side=side_by_side)
+        assert batched[:2] == one_at_a_time[:2]
+        def untimed(rows):
+            return [{key: value for key, value in row.items() if key != "mean_decision_ms"} for row in rows]
+
+        assert untimed(batched[2]) == untimed(one_at_a_time[2])
+
+
 def test_bad_input_is_refused_before_any_episode():
     def no_env():
         raise AssertionError("select_critic ran an episode before refusing")
@@ -128,6 +140,9 @@ def test_bad_input_is_refused_before_any_episode():
         select_critic(no_env, lambda env: PushLeft(), {"a": HandCritic(True)}, candidates=(0.0, float("inf")))
     with pytest.raises(ValueError, match="criterion must be one of"):
         select_critic(no_env, lambda env: PushLeft(), {"a": HandCritic(True)}, criterion="goals")
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match=f"side_by_side must be a whole number of episodes, at least 1; got {bad!r}"):
+            select_critic(no_env, lambda env: PushLeft(), {"a": HandCritic(True)}, side_by_side=bad)
     # rescale_gaps needs advantage learning: the first critic has it, the second does not, and is refused too
     trained = HandCritic(True)
     trained.advantage_learning = 0.5

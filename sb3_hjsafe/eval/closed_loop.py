@@ -18,6 +18,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm.auto import tqdm
 
 from sb3_hjsafe.common.utils import check_finite_number
@@ -98,35 +99,141 @@ def run_episodes(
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be at least 1, got {n_episodes}")
+    bar = tqdm(total=n_episodes, desc=desc, disable=not progress_bar, leave=False)
     results = []
-    for index in tqdm(range(n_episodes), desc=desc, disable=not progress_bar, leave=False):
-        obs, info = env.reset(seed=seed + index)
-        violations, interventions, decision_seconds, steps = _failed(info, failure_key, "reset"), 0, 0.0, 0
-        episode_return = 0.0
+    for index in range(n_episodes):
+        results += _run_slots([env], policy, [seed + index], max_steps, failure_key, success_key, batched=False)
+        bar.update(1)
+    bar.close()
+    return results
+
+
+def run_episodes_side_by_side(
+    envs: DummyVecEnv | Sequence[gym.Env],
+    policy: NominalPolicy,
+    n_episodes: int = 50,
+    seed: int = 0,
+    max_steps: int = 500,
+    failure_key: str = "failure",
+    desc: str = "evaluating",
+    progress_bar: bool = True,
+    success_key: str | None = "success",
+) -> list[EpisodeResult]:
+    """:func:`run_episodes` with ``len(envs)`` episodes at a time, the policy deciding for all of them in one batch.
+
+    Episode ``i`` still starts from seed ``seed + i`` and runs in an environment of its own, so each episode is the
+    one :func:`run_episodes` runs; what changes is the speed of a policy whose cost is a network's forward pass (a
+    vision backbone runs a batch of frames in a fraction of the time of as many single ones) and the order of
+    floating-point sums inside it. As in SB3's vectorized envs, an environment whose episode ends starts the next
+    one (``episode_start`` marks its row), so stateful policies (a PID's integral, a lookahead filter's history)
+    keep one row per environment; once no episode is left to start, a finished environment stops stepping and its
+    last observation fills its row. ``decision_seconds`` is each episode's share of the batched calls, not a
+    single-frame latency: time decisions with :func:`run_episodes`.
+
+    :param envs: environments of one kind, one per episode run at a time: SB3's ``DummyVecEnv`` (whose
+        environments are stepped one by one, without its auto-reset) or a list of single environments.
+    :param policy: anything with SB3's ``predict`` that takes a batch of observations (SB3 models and policies,
+        :class:`ShieldedPolicy`); a controller that reads the state of the environment it is bound to must be bound
+        to ``envs`` as a ``DummyVecEnv`` (the package's ``DubinsPID(vec_env)``).
+    """
+    envs = list(envs.envs if isinstance(envs, DummyVecEnv) else envs)
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be at least 1, got {n_episodes}")
+    if not envs:
+        raise ValueError("envs must hold at least one environment")
+    seeds = [seed + index for index in range(n_episodes)]
+    with tqdm(total=n_episodes, desc=desc, disable=not progress_bar, leave=False) as bar:
+        return _run_slots(envs, policy, seeds, max_steps, failure_key, success_key, batched=True, bar=bar)
+
+
+@dataclass
+class _Episode:
+    """An episode under way: its seed and its counts so far."""
+
+    seed: int
+    violations: int
+    success: bool | None
+    steps: int = 0
+    interventions: int = 0
+    decision_seconds: float = 0.0
+    episode_return: float = 0.0
+    successes: int = 0
+
+    def result(self) -> EpisodeResult:
+        return EpisodeResult(
+            self.seed, self.steps, self.violations, self.success, self.interventions, self.decision_seconds,
+            self.episode_return, self.successes,
+        )  # fmt: skip
+
+
+def _run_slots(
+    envs: Sequence[gym.Env],
+    policy: NominalPolicy,
+    seeds: Sequence[int],
+    max_steps: int,
+    failure_key: str,
+    success_key: str | None,
+    batched: bool,
+    bar: Any = None,
+) -> list[EpisodeResult]:
+    """The episodes of ``seeds``, in order, run in ``envs`` in lockstep, each env starting the next seed when its
+    episode ends; ``batched=False`` hands the policy one observation as it is (one env), ``True`` a batch with a
+    row per env."""
+    queue = list(reversed(range(len(seeds))))
+    slots: list[int | None] = [None] * len(envs)  # the episode each env runs
+    episodes: dict[int, _Episode] = {}
+    observations: list[Any] = [None] * len(envs)
+    episode_start = np.zeros(len(envs), dtype=bool)
+
+    def start(slot: int) -> None:
+        index = queue.pop()
+        observations[slot], info = envs[slot].reset(seed=seeds[index])
         success = _succeeded(info, success_key)
-        successes = int(bool(success))
-        episode_start = np.ones(1, dtype=bool)
-        while steps < max_steps:
-            steps += 1
-            start = time.perf_counter()
-            action, _ = policy.predict(obs, episode_start=episode_start, deterministic=True)
-            decision_seconds += time.perf_counter() - start
-            episode_start = np.zeros(1, dtype=bool)
-            if isinstance(policy, ShieldedPolicy):
-                interventions += int(policy.last_info["intervened"])
-            obs, reward, terminated, truncated, info = env.step(action)
-            episode_return += float(reward)
-            violations += _failed(info, failure_key, f"step {steps}")
+        episodes[index] = _Episode(seeds[index], _failed(info, failure_key, "reset"), success, successes=int(bool(success)))
+        slots[slot], episode_start[slot] = index, True
+
+    for slot in range(min(len(envs), len(seeds))):
+        start(slot)
+    for slot in range(len(seeds), len(envs)):  # more envs than episodes: a reset fills their rows
+        observations[slot], _ = envs[slot].reset(seed=seeds[-1] + 1 + slot)
+    while any(index is not None for index in slots):
+        running = [slot for slot, index in enumerate(slots) if index is not None]
+        began = time.perf_counter()
+        action, _ = policy.predict(
+            _stack(observations) if batched else observations[0], episode_start=episode_start.copy(), deterministic=True
+        )
+        share = (time.perf_counter() - began) / len(running)
+        episode_start[:] = False
+        actions = np.asarray(action) if batched else [action]
+        intervened = np.zeros(len(envs), dtype=bool)
+        if isinstance(policy, ShieldedPolicy):
+            intervened = np.atleast_1d(np.asarray(policy.last_info["intervened"], dtype=bool))
+        for slot in running:
+            episode = episodes[slots[slot]]
+            episode.steps += 1
+            episode.decision_seconds += share
+            episode.interventions += int(intervened[slot])
+            observations[slot], reward, terminated, truncated, info = envs[slot].step(actions[slot])
+            episode.episode_return += float(reward)
+            episode.violations += _failed(info, failure_key, f"step {episode.steps}")
             reported = _succeeded(info, success_key)
             if reported is not None:  # an episode succeeds once any of its steps does (CarGoal: each goal reached)
-                success = bool(success) or reported
-                successes += int(reported)
-            if terminated or truncated:
-                break
-        results.append(
-            EpisodeResult(seed + index, steps, violations, success, interventions, decision_seconds, episode_return, successes)
-        )
-    return results
+                episode.success = bool(episode.success) or reported
+                episode.successes += int(reported)
+            if terminated or truncated or episode.steps >= max_steps:
+                slots[slot] = None
+                if bar is not None:
+                    bar.update(1)
+                if queue:
+                    start(slot)
+    return [episodes[index].result() for index in range(len(seeds))]
+
+
+def _stack(observations: list[Any]) -> Any:
+    """A batch of observations: one array, or one array per key of Dict observations."""
+    if isinstance(observations[0], Mapping):
+        return {key: np.stack([obs[key] for obs in observations]) for key in observations[0]}
+    return np.stack(observations)
 
 
 def _failed(info: dict[str, Any], key: str, when: str) -> int:
@@ -237,6 +344,7 @@ def select_tau(
     criterion: str = "auto",
     rescale_gaps: bool = False,
     fallback: str = "safest",
+    side_by_side: int = 1,
 ) -> tuple[float, list[dict[str, Any]]]:
     """Pick the switching margin on validation episodes (seeds disjoint from the test seeds).
 
@@ -247,7 +355,10 @@ def select_tau(
     safe, it is useless; this assumes the return is positive); ``"auto"``: the success rate where the environment
     reports success, else the return. When no candidate is admissible, the smallest ``tau`` is chosen.
     ``nominal_keys`` / ``critic_keys`` are the parts of Dict observations each reads (:class:`ShieldedPolicy`);
-    ``rescale_gaps`` and ``fallback`` are the filter's (:class:`~sb3_hjsafe.shield.SafetyFilter`).
+    ``rescale_gaps`` and ``fallback`` are the filter's (:class:`~sb3_hjsafe.shield.SafetyFilter`);
+    ``side_by_side`` runs that many validation episodes at a time, in environments of their own, with one batched
+    decision for all (:func:`run_episodes_side_by_side`: the same episodes, faster for a vision critic); the
+    nominal is then built on a ``DummyVecEnv`` of those environments.
     :func:`select_critic` picks among several critics (a run's checkpoints) too.
 
     :return: the chosen ``tau`` and one row per candidate: its summary on the validation episodes, whether it keeps
@@ -273,6 +384,7 @@ def select_tau(
         criterion=criterion,
         rescale_gaps=rescale_gaps,
         fallback=fallback,
+        side_by_side=side_by_side,
     )
     return tau, [{key: value for key, value in row.items() if key != "critic"} for row in rows]
 
@@ -296,6 +408,7 @@ def select_critic(
     criterion: str = "auto",
     rescale_gaps: bool = False,
     fallback: str = "safest",
+    side_by_side: int = 1,
 ) -> tuple[str, float, list[dict[str, Any]]]:
     """Pick a critic among several, and its switching margin, on validation episodes: :func:`select_tau` over
     every pair (critic, ``tau``).
@@ -308,6 +421,7 @@ def select_critic(
     validation episodes once, alone, as the reference.
 
     :param critics: name -> trained safety critic (or ready :class:`~sb3_hjsafe.shield.SafetyFilter`), in order.
+    :param side_by_side: validation episodes run at a time (see :func:`select_tau`).
     :return: the chosen critic's name, its ``tau``, and one row per pair (``critic`` names it; the rest as
         :func:`select_tau`'s rows) in the order tried: each critic's candidates in increasing ``tau``.
     """
@@ -317,15 +431,24 @@ def select_critic(
         raise ValueError("candidates must hold at least one tau")
     if criterion not in TAU_CRITERIA:
         raise ValueError(f"criterion must be one of {TAU_CRITERIA}, got {criterion!r}")
+    if isinstance(side_by_side, bool) or not isinstance(side_by_side, int) or side_by_side < 1:
+        raise ValueError(f"side_by_side must be a whole number of episodes, at least 1; got {side_by_side!r}")
     candidates = [check_finite_number("a tau candidate", tau) for tau in candidates]  # before any episode runs
     for safety in critics.values():
         if not isinstance(safety, SafetyFilter):  # options a critic cannot take fail before any episode too
             gap_scale(safety, mode, rescale_gaps)
             check_fallback(fallback, safety, mode, "torch")
-    env = make_env()
+    # side by side, the nominal is built on a DummyVecEnv of the episodes' envs: one that reads its env's state (a
+    # reference controller) reads every row's
+    env: Any = make_env() if side_by_side == 1 else DummyVecEnv([make_env] * min(side_by_side, n_episodes))
 
     def summary(policy: NominalPolicy, desc: str) -> EvaluationSummary:
-        episodes = run_episodes(env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key)
+        if side_by_side == 1:
+            episodes = run_episodes(env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key)
+        else:
+            episodes = run_episodes_side_by_side(
+                env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key
+            )
         return EvaluationSummary.of(episodes)
 
     nominal = summary(KeyedPolicy(make_nominal(env), nominal_keys), "validation: nominal")

@@ -49,6 +49,7 @@ EVALUATE_FIELDS = {
     "tau_tolerance",
     "checkpoints",
     "validation_seed",
+    "validation_side_by_side",
     "starts",
     "nominal",
     "nominal_algo",
