@@ -286,6 +286,14 @@ def test_another_grid_in_the_same_folder_is_refused(finished_grid, tmp_path):
     other = load_grid(write_grid(tmp_path, {**TINY_GRID, "seeds": [5]}, "other.yml"))
     with pytest.raises(ValueError, match="holds another grid"):
         run_grid(other, out, progress_bar=False, echo=quiet)
+    # what changes only how the grid runs goes on in the folder: every step is done, nothing runs again
+    faster = copy.deepcopy(TINY_GRID)
+    faster["resources"] = {"cpus": 2, "gpus": 0}
+    faster["evaluate"] = {**faster.get("evaluate", {}), "validation_side_by_side": 4}
+    said = []
+    run_grid(load_grid(write_grid(tmp_path, faster, "faster.yml")), out, progress_bar=False, echo=said.append)
+    assert any("steps already done: skipped" in line for line in said)
+    assert yaml.safe_load((out / "grid.yml").read_text())["evaluate"]["validation_side_by_side"] == 4
 
 
 def test_the_grid_command(finished_grid, capsys):

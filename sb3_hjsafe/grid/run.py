@@ -216,11 +216,25 @@ def _keep_grid_file(spec: GridSpec, output: Path) -> None:
 
     copy = output / "grid.yml"
     text = yaml.safe_dump(spec.raw, sort_keys=False)
-    if copy.is_file() and yaml.safe_load(copy.read_text()) != spec.raw:
+    if copy.is_file() and _measured(yaml.safe_load(copy.read_text())) != _measured(spec.raw):
         raise ValueError(
-            f"{output} holds another grid ({copy} differs from {spec.source}): use another --output, or remove the folder"
+            f"{output} holds another grid ({copy} differs from {spec.source} in what it measures): use another "
+            "--output, or remove the folder"
         )
     write_text_atomic(copy, text)
+
+
+#: grid fields that say how the grid runs, not what it measures: a grid that changes only these goes on in its folder
+HOW_IT_RUNS = {("resources",), ("evaluate", "validation_side_by_side")}
+
+
+def _measured(raw: dict[str, Any]) -> dict[str, Any]:
+    """``raw`` without the fields of :data:`HOW_IT_RUNS`."""
+    measured = {key: value for key, value in raw.items() if (key,) not in HOW_IT_RUNS}
+    for section, field in (path for path in HOW_IT_RUNS if len(path) == 2):
+        if isinstance(measured.get(section), dict):
+            measured[section] = {key: value for key, value in measured[section].items() if key != field}
+    return measured
 
 
 def grid_status(spec: GridSpec, output: str | Path) -> dict[str, Any]:
