@@ -601,7 +601,8 @@ def _check_tau_options(args: argparse.Namespace) -> None:
     if args.tau_candidates is not None and args.tau != "auto":
         raise ValueError(f"--tau-candidates needs --tau auto (got --tau {args.tau}): they are the values it chooses from")
     if args.validation_side_by_side < 1:
-        raise ValueError(f"--validation-side-by-side must be a number of episodes, at least 1; got {args.validation_side_by_side}")
+        got = args.validation_side_by_side
+        raise ValueError(f"--validation-side-by-side must be a number of episodes, at least 1; got {got}")
     if args.validation_side_by_side != 1 and args.tau != "auto":
         raise ValueError(f"--validation-side-by-side needs --tau auto (got --tau {args.tau}): it runs the validation episodes")
     if args.checkpoints and args.tau != "auto":
