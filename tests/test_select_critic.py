@@ -122,6 +122,7 @@ def test_episodes_side_by_side_are_the_same_episodes_in_batches():
     for side_by_side in (2, 3, 8):  # 3 episodes: batches of 2 + 1, one batch, one batch (more envs than episodes)
         batched = select(critics, side_by_side=side_by_side)
         assert batched[:2] == one_at_a_time[:2]
+
         def untimed(rows):
             return [{key: value for key, value in row.items() if key != "mean_decision_ms"} for row in rows]
 
