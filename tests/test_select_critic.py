@@ -119,13 +119,13 @@ def test_select_tau_is_select_critic_with_one_critic():
 def test_episodes_side_by_side_are_the_same_episodes_in_batches():
     critics = {"pusher": HandCritic(balances=False), "balancer": HandCritic(balances=True)}
     one_at_a_time = select(critics)
-    for side_by_side in (2, 3, 8):  # 3 episodes: batches of 2 + 1, one batch, one batch (more envs than episodes)
+
+    def untimed(rows):
+        return [{key: value for key, value in row.items() if key != "mean_decision_ms"} for row in rows]
+
+    for side_by_side in (2, 3, 8):  # 3 episodes in 2 envs (one starts a second), in 3, in 8 (5 of them idle)
         batched = select(critics, side_by_side=side_by_side)
         assert batched[:2] == one_at_a_time[:2]
-
-        def untimed(rows):
-            return [{key: value for key, value in row.items() if key != "mean_decision_ms"} for row in rows]
-
         assert untimed(batched[2]) == untimed(one_at_a_time[2])
 
 

@@ -309,6 +309,9 @@ class Backbone(nn.Module, abc.ABC):
     def evaluating(self) -> Iterator[Backbone]:
         """Eval mode inside the block; each module's own mode is restored after it (a frozen trunk stays in eval)."""
         modes = [(module, module.training) for module in self.modules()]
+        if not any(mode for _, mode in modes):  # already in eval (a loaded critic): nothing to switch, per frame
+            yield self
+            return
         self.eval()
         try:
             yield self
