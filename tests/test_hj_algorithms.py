@@ -41,6 +41,25 @@ def test_learn_logs_gamma_loss_and_unsafe_fraction(cls, env_id):
     assert model.gamma > 0.8
 
 
+class FallCost(gym.Wrapper):
+    """gymnasium's CartPole with Safety-Gymnasium's failure label: ``info["cost"] = 1`` on the step the pole falls,
+    which also ends the episode; no reset state is a failure."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, {**info, "cost": float(terminated)}
+
+
+def test_failures_that_end_episodes_are_counted_as_next_states():
+    env = make_vec_env("CartPole-v1", n_envs=1, seed=0, wrapper_class=FallCost)
+    model = HJDQN("MlpPolicy", env, margin="cost", learning_starts=100, batch_size=64, seed=0, device="cpu")
+    model.set_logger(configure(None, ["csv"]))
+    model.learn(400)  # random pushes: the pole falls within about 20 steps, so about 5% of transitions end on a fall
+    logged = model.logger.name_to_value
+    assert logged["train/unsafe_fraction"] == 0.0  # the states the agent is in are never failures here
+    assert 0.01 < logged["train/unsafe_next_fraction"] < 0.2
+
+
 @pytest.mark.parametrize("cls, env_id", CASES)
 def test_buffer_holds_margins_of_each_state_and_its_successor(cls, env_id):
     # With proprioception the true margin of every stored state can be recomputed from the observation.

@@ -642,6 +642,7 @@ def test_logger_writes_every_format(cls, tmp_path, capsys):
         "train/gamma",
         "train/critic_loss",
         "train/unsafe_fraction",
+        "train/unsafe_next_fraction",
     } | ({"rollout/exploration_rate", "train/loss"} if cls is HJDQN else {"train/actor_loss"})
     lines = (tmp_path / "log" / "progress.json").read_text().splitlines()
     rows = [json.loads(line) for line in lines]

@@ -6,7 +6,7 @@
   continues with it;
 * the reach-avoid target replaces the reward target (one call, :meth:`HJMixin.hj_target`);
 * the discount follows an optional :class:`~sb3_hjsafe.common.reach_avoid.GammaSchedule`;
-* the logger records the discount and the fraction of sampled states inside the failure set.
+* the logger records the discount and the fractions of sampled states and next states inside the failure set.
 """
 
 from __future__ import annotations
@@ -315,9 +315,20 @@ class HJMixin:
         """The reach-avoid target of a sampled batch, given ``V_target(s')``."""
         return reach_avoid_target(data.margins, next_values, data.next_margins, data.dones, self.gamma, self.ignore_done)
 
-    def _record_hj(self, critic_losses: list[float], unsafe_fractions: list[float]) -> None:
+    @staticmethod
+    def _unsafe_fractions(data: MarginReplayBufferSamples) -> tuple[float, float]:
+        """The shares of a sampled batch's states, and of its next states, inside the failure set (``h < 0``).
+
+        An environment that ends its episodes at a failure (a crash, lava) has its failures as next states only: the
+        first share stays 0 there, and the second says how often the critic sees one.
+        """
+        return (data.margins < 0).float().mean().item(), (data.next_margins < 0).float().mean().item()
+
+    def _record_hj(self, critic_losses: list[float], unsafe_fractions: list[tuple[float, float]]) -> None:
         self.logger.record("train/critic_loss", float(np.mean(critic_losses)))
-        self.logger.record("train/unsafe_fraction", float(np.mean(unsafe_fractions)))
+        states, next_states = np.mean(np.asarray(unsafe_fractions, dtype=np.float64), axis=0)
+        self.logger.record("train/unsafe_fraction", float(states))
+        self.logger.record("train/unsafe_next_fraction", float(next_states))
 
 
 def _with_terminal_observations(

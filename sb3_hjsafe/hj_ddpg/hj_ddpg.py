@@ -148,7 +148,7 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
             critic_loss = sum(F.mse_loss(q, target) for q in current)
             assert isinstance(critic_loss, th.Tensor)
             critic_losses.append(critic_loss.item())
-            unsafe_fractions.append((data.margins < 0).float().mean().item())
+            unsafe_fractions.append(self._unsafe_fractions(data))
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
             self.critic.optimizer.step()

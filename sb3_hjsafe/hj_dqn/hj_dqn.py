@@ -159,7 +159,7 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
             current = th.gather(q_values, dim=1, index=data.actions.long())
             loss = F.smooth_l1_loss(current, target)
             losses.append(loss.item())
-            unsafe_fractions.append((data.margins < 0).float().mean().item())
+            unsafe_fractions.append(self._unsafe_fractions(data))
 
             self.policy.optimizer.zero_grad()
             loss.backward()
