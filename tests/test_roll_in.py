@@ -67,3 +67,30 @@ def test_any_controller_by_name_on_another_packages_env():
     env.reset(seed=0)
     assert env.roll_in_steps == 4
     assert env.unwrapped.state[1] < 0  # four pushes to the left: the cart moves left
+
+
+def test_random_roll_ins_start_any_env_where_a_seed_puts_it():
+    for env_id in ("CartPole-v1", "MountainCarContinuous-v0"):  # Discrete and Box actions, another package's envs
+        env = ReferenceRollIn(gym.make(env_id), min_steps=3, max_steps=8, controller="random")
+        starts = []
+        for seed in (0, 1, 0):
+            env.reset(seed=seed)
+            starts.append((env.roll_in_steps, np.array(env.unwrapped.state, dtype=float).round(6).tolist()))
+        assert starts[0] == starts[2] and starts[0] != starts[1]  # reproducible per seed, different across seeds
+        assert all(3 <= steps <= 8 for steps, _ in starts)  # no episode of either ends within 8 steps
+    plain = gym.make("CartPole-v1")
+    plain.action_space.seed(7)
+    before = [plain.action_space.sample() for _ in range(5)]
+    plain.action_space.seed(7)
+    ReferenceRollIn(plain, max_steps=5, controller="random").reset(seed=0)
+    assert [plain.action_space.sample() for _ in range(5)] == before  # the env's own action generator is untouched
+
+
+def test_random_roll_ins_refuse_actions_they_cannot_draw():
+    class Switches(gym.Wrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.action_space = gym.spaces.MultiBinary(2)
+
+    with pytest.raises(ValueError, match=r"'random' draws Discrete or bounded Box actions; this env's are MultiBinary"):
+        ReferenceRollIn(Switches(gym.make("CartPole-v1")), controller="random")

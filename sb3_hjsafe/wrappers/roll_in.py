@@ -26,8 +26,10 @@ class ReferenceRollIn(gym.Wrapper):
     :param env: the environment.
     :param max_steps: the most roll-in steps.
     :param min_steps: the fewest roll-in steps.
-    :param controller: ``"module:Class"`` of a controller made as ``Class(env)`` with SB3's ``predict``; default:
-        the package's reference controller of the env (``sb3_hjsafe.envs.REFERENCE_CONTROLLERS``).
+    :param controller: ``"module:Class"`` of a controller made as ``Class(env)`` with SB3's ``predict``;
+        ``"random"``: uniform draws of the action space (seeded with the wrapper's ``reset(seed=...)``), random
+        starts for any environment; default: the package's reference controller of the env
+        (``sb3_hjsafe.envs.REFERENCE_CONTROLLERS``).
     :param deterministic: passed to the controller's ``predict`` (noisy controllers vary their roll-ins when False).
     """
 
@@ -46,7 +48,7 @@ class ReferenceRollIn(gym.Wrapper):
         if min_steps > max_steps:
             raise ValueError(f"min_steps ({min_steps}) must not exceed max_steps ({max_steps})")
         self.min_steps, self.max_steps, self.deterministic = min_steps, max_steps, deterministic
-        self.controller = _controller_class(env, controller)(env)
+        self.controller = RandomActions(self) if controller == "random" else _controller_class(env, controller)(env)
         self.roll_in_steps = 0
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -66,6 +68,23 @@ class ReferenceRollIn(gym.Wrapper):
         return observation, info
 
 
+class RandomActions:
+    """Uniform draws of ``wrapper``'s action space, from the wrapper's own generator (``reset(seed=...)`` seeds it):
+    the roll-in of ``controller="random"``."""
+
+    def __init__(self, wrapper: gym.Wrapper) -> None:
+        space = wrapper.action_space
+        if not (isinstance(space, gym.spaces.Discrete) or (isinstance(space, gym.spaces.Box) and space.is_bounded())):
+            raise ValueError(f"controller='random' draws Discrete or bounded Box actions; this env's are {space}")
+        self.wrapper, self.space = wrapper, space
+
+    def predict(self, observation: Any, deterministic: bool = False) -> tuple[Any, None]:
+        rng = self.wrapper.np_random
+        if isinstance(self.space, gym.spaces.Discrete):
+            return int(self.space.start + rng.integers(self.space.n)), None
+        return rng.uniform(self.space.low, self.space.high).astype(self.space.dtype), None
+
+
 def _controller_class(env: gym.Env, controller: str | None) -> Any:
     if controller is None:
         from sb3_hjsafe.envs import REFERENCE_CONTROLLERS
@@ -75,7 +94,7 @@ def _controller_class(env: gym.Env, controller: str | None) -> Any:
         if entry not in REFERENCE_CONTROLLERS:
             raise ValueError(
                 f"{base.__name__} has no reference controller in this package (it has one for "
-                f"{sorted(REFERENCE_CONTROLLERS)}); pass controller='module:Class'"
+                f"{sorted(REFERENCE_CONTROLLERS)}); pass controller='module:Class', or 'random' for random starts"
             )
         controller = REFERENCE_CONTROLLERS[entry]
     module, _, name = controller.partition(":")
