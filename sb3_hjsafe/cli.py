@@ -107,6 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="override hyperparameters, values in YAML syntax",
     )
 
+    cf = commands.add_parser("config", help="write a starting config for an env id, read off its spaces and info")
+    cf.add_argument("env", help="gymnasium env id")
+    _add_gym_packages(cf)
+    cf.add_argument("--env-kwargs", type=_key_value, nargs="*", default=[], metavar="KEY=VALUE", help="options of gym.make")
+    cf.add_argument("--output", default=None, help="YAML file to write (default: print it)")
+
     ev = commands.add_parser("evaluate", help="closed-loop evaluation with and without the shield")
     ev.add_argument("--model", required=True, help="saved HJDQN/HJDDPG model (.zip)")
     ev.add_argument("--env", required=True, help="gymnasium env id (see train --env)")
@@ -380,6 +386,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     handlers = {
         "quickstart": _quickstart,
         "train": _train,
+        "config": _config,
         "evaluate": _evaluate,
         "shield": _shield,
         "export": _export,
@@ -441,6 +448,23 @@ def _train(args: argparse.Namespace) -> int:
     if result.resumed_from is not None:
         print(f"resumed from {result.resumed_from}")
     print(f"saved {result.model_path}")
+    return 0
+
+
+def _config(args: argparse.Namespace) -> int:
+    from sb3_hjsafe.common.utils import write_text_atomic
+    from sb3_hjsafe.envs import check_env_id
+    from sb3_hjsafe.zoo.template import config_template
+
+    check_env_id(args.env, args.gym_packages)
+    text = config_template(args.env, dict(args.env_kwargs))
+    if args.output is None:
+        print(text, end="")
+    elif Path(args.output).exists():
+        raise FileExistsError(f"{args.output} exists: the config is not written over it (choose another --output)")
+    else:
+        write_text_atomic(Path(args.output), text)
+        print(f"wrote {args.output}")
     return 0
 
 
