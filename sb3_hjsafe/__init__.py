@@ -12,7 +12,7 @@ from sb3_hjsafe.envs import DubinsCarEnv, DubinsPID, register_envs
 from sb3_hjsafe.hj_ddpg import HJDDPG
 from sb3_hjsafe.hj_dqn import HJDQN
 from sb3_hjsafe.shield import SafetyFilter, ShieldedPolicy
-from sb3_hjsafe.wrappers import SafetyShieldVecEnv, SafetyShieldWrapper
+from sb3_hjsafe.wrappers import SafeActionMask, SafetyShieldVecEnv, SafetyShieldWrapper
 
 register_envs()
 
@@ -24,6 +24,7 @@ __all__ = [
     "DubinsCarEnv",
     "DubinsPID",
     "GammaSchedule",
+    "SafeActionMask",
     "SafetyFilter",
     "SafetyShieldVecEnv",
     "SafetyShieldWrapper",

@@ -15,9 +15,10 @@ from typing import Any
 
 import numpy as np
 import torch
+from gymnasium import spaces
 
 from sb3_hjsafe.common.cpu import has_native_bf16
-from sb3_hjsafe.common.utils import check_finite_number, select_keys
+from sb3_hjsafe.common.utils import check_finite_number, observation_batch, select_keys
 from sb3_hjsafe.shield.critic import SafetyCritic, check_fallback, check_safety_critic, gap_scale
 from sb3_hjsafe.shield.decision import decision_batch, decision_result
 from sb3_hjsafe.shield.lookahead import Lookahead
@@ -206,14 +207,46 @@ class SafetyFilter:
             raise ValueError(f"preferences score {scores.shape[1]} actions per observation; the action space has {n_actions}")
         return scores
 
-    def _preferred_actions(self, latents: Any, scores: np.ndarray) -> np.ndarray:
-        """Per row, the best-scored action whose own value passes the switch; the safest where none does."""
+    def admissible_actions(self, observation: Any) -> np.ndarray:
+        """Which discrete actions pass the switch in ``observation`` (a raw observation, or a batch): the mask an
+        agent that chooses only among them reads (sb3-contrib's ``MaskablePPO``,
+        :class:`~sb3_hjsafe.wrappers.action_mask.SafeActionMask`).
+
+        An action passes where its own value (gap-rescaled as the switch compares it) is at least ``tau``; where
+        none does, the critic's safest action alone: the actions ``fallback="preferred"`` ranks. Critic mode, an
+        HJDQN critic.
+
+        :return: booleans of shape ``(n_actions,)`` for one observation, ``(B, n_actions)`` for a batch.
+        """
+        critic = self.safety_model
+        if not isinstance(critic.action_space, spaces.Discrete) or not hasattr(critic, "latent_q_values"):
+            raise ValueError(
+                f"admissible actions are discrete actions with a value each: they need an HJDQN critic, got "
+                f"{type(critic).__name__} with {critic.action_space}"
+            )
+        if self.mode != "critic":
+            raise ValueError(f"admissible actions are those of mode='critic' (each action's value); got mode={self.mode!r}")
+        observation = select_keys(observation, self.critic_keys, "the critic")
+        batch, vectorized = observation_batch(observation, self.safety_model.observation_space)
+        with torch.no_grad(), self._encoder_autocast():
+            latents = self.safety_model.encode_batch(batch)
+        admissible, _ = self._admissible(latents)
+        return admissible if vectorized else admissible[0]
+
+    def _admissible(self, latents: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Per row, which actions' values pass the switch (the safest one alone where none does), and the values."""
         q = self.safety_model.latent_q_values(latents).cpu().numpy()  # type: ignore[attr-defined]
         best = q.max(axis=1, keepdims=True)
         values = q if self.gap_scale is None else best + self.gap_scale * (q - best)
         admissible = values >= self.tau
-        chosen = np.where(admissible, scores, -np.inf).argmax(axis=1)
-        return np.where(admissible.any(axis=1), chosen, q.argmax(axis=1))
+        none = ~admissible.any(axis=1)
+        admissible[none, q[none].argmax(axis=1)] = True
+        return admissible, q
+
+    def _preferred_actions(self, latents: Any, scores: np.ndarray) -> np.ndarray:
+        """Per row, the best-scored action whose own value passes the switch; the safest where none does."""
+        admissible, _ = self._admissible(latents)
+        return np.where(admissible, scores, -np.inf).argmax(axis=1)
 
     def _torch_decision(
         self, batch: Any, nominal: np.ndarray, episode_start: np.ndarray | None, scores: np.ndarray | None = None

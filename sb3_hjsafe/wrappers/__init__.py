@@ -1,8 +1,10 @@
-"""Gymnasium and VecEnv wrappers: the shield around an environment, a frame history in one image, and encode-once
+"""Gymnasium and VecEnv wrappers: the shield around an environment, the critic's action mask (MaskablePPO), a frame
+history in one image, and encode-once
 latents (:class:`sb3_hjsafe.wrappers.latent.LatentVecEnv`, imported from its module: it loads the backbones)."""
 
 from sb3_hjsafe.shield.policy import ShieldedPolicy
+from sb3_hjsafe.wrappers.action_mask import SafeActionMask
 from sb3_hjsafe.wrappers.history import GreyscaleHistory
 from sb3_hjsafe.wrappers.shield import SafetyShieldVecEnv, SafetyShieldWrapper
 
-__all__ = ["GreyscaleHistory", "SafetyShieldVecEnv", "SafetyShieldWrapper", "ShieldedPolicy"]
+__all__ = ["GreyscaleHistory", "SafeActionMask", "SafetyShieldVecEnv", "SafetyShieldWrapper", "ShieldedPolicy"]
