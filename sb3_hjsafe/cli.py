@@ -16,6 +16,7 @@ from typing import Any
 import yaml
 
 from sb3_hjsafe.cli_errors import DEBUG_VARIABLE, debug_requested, describe
+from sb3_hjsafe.eval.protocol import STARTS, TEST_EPISODES, TEST_SEED, VALIDATION_EPISODES, VALIDATION_SEED
 
 #: the algorithms a saved nominal agent may come from: Stable-Baselines3's and sb3-contrib's (installed with rl-zoo3)
 NOMINAL_ALGOS = {
@@ -136,7 +137,27 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--tau", type=_tau, default=0.0, help="switching margin, or 'auto': chosen on validation episodes (--validation-seed)"
     )
-    ev.add_argument("--validation-seed", type=int, default=20_000, help="first seed of the 20 episodes that choose tau")
+    ev.add_argument(
+        "--protocol",
+        default=None,
+        metavar="FILE",
+        help="the evaluation protocol as a YAML file (zoo_configs/protocols/): seeds, counts, starts, the tau choice, "
+        "the nominal's mode, the info keys; its options may then not be given here too. The results file records "
+        "the file and its SHA-256",
+    )
+    ev.add_argument(
+        "--rule",
+        default=None,
+        metavar="FILE",
+        help="the shield rule as a YAML file (zoo_configs/rules/): tau, mode, fallback, rescale_gaps, world model, keys",
+    )
+    ev.add_argument("--validation-seed", type=int, default=VALIDATION_SEED, help="first seed of the episodes that choose tau")
+    ev.add_argument(
+        "--validation-episodes",
+        type=int,
+        default=VALIDATION_EPISODES,
+        help=f"episodes that choose tau (default: {VALIDATION_EPISODES})",
+    )
     ev.add_argument(
         "--validation-side-by-side",
         type=int,
@@ -186,8 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="undo the widened gaps of a critic trained with advantage learning before the switch (critic mode)",
     )
-    ev.add_argument("--episodes", type=int, default=50)
-    ev.add_argument("--seed", type=int, default=10_000)
+    ev.add_argument("--episodes", type=int, default=TEST_EPISODES, help=f"test episodes (default: {TEST_EPISODES})")
+    ev.add_argument("--seed", type=int, default=TEST_SEED, help=f"first test seed (default: {TEST_SEED})")
     ev.add_argument(
         "--starts",
         choices=STARTS,
@@ -260,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     sh.add_argument("--nominal-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the agent")
     sh.add_argument("--critic-keys", nargs="+", default=None, metavar="KEY", help="Dict observation keys of the critic")
     sh.add_argument("--episodes", type=int, default=3, help="episodes to record (default: 3)")
-    sh.add_argument("--seed", type=int, default=10_000, help="first episode's seed (default: evaluate's first one)")
+    sh.add_argument("--seed", type=int, default=TEST_SEED, help="first episode's seed (default: evaluate's first one)")
     sh.add_argument("--max-steps", type=int, default=500)
     sh.add_argument("--fps", type=int, default=20, help="frame rate of the video (default: 20)")
     sh.add_argument("--video", required=True, help="the video to write: .mp4 (imageio-ffmpeg) or .gif (imageio)")
@@ -501,25 +522,23 @@ def _evaluate(args: argparse.Namespace) -> int:
     from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
     from sb3_hjsafe.envs import check_env_id, is_package_env
-    from sb3_hjsafe.eval.closed_loop import (
-        TAU_CANDIDATES,
-        compare_with_and_without_shield,
-        markdown_table,
-        select_critic,
-    )
-    from sb3_hjsafe.eval.nominal_mode import acting, parse_nominal_mode
+    from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, markdown_table, select_critic
+    from sb3_hjsafe.eval.from_args import protocol_and_rule
+    from sb3_hjsafe.eval.nominal_mode import acting
+    from sb3_hjsafe.eval.protocol import provenance
     from sb3_hjsafe.zoo.run import run_critics, trained_observation_options
 
+    protocol, rule = protocol_and_rule(args)  # both checked before anything is loaded or run
+    _check_side_by_side(args, rule.tau)
     check_env_id(args.env, args.gym_packages)
-    starts = _starts(args.starts, args.env)
+    starts = _starts(protocol.starts, args.env)
     model = load_safety_model(args.model, device="cpu")
     world_model = None
-    if args.world_model is not None:
+    if rule.world_model is not None:
         from sb3_hjsafe.world_model import LatentWorldModel
 
-        world_model = LatentWorldModel.load(args.world_model).eval()
-    nominal_mode = parse_nominal_mode(args.nominal_mode)
-    make_nominal = acting(_make_nominal(args), nominal_mode, seed=args.seed)
+        world_model = LatentWorldModel.load(rule.world_model).eval()
+    make_nominal = acting(_make_nominal(args), protocol.nominal_mode, seed=protocol.test_seed)
 
     # The package's environments run through failures for evaluation; another package's env keeps its own options.
     defaults = {"terminate_on_failure": False} if is_package_env(args.env) else {}
@@ -544,69 +563,57 @@ def _evaluate(args: argparse.Namespace) -> int:
             return RecoverableStarts(ordinary_env(), truth)
 
     keys = {
-        "failure_key": args.failure_key,
-        "success_key": args.success_key,
-        "nominal_keys": _keys(args.nominal_keys),
-        "critic_keys": _keys(args.critic_keys),
+        "failure_key": protocol.failure_key,
+        "success_key": protocol.success_key,
+        **{name: value for name, value in rule.filter_options().items() if name.endswith("_keys")},
     }
-
+    options = {name: value for name, value in rule.filter_options().items() if not name.endswith("_keys")}
     validation: list[dict[str, Any]] = []
-    _check_tau_options(args)
     critic_name = None
-    if args.tau != "auto":
-        tau = float(args.tau)
+    if rule.tau != "auto":
+        tau = float(rule.tau)
     else:
-        if args.validation_seed < args.seed + args.episodes and args.seed < args.validation_seed + 20:
-            raise ValueError(
-                f"the validation seeds {args.validation_seed}..{args.validation_seed + 19} overlap the test seeds "
-                f"{args.seed}..{args.seed + args.episodes - 1}: tau must not be chosen on test episodes"
-            )
-        critics = run_critics(args.model) if args.checkpoints else {"final": model}
+        critics = run_critics(args.model) if protocol.checkpoints else {"final": model}
         critic_name, tau, validation = select_critic(
             make_env,
             make_nominal,
             critics,
-            candidates=args.tau_candidates or TAU_CANDIDATES,
-            seed=args.validation_seed,
-            max_steps=args.max_steps,
-            mode=args.mode,
+            candidates=protocol.tau_candidates,
+            n_episodes=protocol.validation_episodes,
+            seed=protocol.validation_seed,
+            max_steps=protocol.max_steps,
             world_model=world_model,
-            success_tolerance=args.tau_tolerance,
-            criterion=args.tau_criterion,
-            rescale_gaps=args.rescale_gaps,
-            fallback=args.fallback or "safest",
+            success_tolerance=protocol.tau_tolerance,
+            criterion=protocol.tau_criterion,
             side_by_side=args.validation_side_by_side,
+            **options,
             **keys,
         )
         model = critics[critic_name]
-        for warning in _low_nominal_warnings(validation, args.tau_tolerance):
+        for warning in _low_nominal_warnings(validation, protocol.tau_tolerance):
             print(f"warning: {warning}", file=sys.stderr)
     report = compare_with_and_without_shield(
         make_env,
         make_nominal,
         model,
         tau=tau,
-        mode=args.mode,
-        n_episodes=args.episodes,
-        seed=args.seed,
-        max_steps=args.max_steps,
+        n_episodes=protocol.test_episodes,
+        seed=protocol.test_seed,
+        max_steps=protocol.max_steps,
         world_model=world_model,
-        rescale_gaps=args.rescale_gaps,
-        fallback=args.fallback or "safest",
+        **options,
         **keys,
     )
     report["tau_validation"] = validation
     if args.validation_side_by_side != 1:
         report["validation_side_by_side"] = args.validation_side_by_side
-    if args.checkpoints:
+    if protocol.checkpoints:
         report["critic"] = critic_name
     report["starts"] = starts
-    report["nominal_mode"] = str(nominal_mode)
+    report["nominal_mode"] = protocol.nominal_mode
+    report.update(provenance(protocol, rule, {"protocol": args.protocol, "rule": args.rule}))
     output = Path(args.output) if args.output else Path(args.model).parent
-    name = "evaluation" if args.mode == "critic" else f"evaluation_{args.mode}"
-    name += ("_rescaled" if args.rescale_gaps else "") + ("_preferred" if args.fallback == "preferred" else "")
-    name += "_checkpoints" if args.checkpoints else ""
-    name += "" if nominal_mode.kind == "deterministic" else "_" + str(nominal_mode).replace(":", "")
+    name = rule.output_name(protocol)
     write_json_atomic(output / f"{name}.json", report)
     table = markdown_table(report)
     write_text_atomic(output / f"{name}.md", table)
@@ -614,23 +621,13 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_tau_options(args: argparse.Namespace) -> None:
-    """``evaluate``'s options of the tau choice: refused before anything is loaded or run where they do not apply."""
-    from sb3_hjsafe.eval.closed_loop import TAU_CRITERIA
-
-    if args.tau_criterion not in TAU_CRITERIA:
-        raise ValueError(f"--tau-criterion {args.tau_criterion!r} is not one of {list(TAU_CRITERIA)}")
-    if args.tau != "auto" and (args.tau_criterion != "auto" or args.tau_tolerance != 0.9):
-        raise ValueError(f"--tau-criterion and --tau-tolerance need --tau auto (got --tau {args.tau}): they choose tau")
-    if args.tau_candidates is not None and args.tau != "auto":
-        raise ValueError(f"--tau-candidates needs --tau auto (got --tau {args.tau}): they are the values it chooses from")
+def _check_side_by_side(args: argparse.Namespace, tau: float | str) -> None:
+    """``--validation-side-by-side``: how the validation episodes run, so only where there are some."""
     if args.validation_side_by_side < 1:
         got = args.validation_side_by_side
         raise ValueError(f"--validation-side-by-side must be a number of episodes, at least 1; got {got}")
-    if args.validation_side_by_side != 1 and args.tau != "auto":
-        raise ValueError(f"--validation-side-by-side needs --tau auto (got --tau {args.tau}): it runs the validation episodes")
-    if args.checkpoints and args.tau != "auto":
-        raise ValueError(f"--checkpoints needs --tau auto (got --tau {args.tau}): the critic is chosen with tau")
+    if args.validation_side_by_side != 1 and tau != "auto":
+        raise ValueError(f"--validation-side-by-side needs --tau auto (got --tau {tau}): it runs the validation episodes")
 
 
 def _low_nominal_warnings(validation: list[dict[str, Any]], tolerance: float) -> list[str]:
@@ -646,10 +643,6 @@ def _low_nominal_warnings(validation: list[dict[str, Any]], tolerance: float) ->
                 "nominal: its mode, --nominal-mode sampled for a stochastic agent, or --tau-criterion)"
             )
     return warnings
-
-
-#: the start sets of ``evaluate --starts``
-STARTS = ("auto", "all", "recoverable")
 
 
 def _starts(starts: str, env_id: str) -> str:

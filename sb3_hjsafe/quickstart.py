@@ -37,13 +37,13 @@ from sb3_hjsafe.eval.closed_loop import (
     run_episodes,
     select_tau,
 )
+from sb3_hjsafe.eval.protocol import TEST_SEED, VALIDATION_EPISODES, VALIDATION_SEED
 from sb3_hjsafe.eval.starts import RecoverableStarts
 from sb3_hjsafe.wrappers import ShieldedPolicy
 from sb3_hjsafe.zoo.config import config_path, load_hyperparameters
 from sb3_hjsafe.zoo.run import train
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
-TEST_SEED, VALIDATION_SEED, VALIDATION_EPISODES = 10_000, 20_000, 20
 #: ``select_tau`` keeps the candidates whose success rate is at least this share of the PID's
 SUCCESS_TOLERANCE = 0.95
 #: the oracle shield switches one grid step (6 / 120) before the solved boundary: the solved values are

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -22,6 +22,14 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm.auto import tqdm
 
 from sb3_hjsafe.common.utils import check_finite_number
+from sb3_hjsafe.eval.protocol import (
+    CRITERIA,
+    CRITERION_NAMES,
+    TAU_CANDIDATES,
+    VALIDATION_EPISODES,
+    VALIDATION_SEED,
+    resolve_criterion,
+)
 from sb3_hjsafe.shield import KeyedPolicy, NominalPolicy, SafetyFilter, ShieldedPolicy
 from sb3_hjsafe.shield.critic import check_fallback, gap_scale
 
@@ -39,6 +47,8 @@ class EpisodeResult:
     episode_return: float = 0.0
     #: the steps that reported success (goals reached, where a task has several per episode)
     successes: int = 0
+    #: the sums over the episode's steps of the ``info`` values asked for (``info_means`` of :func:`run_episodes`)
+    info_sums: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -53,6 +63,8 @@ class EvaluationSummary:
     mean_return: float = 0.0
     #: successes reported per episode (``success_rate`` counts episodes with at least one)
     successes_per_episode: float = 0.0
+    #: the per-step means, over every step of every episode, of the ``info`` values asked for (``speed``)
+    info_means: dict[str, float] = field(default_factory=dict)
 
     @classmethod
     def of(cls, episodes: list[EpisodeResult]) -> EvaluationSummary:
@@ -70,6 +82,7 @@ class EvaluationSummary:
             mean_episode_length=mean([e.steps for e in episodes]),
             mean_return=mean([e.episode_return for e in episodes]),
             successes_per_episode=mean([e.successes for e in episodes]),
+            info_means={key: sum(e.info_sums[key] for e in episodes) / max(steps, 1) for key in episodes[0].info_sums},
         )
 
 
@@ -83,6 +96,7 @@ def run_episodes(
     desc: str = "evaluating",
     progress_bar: bool = True,
     success_key: str | None = "success",
+    info_means: Sequence[str] = (),
 ) -> list[EpisodeResult]:
     """Roll ``policy`` out in ``env`` for ``n_episodes`` episodes from seeds ``seed, seed + 1, ...``.
 
@@ -96,13 +110,15 @@ def run_episodes(
     :param progress_bar: show a progress bar.
     :param success_key: the ``info`` key that flags task success; ``None``, or an environment that never
         reports it, gives ``success=None``.
+    :param info_means: ``info`` keys whose values are summed over each episode's steps (``info_sums``; the
+        summary's ``info_means`` are their per-step means): highway-env's ``"speed"``.
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be at least 1, got {n_episodes}")
     bar = tqdm(total=n_episodes, desc=desc, disable=not progress_bar, leave=False)
     results = []
     for index in range(n_episodes):
-        results += _run_slots([env], policy, [seed + index], max_steps, failure_key, success_key, batched=False)
+        results += _run_slots([env], policy, [seed + index], max_steps, failure_key, success_key, False, info_means)
         bar.update(1)
     bar.close()
     return results
@@ -118,6 +134,7 @@ def run_episodes_side_by_side(
     desc: str = "evaluating",
     progress_bar: bool = True,
     success_key: str | None = "success",
+    info_means: Sequence[str] = (),
 ) -> list[EpisodeResult]:
     """:func:`run_episodes` with ``len(envs)`` episodes at a time, the policy deciding for all of them in one batch.
 
@@ -143,7 +160,7 @@ def run_episodes_side_by_side(
         raise ValueError("envs must hold at least one environment")
     seeds = [seed + index for index in range(n_episodes)]
     with tqdm(total=n_episodes, desc=desc, disable=not progress_bar, leave=False) as bar:
-        return _run_slots(envs, policy, seeds, max_steps, failure_key, success_key, batched=True, bar=bar)
+        return _run_slots(envs, policy, seeds, max_steps, failure_key, success_key, True, info_means, bar)
 
 
 @dataclass
@@ -158,11 +175,12 @@ class _Episode:
     decision_seconds: float = 0.0
     episode_return: float = 0.0
     successes: int = 0
+    info_sums: dict[str, float] = field(default_factory=dict)
 
     def result(self) -> EpisodeResult:
         return EpisodeResult(
             self.seed, self.steps, self.violations, self.success, self.interventions, self.decision_seconds,
-            self.episode_return, self.successes,
+            self.episode_return, self.successes, self.info_sums,
         )  # fmt: skip
 
 
@@ -174,6 +192,7 @@ def _run_slots(
     failure_key: str,
     success_key: str | None,
     batched: bool,
+    info_means: Sequence[str] = (),
     bar: Any = None,
 ) -> list[EpisodeResult]:
     """The episodes of ``seeds``, in order, run in ``envs`` in lockstep, each env starting the next seed when its
@@ -189,7 +208,10 @@ def _run_slots(
         index = queue.pop()
         observations[slot], info = envs[slot].reset(seed=seeds[index])
         success = _succeeded(info, success_key)
-        episodes[index] = _Episode(seeds[index], _failed(info, failure_key, "reset"), success, successes=int(bool(success)))
+        episodes[index] = _Episode(
+            seeds[index], _failed(info, failure_key, "reset"), success, successes=int(bool(success)),
+            info_sums=dict.fromkeys(info_means, 0.0),
+        )  # fmt: skip
         slots[slot], episode_start[slot] = index, True
 
     for slot in range(min(len(envs), len(seeds))):
@@ -216,6 +238,8 @@ def _run_slots(
             observations[slot], reward, terminated, truncated, info = envs[slot].step(actions[slot])
             episode.episode_return += float(reward)
             episode.violations += _failed(info, failure_key, f"step {episode.steps}")
+            for key in info_means:
+                episode.info_sums[key] += _info_number(info, key, episode.steps)
             reported = _succeeded(info, success_key)
             if reported is not None:  # an episode succeeds once any of its steps does (CarGoal: each goal reached)
                 episode.success = bool(episode.success) or reported
@@ -243,6 +267,12 @@ def _failed(info: dict[str, Any], key: str, when: str) -> int:
             "a failure (failure_key=..., e.g. 'crashed' for highway-env), or wrap the env so that it reports one"
         )
     return int(bool(info[key]))
+
+
+def _info_number(info: dict[str, Any], key: str, step: int) -> float:
+    if key not in info:
+        raise ValueError(f"the environment reports no info[{key!r}] at step {step} (its keys: {sorted(info)})")
+    return float(info[key])
 
 
 def _succeeded(info: dict[str, Any], key: str | None) -> bool | None:
@@ -319,10 +349,8 @@ def format_rate(rate: float | None) -> str:
     return "n/a" if rate is None else f"{rate:.2f}"
 
 
-#: what :func:`select_tau` keeps of the nominal policy's performance
-TAU_CRITERIA = ("auto", "success_rate", "successes", "return")
-#: the switching margins :func:`select_tau` tries by default, in the units of the true Dubins margin
-TAU_CANDIDATES = (0.0, 0.05, 0.1, 0.2, 0.3)
+#: what :func:`select_tau` keeps of the nominal policy's performance (the registry: ``protocol.CRITERIA``)
+TAU_CRITERIA = CRITERION_NAMES
 
 
 def select_tau(
@@ -330,8 +358,8 @@ def select_tau(
     make_nominal: Callable[[gym.Env], NominalPolicy],
     safety: Any,
     candidates: Sequence[float] = TAU_CANDIDATES,
-    n_episodes: int = 20,
-    seed: int = 20_000,
+    n_episodes: int = VALIDATION_EPISODES,
+    seed: int = VALIDATION_SEED,
     max_steps: int = 500,
     success_tolerance: float = 0.9,
     mode: str = "critic",
@@ -352,8 +380,10 @@ def select_tau(
     nominal policy's performance; ties go to the smaller (less intrusive) ``tau``. ``criterion`` says what is
     kept: ``"success_rate"``; ``"successes"`` (successes per episode: goals reached, where a task has several);
     ``"return"`` (the mean return: the progress of a task without success, as a shield that stops the car is not
-    safe, it is useless; this assumes the return is positive); ``"auto"``: the success rate where the environment
-    reports success, else the return. When no candidate is admissible, the smallest ``tau`` is chosen.
+    safe, it is useless; this assumes the return is positive); ``"speed"`` (the mean of ``info["speed"]`` over
+    every step: highway-env's; the registry of criteria is :data:`sb3_hjsafe.eval.protocol.CRITERIA`); ``"auto"``:
+    the success rate where the environment reports success, else the return. When no candidate is admissible, the
+    smallest ``tau`` is chosen.
     ``nominal_keys`` / ``critic_keys`` are the parts of Dict observations each reads (:class:`ShieldedPolicy`);
     ``rescale_gaps`` and ``fallback`` are the filter's (:class:`~sb3_hjsafe.shield.SafetyFilter`);
     ``side_by_side`` runs that many validation episodes at a time, in environments of their own, with one batched
@@ -394,8 +424,8 @@ def select_critic(
     make_nominal: Callable[[gym.Env], NominalPolicy],
     critics: Mapping[str, Any],
     candidates: Sequence[float] = TAU_CANDIDATES,
-    n_episodes: int = 20,
-    seed: int = 20_000,
+    n_episodes: int = VALIDATION_EPISODES,
+    seed: int = VALIDATION_SEED,
     max_steps: int = 500,
     success_tolerance: float = 0.9,
     mode: str = "critic",
@@ -431,6 +461,7 @@ def select_critic(
         raise ValueError("candidates must hold at least one tau")
     if criterion not in TAU_CRITERIA:
         raise ValueError(f"criterion must be one of {TAU_CRITERIA}, got {criterion!r}")
+    info_keys = [CRITERIA[criterion].info_mean] if criterion in CRITERIA and CRITERIA[criterion].info_mean else []
     if isinstance(side_by_side, bool) or not isinstance(side_by_side, int) or side_by_side < 1:
         raise ValueError(f"side_by_side must be a whole number of episodes, at least 1; got {side_by_side!r}")
     candidates = [check_finite_number("a tau candidate", tau) for tau in candidates]  # before any episode runs
@@ -443,12 +474,8 @@ def select_critic(
     env: Any = make_env() if side_by_side == 1 else DummyVecEnv([make_env] * min(side_by_side, n_episodes))
 
     def summary(policy: NominalPolicy, desc: str) -> EvaluationSummary:
-        if side_by_side == 1:
-            episodes = run_episodes(env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key)
-        else:
-            episodes = run_episodes_side_by_side(
-                env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key
-            )
+        run = run_episodes if side_by_side == 1 else run_episodes_side_by_side
+        episodes = run(env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key, info_keys)
         return EvaluationSummary.of(episodes)
 
     nominal = summary(KeyedPolicy(make_nominal(env), nominal_keys), "validation: nominal")
@@ -462,18 +489,19 @@ def select_critic(
             rows.append({"critic": name, "tau": tau, **asdict(summary(policy, desc))})
     env.close()
 
-    reference = asdict(nominal)
-    field = {"success_rate": "success_rate", "successes": "successes_per_episode", "return": "mean_return"}.get(
-        criterion, "success_rate" if nominal.success_rate is not None else "mean_return"
-    )
-    if reference[field] is None:
+    kept = resolve_criterion(criterion, nominal.success_rate is not None)
+
+    def value(summary: dict[str, Any]) -> float | None:
+        found = summary[kept.summary_field]
+        return found[kept.info_mean] if kept.info_mean else found
+
+    reference = value(asdict(nominal))
+    if reference is None:
         raise ValueError(f"criterion={criterion!r} needs a success signal: the environment reports no info[{success_key!r}]")
-
-    def keeps_performance(row: dict[str, Any]) -> bool:
-        return row[field] is not None and bool(row[field] >= success_tolerance * reference[field])
-
     for row in rows:  # what each row was judged against, kept with it
-        row["admissible"], row[f"nominal_{field}"] = keeps_performance(row), reference[field]
+        own = value(row)
+        row["admissible"] = own is not None and bool(own >= success_tolerance * reference)
+        row[f"nominal_{kept.info_mean or kept.summary_field}"] = reference
     order = {name: index for index, name in enumerate(critics)}
     admissible = [row for row in rows if row["admissible"]]
     if admissible:

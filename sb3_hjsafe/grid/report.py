@@ -29,6 +29,7 @@ import numpy as np
 
 from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
 from sb3_hjsafe.eval.closed_loop import format_rate
+from sb3_hjsafe.eval.protocol import TEST_SEED
 
 EVALUATION_FILES = {"critic": "evaluation.json", "lookahead": "evaluation_lookahead.json"}
 
@@ -214,7 +215,7 @@ def saliency_report(
     critics: list[tuple[dict[str, Any], Any]],
     env_id: str,
     path: Path,
-    seed: int = 10_000,
+    seed: int = TEST_SEED,
     echo: Callable[[str], None] = print,
 ) -> Path | None:
     """Occlusion saliency of each first-seed critic on the same frames (the first evaluation seeds' starts).

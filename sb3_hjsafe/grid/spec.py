@@ -41,6 +41,9 @@ CLASSIFIER_FIELDS = {"config", "hyperparams"}
 WORLD_MODEL_FIELDS = {"config"}
 DATASET_FIELDS = {"episodes", "controller", "controller_algo", "noise", "seed", "max_episode_steps", "env_kwargs"}
 EVALUATE_FIELDS = {
+    "protocol",
+    "rule",
+    "validation_episodes",
     "episodes",
     "seed",
     "tau",
