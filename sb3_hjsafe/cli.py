@@ -522,10 +522,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
     from sb3_hjsafe.envs import check_env_id, is_package_env
-    from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, markdown_table, select_critic
+    from sb3_hjsafe.eval.closed_loop import markdown_table
     from sb3_hjsafe.eval.from_args import protocol_and_rule
-    from sb3_hjsafe.eval.nominal_mode import acting
-    from sb3_hjsafe.eval.protocol import provenance
+    from sb3_hjsafe.eval.under_protocol import evaluate_under
     from sb3_hjsafe.zoo.run import run_critics, trained_observation_options
 
     protocol, rule = protocol_and_rule(args)  # both checked before anything is loaded or run
@@ -538,7 +537,6 @@ def _evaluate(args: argparse.Namespace) -> int:
         from sb3_hjsafe.world_model import LatentWorldModel
 
         world_model = LatentWorldModel.load(rule.world_model).eval()
-    make_nominal = acting(_make_nominal(args), protocol.nominal_mode, seed=protocol.test_seed)
 
     # The package's environments run through failures for evaluation; another package's env keeps its own options.
     defaults = {"terminate_on_failure": False} if is_package_env(args.env) else {}
@@ -562,56 +560,14 @@ def _evaluate(args: argparse.Namespace) -> int:
         def make_env() -> gym.Env:
             return RecoverableStarts(ordinary_env(), truth)
 
-    keys = {
-        "failure_key": protocol.failure_key,
-        "success_key": protocol.success_key,
-        **{name: value for name, value in rule.filter_options().items() if name.endswith("_keys")},
-    }
-    options = {name: value for name, value in rule.filter_options().items() if not name.endswith("_keys")}
-    validation: list[dict[str, Any]] = []
-    critic_name = None
-    if rule.tau != "auto":
-        tau = float(rule.tau)
-    else:
-        critics = run_critics(args.model) if protocol.checkpoints else {"final": model}
-        critic_name, tau, validation = select_critic(
-            make_env,
-            make_nominal,
-            critics,
-            candidates=protocol.tau_candidates,
-            n_episodes=protocol.validation_episodes,
-            seed=protocol.validation_seed,
-            max_steps=protocol.max_steps,
-            world_model=world_model,
-            success_tolerance=protocol.tau_tolerance,
-            criterion=protocol.tau_criterion,
-            side_by_side=args.validation_side_by_side,
-            **options,
-            **keys,
-        )
-        model = critics[critic_name]
-        for warning in _low_nominal_warnings(validation, protocol.tau_tolerance):
-            print(f"warning: {warning}", file=sys.stderr)
-    report = compare_with_and_without_shield(
-        make_env,
-        make_nominal,
-        model,
-        tau=tau,
-        n_episodes=protocol.test_episodes,
-        seed=protocol.test_seed,
-        max_steps=protocol.max_steps,
-        world_model=world_model,
-        **options,
-        **keys,
+    critics = run_critics(args.model) if protocol.checkpoints else {"final": model}
+    files = {"protocol": args.protocol, "rule": args.rule}
+    report = evaluate_under(
+        protocol, rule, make_env, _make_nominal(args), critics, world_model, files, args.validation_side_by_side
     )
-    report["tau_validation"] = validation
-    if args.validation_side_by_side != 1:
-        report["validation_side_by_side"] = args.validation_side_by_side
-    if protocol.checkpoints:
-        report["critic"] = critic_name
+    for warning in _low_nominal_warnings(report["tau_validation"], protocol.tau_tolerance):
+        print(f"warning: {warning}", file=sys.stderr)
     report["starts"] = starts
-    report["nominal_mode"] = protocol.nominal_mode
-    report.update(provenance(protocol, rule, {"protocol": args.protocol, "rule": args.rule}))
     output = Path(args.output) if args.output else Path(args.model).parent
     name = rule.output_name(protocol)
     write_json_atomic(output / f"{name}.json", report)

@@ -296,6 +296,7 @@ def compare_with_and_without_shield(
     critic_keys: str | Sequence[str] | None = None,
     rescale_gaps: bool = False,
     fallback: str = "safest",
+    info_means: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Evaluate the nominal policy alone and shielded, on the same seeds; returns summaries and per-episode rows.
 
@@ -303,7 +304,8 @@ def compare_with_and_without_shield(
     the ``info`` keys of :func:`run_episodes`; ``nominal_keys`` / ``critic_keys`` the parts of Dict observations
     the nominal policy and the critic read (a kinematics agent, an image critic); ``rescale_gaps`` undoes an
     advantage-learning critic's widened gaps before the switch, ``fallback`` says what replaces a rejected action
-    (:class:`~sb3_hjsafe.shield.SafetyFilter`).
+    (:class:`~sb3_hjsafe.shield.SafetyFilter`); ``info_means`` are ``info`` keys whose per-step means the summaries
+    report (:func:`run_episodes`).
     """
     report: dict[str, Any] = {"tau": tau, "mode": mode, "seed": seed, "max_steps": max_steps, "failure_key": failure_key}
     if rescale_gaps:  # part of the rule tau was compared by (a bundle checks it); absent where it is off
@@ -319,7 +321,7 @@ def compare_with_and_without_shield(
             else KeyedPolicy(nominal, nominal_keys)
         )
         episodes = run_episodes(
-            env, policy, n_episodes, seed, max_steps, failure_key, name, progress_bar, success_key=success_key
+            env, policy, n_episodes, seed, max_steps, failure_key, name, progress_bar, success_key, info_means
         )
         env.close()
         report[name] = asdict(EvaluationSummary.of(episodes))
