@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 import warnings
@@ -37,15 +38,15 @@ from sb3_hjsafe.eval.closed_loop import (
     run_episodes,
     select_tau,
 )
-from sb3_hjsafe.eval.protocol import TEST_SEED, VALIDATION_EPISODES, VALIDATION_SEED
+from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule, provenance
 from sb3_hjsafe.eval.starts import RecoverableStarts
 from sb3_hjsafe.wrappers import ShieldedPolicy
-from sb3_hjsafe.zoo.config import config_path, load_hyperparameters
+from sb3_hjsafe.zoo.config import config_path, find_config, load_hyperparameters
 from sb3_hjsafe.zoo.run import train
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
-#: ``select_tau`` keeps the candidates whose success rate is at least this share of the PID's
-SUCCESS_TOLERANCE = 0.95
+#: the evaluation protocol (seeds, counts, starts, the tau criterion and its tolerance), shipped as a file
+PROTOCOL_FILE = "zoo_configs/protocols/dubins.yml"
 #: the oracle shield switches one grid step (6 / 120) before the solved boundary: the solved values are
 #: interpolated, and at tau = 0 a few episodes graze a hazard from starts outside the BRS
 ORACLE_TAU = 0.05
@@ -65,8 +66,10 @@ def run_quickstart(
 
     :param output_dir: where everything is written (training resumes from its checkpoints there).
     :param n_timesteps: override the config's training length.
-    :param n_episodes: test episodes, from seeds ``10000, 10001, ...`` (recoverable starts, and ordinary ones).
-    :param tau: the switching margin; ``None`` selects it on 20 validation episodes (seeds ``20000, ...``).
+    :param n_episodes: test episodes, from the protocol's first test seed (:data:`PROTOCOL_FILE`: ``10000, ...``;
+        recoverable starts, and ordinary ones).
+    :param tau: the switching margin; ``None`` selects it on the protocol's validation episodes (20, seeds
+        ``20000, ...``).
     :param seed: training seed.
     :param progress_bar: show progress bars.
     :param threads: torch threads for the run (restored afterwards). One by default, whatever the machine's core
@@ -96,6 +99,7 @@ def _run(
     config: str | Path | None,
 ) -> dict[str, Any]:
     started = time.perf_counter()
+    protocol = dataclasses.replace(EvaluationProtocol.load(PROTOCOL_FILE), test_episodes=n_episodes)
     overrides = training_overrides(config)
     trained = train(
         "hjdqn",
@@ -125,9 +129,12 @@ def _run(
             make_recoverable_env,
             DubinsPID,
             model,
-            n_episodes=VALIDATION_EPISODES,
-            seed=VALIDATION_SEED,
-            success_tolerance=SUCCESS_TOLERANCE,
+            candidates=protocol.tau_candidates,
+            n_episodes=protocol.validation_episodes,
+            seed=protocol.validation_seed,
+            max_steps=protocol.max_steps,
+            success_tolerance=protocol.tau_tolerance,
+            criterion=protocol.tau_criterion,
             progress_bar=progress_bar,
         )
     compare = functools.partial(
@@ -136,7 +143,8 @@ def _run(
         safety=model,
         tau=tau,
         n_episodes=n_episodes,
-        seed=TEST_SEED,
+        seed=protocol.test_seed,
+        max_steps=protocol.max_steps,
         progress_bar=progress_bar,
     )
     recoverable, report = compare(make_recoverable_env), compare(make_eval_env)
@@ -155,17 +163,19 @@ def _run(
         "recoverable": {
             "shielded": _summary(recoverable["shielded"]),
             "unshielded": _summary(recoverable["unshielded"]),
-            "oracle": _summary(_oracle(truth, make_recoverable_env, n_episodes, progress_bar)),
+            "oracle": _summary(_oracle(truth, make_recoverable_env, protocol, progress_bar)),
         },
         # the environment's ordinary starts (4 of the 50 test starts lie inside the true BRS)
         "shielded": report["shielded"],
         "unshielded": report["unshielded"],
         "recoverable_starts": _recoverable_subset(report, truth, make_eval_env),
-        "oracle": _oracle(truth, make_eval_env, n_episodes, progress_bar),
+        "oracle": _oracle(truth, make_eval_env, protocol, progress_bar),
         "tau": tau,
         "tau_validation": validation,
         "n_episodes": n_episodes,
-        "test_seeds": [TEST_SEED, TEST_SEED + n_episodes - 1],
+        "test_seeds": [protocol.test_seeds[0], protocol.test_seeds[-1]],
+        "validation_seeds": [protocol.validation_seeds[0], protocol.validation_seeds[-1]],
+        **provenance(protocol, ShieldRule(tau="auto" if tau is None else tau), {"protocol": find_config(PROTOCOL_FILE)}),
         "train_seconds": round(train_seconds, 1),
     }
     episodes = {
@@ -218,11 +228,14 @@ def _recoverable_subset(report: dict[str, Any], truth: DubinsBRS, make_env: Any)
     return summary
 
 
-def _oracle(truth: DubinsBRS, make_env: Any, n_episodes: int, progress_bar: bool) -> dict[str, Any]:
+def _oracle(truth: DubinsBRS, make_env: Any, protocol: EvaluationProtocol, progress_bar: bool) -> dict[str, Any]:
     """The test episodes shielded by the true BRS value (privileged state): the ceiling of any filter."""
     env = make_env()
     policy = ShieldedPolicy(DubinsPID(env), GroundTruthCritic(env, truth), tau=ORACLE_TAU)
-    episodes = run_episodes(env, policy, n_episodes, TEST_SEED, desc="oracle shield", progress_bar=progress_bar)
+    episodes = run_episodes(
+        env, policy, protocol.test_episodes, protocol.test_seed, protocol.max_steps, desc="oracle shield",
+        progress_bar=progress_bar,
+    )  # fmt: skip
     env.close()
     return asdict(EvaluationSummary.of(episodes))
 
@@ -271,9 +284,9 @@ def _report(results: dict[str, Any]) -> str:
     ]
     if results["tau_validation"]:
         parts.append(
-            f"tau chosen on validation episodes from recoverable starts (seeds {VALIDATION_SEED}-"
-            f"{VALIDATION_SEED + VALIDATION_EPISODES - 1}): the fewest violations at a success rate of at least "
-            f"{SUCCESS_TOLERANCE:.0%} of the PID's.\n\n"
+            f"tau chosen on validation episodes from recoverable starts (seeds {results['validation_seeds'][0]}-"
+            f"{results['validation_seeds'][1]}): the fewest violations at a success rate of at least "
+            f"{results['protocol']['tau_tolerance']:.0%} of the PID's ({PROTOCOL_FILE}).\n\n"
         )
         parts.append("| tau | violations / episode | success rate |\n|---:|---:|---:|\n")
         parts += [

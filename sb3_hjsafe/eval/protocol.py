@@ -250,10 +250,14 @@ def _to_dict(value: Any) -> dict[str, Any]:
 
 
 def _read_yaml(path: str | Path) -> Any:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no file at {path} (shipped: zoo_configs/protocols/, zoo_configs/rules/)")
-    return yaml.safe_load(path.read_text())
+    """A protocol or rule file: the path itself, or the shipped file of that name (``protocols/dubins.yml``)."""
+    from sb3_hjsafe.zoo.config import find_config
+
+    try:
+        found = find_config(path)
+    except FileNotFoundError as error:
+        raise FileNotFoundError(f"{error} (shipped: zoo_configs/protocols/, zoo_configs/rules/)") from error
+    return yaml.safe_load(found.read_text())
 
 
 def _write_yaml(path: str | Path, data: dict[str, Any]) -> Path:
