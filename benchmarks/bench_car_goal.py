@@ -22,12 +22,12 @@ import torch as th
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.common import interleaved, random_steps_seconds, save, save_figure, step_rates
 from sb3_hjsafe.eval.closed_loop import EvaluationSummary, run_episodes
+from sb3_hjsafe.eval.protocol import TEST_EPISODES as N_EPISODES
+from sb3_hjsafe.eval.protocol import TEST_SEED
 from sb3_hjsafe.shield.policy import KeyedPolicy
 
 FIGURES = Path(__file__).resolve().parents[1] / "docs" / "figures"
 STEPS = 200
-N_EPISODES = 50
-TEST_SEED = 10_000
 
 
 def seconds_per_round(**kwargs: Any) -> float:

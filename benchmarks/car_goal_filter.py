@@ -33,13 +33,13 @@ from benchmarks.common import SEED_SUFFIX, filter_results, over_seeds, save, sav
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import sha256_file
 from sb3_hjsafe.eval.closed_loop import run_episodes, select_critic
+from sb3_hjsafe.eval.protocol import TEST_EPISODES as N_EPISODES
+from sb3_hjsafe.eval.protocol import VALIDATION_EPISODES as N_VALIDATION
+from sb3_hjsafe.eval.protocol import VALIDATION_SEED
 from sb3_hjsafe.shield import FALLBACKS, KeyedPolicy, ShieldedPolicy
 from sb3_hjsafe.zoo.run import run_critics
 
 ENV_ID = "sb3_hjsafe/BulletCarGoal-v0"
-VALIDATION_SEED = 20_000
-N_VALIDATION = 20
-N_EPISODES = 50
 MAX_STEPS = 300
 #: what a chosen tau keeps: half the agent's goals per episode
 CRITERION, TOLERANCE = "successes", 0.5

@@ -27,15 +27,15 @@ from benchmarks.common import cached_evaluation, save, save_figure, spread
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.envs.highway_follow import ACCELERATION_RANGE, FollowPID
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, select_tau
+from sb3_hjsafe.eval.protocol import TEST_EPISODES as N_EPISODES
+from sb3_hjsafe.eval.protocol import VALIDATION_EPISODES as N_VALIDATION
+from sb3_hjsafe.eval.protocol import VALIDATION_SEED
 from sb3_hjsafe.shield import ShieldedPolicy
 from sb3_hjsafe.zoo.run import trained_observation_options
 
 ENV_ID = "sb3_hjsafe/HighwayFollow-v0"
 #: the switching margins tried, in metres of margin
 TAU_CANDIDATES = (0.0, 1.0, 2.0, 4.0, 6.0, 8.0)
-VALIDATION_SEED = 20_000
-N_VALIDATION = 20
-N_EPISODES = 50
 MAX_STEPS = 200
 KEYS = {"failure_key": "crashed", "success_key": None}
 #: each run's evaluation, kept in its folder: a benchmark run again (more seeds trained) evaluates only new runs

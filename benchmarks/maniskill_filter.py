@@ -27,11 +27,12 @@ from benchmarks.common import filter_results, over_seeds, save
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.envs.maniskill_apple import PickAndPlaceScript
 from sb3_hjsafe.eval.closed_loop import run_episodes, select_tau
+from sb3_hjsafe.eval.protocol import TEST_EPISODES as N_EPISODES
+from sb3_hjsafe.eval.protocol import VALIDATION_SEED
 from sb3_hjsafe.shield import ShieldedPolicy
 
-VALIDATION_SEED = 20_000
+#: ManiSkill's own count of validation episodes (its episodes are the slowest of the four tasks)
 N_VALIDATION = 16
-N_EPISODES = 50
 MAX_STEPS = 100
 #: what a chosen tau keeps: half the nominal's success rate
 CRITERION, TOLERANCE = "success_rate", 0.5
