@@ -64,5 +64,8 @@ def test_bad_input_is_named_and_nothing_is_written_over(tmp_path, capsys):
     assert main(["config", "CartPole-v1", "--output", str(existing)]) == 2
     assert "mine.yml exists: the config is not written over it" in capsys.readouterr().err
     assert existing.read_text() == "kept: true\n"
+    pytest.importorskip("minigrid")
+    assert main(["config", "MiniGrid-LavaGapS7-v0", "--gym-packages", "minigrid"]) == 2  # its text mission
+    assert "observation key 'mission'" in capsys.readouterr().err
     assert main(["config", "CartPol-v1"]) == 2
     assert "CartPole-v1" in capsys.readouterr().err  # the id it meant

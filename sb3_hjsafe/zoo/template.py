@@ -18,11 +18,14 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import is_image_space
 
+from sb3_hjsafe.envs import check_observation_space
+
 
 def config_template(env_id: str, env_kwargs: dict[str, Any] | None = None, seed: int = 0) -> str:
     """The text of a starting config for ``env_id`` (made with ``env_kwargs``), read off the env's spaces and info.
 
-    :raises ValueError: the env's actions are neither Discrete nor Box (what HJDQN and HJDDPG learn).
+    :raises ValueError: the env's actions are neither Discrete nor Box (what HJDQN and HJDDPG learn), or its
+        observations hold a key SB3 cannot batch (named, with the wrapper that drops it).
     """
     env = gym.make(env_id, **(env_kwargs or {}))
     try:
@@ -41,6 +44,7 @@ def config_template(env_id: str, env_kwargs: dict[str, Any] | None = None, seed:
         _, _, _, _, step_info = env.step(env.action_space.sample())
     finally:
         env.close()
+    check_observation_space(observation_space, env_id)  # a key SB3 cannot batch is named with the wrapper that drops it
     policy, images = _policy(observation_space)
     margin, margin_comment = _margin({**reset_info, **step_info})
     lines = [
