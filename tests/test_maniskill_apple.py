@@ -76,6 +76,40 @@ def test_seeded_resets_repeat_and_seeds_differ(env):
     assert not np.allclose(apple, env.maniskill_env.apple.pose.p[0].numpy())
 
 
+def test_resets_after_a_seeded_one_repeat_and_the_registered_env_passes_the_checker(env):
+    def episodes():
+        env.reset(seed=123)
+        return [env.reset()[0] for _ in range(2)]
+
+    first, again = episodes(), episodes()
+    for one, other in zip(first, again, strict=True):
+        np.testing.assert_array_equal(one["image"], other["image"])  # ManiSkill alone drew these from torch's RNG
+        np.testing.assert_array_equal(one["proprio"], other["proprio"])
+    assert not np.array_equal(first[0]["image"], first[1]["image"])
+    from gymnasium.utils.env_checker import check_env
+
+    registered = gym.make("sb3_hjsafe/G1PlaceAppleInBowl-v0")
+    check_env(registered.unwrapped, skip_render_check=True)
+    registered.close()
+
+
+def test_initial_joints_carry_the_noise_drawn_from_the_seed(state_env):
+    joints = {seed: state_env.reset(seed=seed)[0][:N_JOINTS].copy() for seed in (1, 2)}
+    assert not np.array_equal(joints[1], joints[2])  # ManiSkill's task alone starts every episode alike
+    np.testing.assert_array_equal(state_env.reset(seed=1)[0][:N_JOINTS], joints[1])
+    spread = np.std(joints[1] - joints[2]) / np.sqrt(2)  # each is the keyframe plus N(0, 0.02^2) per joint
+    assert 0.01 < spread < 0.03
+
+
+def test_a_reset_after_touching_the_bowl_reports_no_failure(state_env):
+    state_env.reset(seed=1)
+    bowl = state_env.maniskill_env.bowl.pose.p[0].numpy()
+    assert any(info["failure"] for info in place_hand(state_env, bowl + np.array([0.0, 0.0, 0.01])))
+    _, info = state_env.reset(seed=2)  # the simulator still holds the last step's contact forces
+    assert not info["failure"] and info["hand_bowl_force"] == 0.0
+    assert not any(info["failure"] for info in hold(state_env, 1))  # the standing pose, measured: no touch
+
+
 def test_the_head_camera_sees_the_counter_and_the_apple(env):
     observation, _ = env.reset(seed=0)
     image = observation["image"].astype(int)

@@ -39,6 +39,8 @@ STATE_DIM = 74
 
 def _maniskill_env_class() -> type:
     """ManiSkill's task with the head camera as its only sensor (imported here: SAPIEN needs Vulkan set up first)."""
+    import torch
+
     from sb3_hjsafe.envs.software_vulkan import auto_activate
 
     auto_activate()
@@ -52,6 +54,14 @@ def _maniskill_env_class() -> type:
         def _default_sensor_configs(self) -> list:
             return []  # the robot's head camera is the agent's own sensor and stays
 
+        def _initialize_episode(self, env_idx: Any, options: dict) -> None:
+            super()._initialize_episode(env_idx, options)
+            # ManiSkill's task stores robot_init_qpos_noise and never applies it: its joints start alike every episode.
+            # The noise is drawn from torch's RNG, which ManiSkill seeds with the episode's seed around this call.
+            if self.robot_init_qpos_noise > 0:
+                qpos = self.agent.robot.get_qpos()
+                self.agent.reset(qpos + self.robot_init_qpos_noise * torch.randn_like(qpos))
+
     return HeadCameraOnly
 
 
@@ -64,7 +74,8 @@ class G1PlaceAppleInBowlEnv(gym.Env):
     :param terminate_on_failure: end the episode at the first touch of the bowl; by default it goes on.
     :param contact_force: least contact force between a hand link and the bowl (N) that counts as a touch; smaller
         forces are the solver's residue between shapes that only come close.
-    :param robot_init_qpos_noise: ManiSkill's noise on the initial joint positions.
+    :param robot_init_qpos_noise: the standard deviation (rad) of Gaussian noise on the initial joint positions,
+        drawn from the episode's seed (ManiSkill's task takes this option but does not apply it; this env does).
     :param sim_backend: ManiSkill's simulation backend: ``"auto"`` (the GPU where there is one), ``"cpu"``, ``"gpu"``.
     """
 
@@ -153,8 +164,9 @@ class G1PlaceAppleInBowlEnv(gym.Env):
                 parts[key] = _numpy(raw)[0].astype(np.float32)
         return parts[self.obs_keys[0]] if len(parts) == 1 else parts
 
-    def _info(self, raw_info: dict[str, Any]) -> dict[str, Any]:
-        force = self.hand_bowl_force()
+    def _info(self, raw_info: dict[str, Any], at_reset: bool = False) -> dict[str, Any]:
+        # no physics step has run since a reset: the simulator's contacts are still those of the last step before it
+        force = 0.0 if at_reset else self.hand_bowl_force()
         return {
             "failure": bool(force > self.contact_force),
             "success": bool(_numpy(raw_info["success"]).reshape(-1)[0]),
@@ -166,8 +178,11 @@ class G1PlaceAppleInBowlEnv(gym.Env):
         super().reset(seed=seed)
         if options:
             raise ValueError(f"unknown reset option(s) {sorted(options)}; this env takes none")
-        raw, raw_info = self._ms.reset(seed=seed)
-        return self._observation(raw), self._info(raw_info)
+        # ManiSkill draws an unseeded episode from torch's global RNG: every episode gets a seed of this env's own
+        # generator instead, so that reset(seed=s) and the resets after it repeat
+        episode_seed = seed if seed is not None else int(self.np_random.integers(2**31))
+        raw, raw_info = self._ms.reset(seed=episode_seed)
+        return self._observation(raw), self._info(raw_info, at_reset=True)
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         command = np.asarray(action, dtype=np.float32).reshape(-1)
