@@ -11,7 +11,7 @@ with open("README.md") as file_handler:
 extras = {
     # minigrid: another package's env whose observations SB3 cannot batch (its text mission), for the CLI's errors
     "tests": ["pytest>=8", "pytest-timeout", "ruff>=0.6", "mypy>=1.10", "types-PyYAML", "onnxruntime>=1.17", "minigrid>=3.0"],
-    "video": ["imageio>=2.28", "imageio-ffmpeg>=0.4.9"],  # sb3-hjsafe shield --video
+    "video": ["imageio>=2.28", "imageio-ffmpeg>=0.4.9"],  # sb3-hjsafe video --video
     "export": ["onnx>=1.15", "onnxscript>=0.5", "onnxruntime>=1.17"],  # sb3-hjsafe export, SafetyFilter(backend=...)
     "pvr": [
         "transformers>=4.40",

@@ -189,7 +189,7 @@ def test_cli_records_a_critic_zip_a_saved_agent_and_a_bundle(critic, tau, tmp_pa
     common = ["--episodes", "1", "--max-steps", "4", "--seed", "0", "--fps", str(FPS)]
     env = ["--env", ENV_ID, "--env-kwargs", f"image_size={SIZE}"]
     video = tmp_path / "pid.mp4"
-    argv = ["shield", "--agent", "pid", "--filter", str(critic_zip), "--tau", str(tau), *env, *common]
+    argv = ["video", "--agent", "pid", "--filter", str(critic_zip), "--tau", str(tau), *env, *common]
     assert main([*argv, "--video", str(video)]) == 0
     assert video.is_file() and len(iio.imread(video, index=None)) == 5
     table = capsys.readouterr().out
@@ -197,6 +197,9 @@ def test_cli_records_a_critic_zip_a_saved_agent_and_a_bundle(critic, tau, tmp_pa
     # the exported decision (onnxruntime) intervenes where torch did: the same episode table
     assert main([*argv, "--backend", "onnxruntime", "--video", str(tmp_path / "onnx.mp4")]) == 0
     assert capsys.readouterr().out == table.replace("pid.mp4", "onnx.mp4")
+    # the command's old name is an alias of it: the same episode table
+    assert main(["shield", *argv[1:], "--video", str(tmp_path / "old.mp4")]) == 0
+    assert capsys.readouterr().out == table.replace("pid.mp4", "old.mp4")
 
     agent = DQN("MlpPolicy", make_vec_env(ENV_ID, n_envs=1, env_kwargs={"image_size": SIZE}), buffer_size=100)
     agent.save(tmp_path / "dqn.zip")

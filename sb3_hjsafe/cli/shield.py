@@ -1,4 +1,4 @@
-"""``sb3-hjsafe shield`` (a video of an agent under a filter) and ``export`` (the decision as one ONNX graph)."""
+"""``sb3-hjsafe video`` (an agent under a filter, recorded; ``shield`` is its old name) and ``export`` (the decision as one ONNX graph)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,11 @@ from sb3_hjsafe.eval.protocol import TEST_SEED
 
 def add_parsers(commands: Any) -> None:
     """Add this module's commands to ``sb3-hjsafe``'s subparsers."""
-    sh = commands.add_parser("shield", help="video of an agent under a trained filter, value and interventions drawn")
+    sh = commands.add_parser(
+        "video",
+        aliases=["shield"],  # its name before 0.3; kept for one release
+        help="video of an agent under a trained filter, value and interventions drawn (also: shield, its old name)",
+    )
     sh.add_argument(
         "--agent",
         required=True,
@@ -249,4 +253,4 @@ def _export(args: argparse.Namespace) -> int:
 
 
 #: command -> handler
-HANDLERS = {"shield": _shield, "export": _export}
+HANDLERS = {"video": _shield, "shield": _shield, "export": _export}
