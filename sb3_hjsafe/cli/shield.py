@@ -1,4 +1,5 @@
-"""``sb3-hjsafe video`` (an agent under a filter, recorded; ``shield`` is its old name) and ``export`` (the decision as one ONNX graph)."""
+"""``sb3-hjsafe video`` (an agent under a filter, recorded; ``shield`` is its old name) and ``export`` (the
+decision as one ONNX graph)."""
 
 from __future__ import annotations
 
