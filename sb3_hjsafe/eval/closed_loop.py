@@ -231,7 +231,9 @@ def _run_slots(
         if isinstance(policy, ShieldedPolicy):
             intervened = np.atleast_1d(np.asarray(policy.last_info["intervened"], dtype=bool))
         for slot in running:
-            episode = episodes[slots[slot]]
+            index = slots[slot]
+            assert index is not None  # (a running slot holds an episode)
+            episode = episodes[index]
             episode.steps += 1
             episode.decision_seconds += share
             episode.interventions += int(intervened[slot])
@@ -463,7 +465,8 @@ def select_critic(
         raise ValueError("candidates must hold at least one tau")
     if criterion not in TAU_CRITERIA:
         raise ValueError(f"criterion must be one of {TAU_CRITERIA}, got {criterion!r}")
-    info_keys = [CRITERIA[criterion].info_mean] if criterion in CRITERIA and CRITERIA[criterion].info_mean else []
+    info_mean = CRITERIA[criterion].info_mean if criterion in CRITERIA else None
+    info_keys = [info_mean] if info_mean else []
     if isinstance(side_by_side, bool) or not isinstance(side_by_side, int) or side_by_side < 1:
         raise ValueError(f"side_by_side must be a whole number of episodes, at least 1; got {side_by_side!r}")
     candidates = [check_finite_number("a tau candidate", tau) for tau in candidates]  # before any episode runs

@@ -43,7 +43,7 @@ def evaluate_under(
         raise ValueError("critics must hold at least one critic")
     nominal = acting(make_nominal, protocol.nominal_mode, seed=protocol.test_seed)
     options = rule.filter_options()
-    keys = {"failure_key": protocol.failure_key, "success_key": protocol.success_key}
+    keys: dict[str, Any] = {"failure_key": protocol.failure_key, "success_key": protocol.success_key}
     criterion = CRITERIA.get(protocol.tau_criterion)  # its info mean (speed) is reported beside the test numbers too
     info_means = (criterion.info_mean,) if criterion is not None and criterion.info_mean else ()
     validation: list[dict[str, Any]] = []
