@@ -123,3 +123,18 @@ def test_evaluate_runs_under_protocol_and_rule_files_and_records_them(tmp_path, 
     checkpoints.save(tmp_path / "checkpoints.yml")
     assert main([*base, "--protocol", str(tmp_path / "checkpoints.yml"), "--rule", str(tmp_path / "fixed.yml")]) == 2
     assert "--checkpoints needs --tau auto (got --tau 0.1)" in capsys.readouterr().err
+
+
+def test_a_rule_makes_its_filter():
+    from test_action_mask import PushCritic
+
+    from sb3_hjsafe import SafetyFilter
+
+    rule = ShieldRule(tau="auto", fallback="preferred")
+    made = SafetyFilter.from_rule(PushCritic(), rule, tau=0.25)
+    assert (made.tau, made.mode, made.fallback, made.rescale_gaps) == (0.25, "critic", "preferred", False)
+    assert SafetyFilter.from_rule(PushCritic(), ShieldRule(tau=0.5)).tau == 0.5
+    with pytest.raises(ValueError, match="the rule's tau is 'auto'"):
+        SafetyFilter.from_rule(PushCritic(), rule)
+    with pytest.raises(ValueError, match=r"the rule fixes tau=0\.5; got tau=0\.1"):
+        SafetyFilter.from_rule(PushCritic(), ShieldRule(tau=0.5), tau=0.1)

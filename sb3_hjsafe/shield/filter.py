@@ -156,6 +156,34 @@ class SafetyFilter:
         #: the backend that runs the decision: ``"torch"``, ``"onnxruntime"`` or ``"onnxruntime_int8"``
         self.backend = backend
 
+    @classmethod
+    def from_rule(
+        cls, safety_model: SafetyCritic, rule: Any, tau: float | None = None, world_model: Any = None, **options: Any
+    ) -> SafetyFilter:
+        """The filter a :class:`~sb3_hjsafe.eval.protocol.ShieldRule` describes, around ``safety_model``.
+
+        :param rule: the rule (its mode, fallback, gap rescaling and critic keys).
+        :param tau: the switching margin where the rule's is ``"auto"`` (the one an evaluation chose); a rule with
+            a number keeps it, and a different ``tau`` is refused.
+        :param world_model: the loaded world model of a ``lookahead`` rule (the rule names its folder).
+        :param options: the filter's other options (``encoder_dtype``, ``backend``, ...).
+        """
+        if rule.tau == "auto" and tau is None:
+            raise ValueError("the rule's tau is 'auto' (chosen by an evaluation): pass the chosen tau=...")
+        if rule.tau != "auto" and tau is not None and float(tau) != float(rule.tau):
+            raise ValueError(f"the rule fixes tau={rule.tau}; got tau={tau}")
+        rule_options = rule.filter_options()
+        return cls(
+            safety_model,
+            tau=float(rule.tau if tau is None else tau),
+            mode=rule_options["mode"],
+            world_model=world_model,
+            critic_keys=rule_options["critic_keys"],
+            rescale_gaps=rule_options["rescale_gaps"],
+            fallback=rule_options["fallback"],
+            **options,
+        )
+
     def reset(self) -> None:
         """Forget the lookahead history (a new episode starts in every environment)."""
         if self.lookahead is not None:
