@@ -23,15 +23,14 @@ from sb3_hjsafe.common.utils import package_versions
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield
 from sb3_hjsafe.shield import bundle as bundle_module
 from sb3_hjsafe.shield.bundle import (
-    CARD_TAGS,
     MANIFEST_FILE,
     FilterBundle,
     load_filter_bundle,
-    pull_filter_bundle,
-    push_filter_bundle,
     save_filter_bundle,
     verify_filter_bundle,
 )
+from sb3_hjsafe.shield.bundle_card import CARD_TAGS
+from sb3_hjsafe.shield.bundle_hub import pull_filter_bundle, push_filter_bundle
 from sb3_hjsafe.world_model import LatentWorldModel, WorldModelConfig
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"

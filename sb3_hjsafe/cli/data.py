@@ -7,12 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from sb3_hjsafe.cli.common import (
-    NOMINAL_ALGOS,
-    key_value,
-    keys_option,
-    make_nominal,
-)
+from sb3_hjsafe.cli.common import NOMINAL_ALGOS, key_value, keys_option, make_nominal
 
 
 def add_parsers(commands: Any) -> None:

@@ -8,10 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from sb3_hjsafe.cli.common import (
-    add_gym_packages,
-    key_value,
-)
+from sb3_hjsafe.cli.common import add_gym_packages, key_value
 
 
 def add_parsers(commands: Any) -> None:

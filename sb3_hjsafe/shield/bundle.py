@@ -25,9 +25,7 @@ Stable-Baselines3 zip unpickles parts of it, so load bundles only from sources y
 from __future__ import annotations
 
 import dataclasses
-import glob
 import json
-import math
 import os
 import re
 import shutil
@@ -37,8 +35,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-import yaml
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.utils import get_system_info
 
@@ -51,6 +47,18 @@ from sb3_hjsafe.common.utils import (
     write_json_atomic,
     write_text_atomic,
 )
+from sb3_hjsafe.shield.bundle_card import finite_or_none, model_card, results_of
+from sb3_hjsafe.shield.bundle_format import (
+    BUNDLE_FORMAT,
+    CARD_FILE,
+    CLASSIFIER_FILE,
+    CONFIG_FILE,
+    FORMAT_VERSION,
+    MANIFEST_FILE,
+    READABLE_VERSIONS,
+    RESULTS_FILE,
+    WORLD_MODEL_DIR,
+)
 from sb3_hjsafe.shield.critic import FALLBACKS
 from sb3_hjsafe.shield.filter import MODES, SafetyFilter
 
@@ -60,26 +68,6 @@ if TYPE_CHECKING:
     from sb3_hjsafe.hj_dqn import HJDQN
     from sb3_hjsafe.world_model import LatentWorldModel
 
-#: what a bundle's manifest says it is
-BUNDLE_FORMAT = "sb3_hjsafe.filter_bundle"
-#: the manifest version this module writes
-FORMAT_VERSION = 1
-#: the manifest versions this module reads
-READABLE_VERSIONS = (1,)
-MANIFEST_FILE = "sb3_hjsafe_filter.json"
-CONFIG_FILE = "config.json"
-RESULTS_FILE = "results.json"
-CARD_FILE = "README.md"
-WORLD_MODEL_DIR = "world_model"
-CLASSIFIER_FILE = "failure_classifier.safetensors"
-#: the model card's tags besides the environment id (the hub lists the model under each)
-CARD_TAGS = ("stable-baselines3", "sb3-hjsafe", "safe-rl", "reinforcement-learning", "deep-reinforcement-learning")
-#: the summary fields of an evaluation that become the card's metrics, with their names there
-CARD_METRICS = {
-    "violations_per_episode": "violations per episode",
-    "success_rate": "success rate",
-    "interventions_per_episode": "interventions per episode",
-}
 # A name becomes a file name and part of hub URLs: the characters the hub accepts in repository names.
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,95}")
 
@@ -179,151 +167,6 @@ def _bundle_files(folder: Path) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------- evaluation
-def _summaries(evaluation: Mapping[str, Any] | None) -> dict[str, Mapping[str, Any]]:
-    """The per-filter summaries of an evaluation: those of a with/without-shield report, or the mapping itself."""
-    if evaluation is None:
-        return {}
-    found = {key: evaluation[key] for key in ("shielded", "unshielded") if isinstance(evaluation.get(key), Mapping)}
-    if not found and "violations_per_episode" in evaluation:  # a single summary (an EvaluationSummary as a dict)
-        found = {"shielded": evaluation}
-    return found
-
-
-def _finite(value: Any) -> float | None:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        return None
-    return float(value)
-
-
-def _returns(evaluation: Mapping[str, Any] | None) -> tuple[float, float] | None:
-    """Mean and standard deviation of the shielded episodes' returns, where the evaluation lists its episodes."""
-    rows = (evaluation or {}).get("shielded_episodes")
-    if not isinstance(rows, Sequence) or not rows:
-        return None
-    returns = [_finite(row.get("episode_return")) if isinstance(row, Mapping) else None for row in rows]
-    if any(value is None for value in returns):  # the mean of some of the episodes would misstate the filter
-        return None
-    array = np.asarray(returns, dtype=np.float64)
-    return float(array.mean()), float(array.std())
-
-
-def _results(env_id: str | None, tau: float, mode: str, evaluation: Mapping[str, Any] | None) -> dict[str, Any]:
-    results: dict[str, Any] = {"env_id": env_id, "tau": tau, "mode": mode}
-    summaries = _summaries(evaluation)
-    shielded = summaries.get("shielded", {})
-    if "n_episodes" in shielded:
-        results["n_eval_episodes"] = shielded["n_episodes"]
-    returns = _returns(evaluation)
-    if returns is not None:  # the keys huggingface_sb3 writes, so that tools reading its results.json read these
-        results["mean_reward"], results["std_reward"] = returns
-    return {**results, **{key: dict(value) for key, value in summaries.items()}}
-
-
-# ---------------------------------------------------------------------------------------------- the model card
-def _card_metadata(name: str, env_id: str | None, evaluation: Mapping[str, Any] | None) -> dict[str, Any]:
-    metadata: dict[str, Any] = {
-        "library_name": "stable-baselines3",
-        "tags": [*([env_id] if env_id else []), *CARD_TAGS],
-    }
-    shielded = _summaries(evaluation).get("shielded", {})
-    metrics = [
-        {"type": key, "value": value, "name": label}
-        for key, label in CARD_METRICS.items()
-        if (value := _finite(shielded.get(key))) is not None
-    ]
-    returns = _returns(evaluation)
-    if returns is not None:
-        spread = f"{returns[0]:.2f} +/- {returns[1]:.2f}"  # huggingface_sb3's form of the value
-        metrics.append({"type": "mean_reward", "value": spread, "name": "mean_reward"})
-    if metrics:
-        dataset = env_id or "unspecified environment"
-        metadata["model-index"] = [
-            {
-                "name": name,
-                "results": [
-                    {
-                        "task": {"type": "reinforcement-learning", "name": "reinforcement-learning"},
-                        "dataset": {"name": dataset, "type": dataset},
-                        "metrics": metrics,
-                    }
-                ],
-            }
-        ]
-    return metadata
-
-
-def _format_value(value: Any) -> str:
-    number = _finite(value)
-    return "n/a" if number is None else f"{number:.2f}"
-
-
-def _evaluation_table(evaluation: Mapping[str, Any] | None) -> str:
-    summaries = _summaries(evaluation)
-    if not summaries:
-        return "No evaluation was saved with this filter.\n"
-    header = "| filter | " + " | ".join(CARD_METRICS.values()) + " |"
-    lines = [header, "|---|" + "---:|" * len(CARD_METRICS)]
-    for filter_name, summary in summaries.items():
-        lines.append(f"| {filter_name} | " + " | ".join(_format_value(summary.get(key)) for key in CARD_METRICS) + " |")
-    episodes = summaries.get("shielded", {}).get("n_episodes")
-    note = f"\nOn {episodes} evaluation episodes.\n" if episodes is not None else "\n"
-    return "\n".join(lines) + "\n" + note
-
-
-def _model_card(manifest: Mapping[str, Any]) -> str:
-    name, env_id, evaluation = manifest["name"], manifest["env_id"], manifest["evaluation"]
-    front = yaml.safe_dump(_card_metadata(name, env_id, evaluation), sort_keys=False, allow_unicode=True)
-    on_env = f" on **{env_id}**" if env_id else ""
-    parts = [f"the {manifest['algorithm']} critic `{manifest['critic']}`"]
-    if manifest["world_model"]:
-        parts.append(f"the latent world model `{manifest['world_model']}/`")
-    if manifest["classifier"]:
-        parts.append(f"the failure classifier `{manifest['classifier']}`")
-    if manifest["mode"] == "lookahead":
-        rule = "the nominal action is kept unless the world model's next latent has `max_a Q(z_hat, a) < tau`"
-    elif manifest.get("rescale_gaps"):
-        rule = (
-            "the nominal action is kept unless `V(z) + (1 - alpha) (Q(z, a_nom) - V(z)) < tau`, its value with the "
-            "action gap that the critic's advantage learning (`alpha`) widened undone"
-        )
-    else:
-        rule = "the nominal action is kept unless `Q(z, a_nom) < tau`"
-    replacement = (
-        "the action the agent scores highest among those whose own value passes the same test (the critic's safest "
-        "where none does)"
-        if manifest.get("fallback") == "preferred"
-        else "the critic's safest action"
-    )
-    return f"""---
-{front}---
-
-# **{name}**: a latent Hamilton-Jacobi safety filter{on_env}
-
-A least-restrictive safety filter made with `sb3_hjsafe`.
-Mode `{manifest["mode"]}`, `tau = {manifest["tau"]!r}`: {rule}; otherwise {replacement} replaces it.
-
-The bundle holds {", ".join(parts)}, and `{MANIFEST_FILE}`: the settings and the SHA-256 of every file.
-
-## Evaluation
-
-{_evaluation_table(evaluation)}
-## Usage (with sb3_hjsafe)
-
-```python
-from sb3_hjsafe.shield.bundle import load_filter_bundle, pull_filter_bundle
-
-bundle = load_filter_bundle(pull_filter_bundle("<this repository's id>"))  # or the path of a local copy
-shield = bundle.safety_filter()
-action, info = shield.decide(observation, nominal_action)  # info["intervened"], info["value"]
-```
-
-The critic alone loads with `{manifest["algorithm"]}.load("{manifest["critic"]}")`
-(`from sb3_hjsafe import {manifest["algorithm"]}`).
-Loading the bundle checks every file against its checksum: a file edited after the bundle was saved, this card
-included, is refused.
-"""
-
-
 # ---------------------------------------------------------------------------------------------- saving
 @dataclasses.dataclass
 class FilterBundle:
@@ -391,7 +234,7 @@ class FilterBundle:
     def _check_evaluation(self, evaluation: Mapping[str, Any]) -> None:
         # The card publishes the evaluation's numbers as this filter's: an evaluation of another tau or mode (an
         # evaluation.json of the CLI records both) would describe another filter.
-        tau, mode = _finite(evaluation.get("tau")), evaluation.get("mode")
+        tau, mode = finite_or_none(evaluation.get("tau")), evaluation.get("mode")
         if tau is not None and tau != self.tau:
             raise ValueError(f"the evaluation was made with tau={tau!r}, but the bundle's tau is {self.tau!r}")
         if isinstance(mode, str) and mode != self.mode:
@@ -503,7 +346,7 @@ class FilterBundle:
 
         # huggingface_sb3's config.json: the model's saved data, with the system it was saved on
         write_json_atomic(tmp / CONFIG_FILE, {**data, "system_info": get_system_info(print_info=False)[0]})
-        write_json_atomic(tmp / RESULTS_FILE, _results(env_id, self.tau, self.mode, self.evaluation))
+        write_json_atomic(tmp / RESULTS_FILE, results_of(env_id, self.tau, self.mode, self.evaluation))
         manifest: dict[str, Any] = {
             "format": BUNDLE_FORMAT,
             "format_version": FORMAT_VERSION,
@@ -521,7 +364,7 @@ class FilterBundle:
             "evaluation": None if self.evaluation is None else dict(self.evaluation),
             "versions": package_versions(),
         }
-        write_text_atomic(tmp / CARD_FILE, _model_card(manifest))
+        write_text_atomic(tmp / CARD_FILE, model_card(manifest))
         manifest["files"] = {path: sha256_file(tmp / path) for path in _bundle_files(tmp)}
         write_json_atomic(tmp / MANIFEST_FILE, manifest)  # last: a folder without a manifest is no bundle
 
@@ -750,72 +593,3 @@ def load_filter_bundle(folder: PathLike, device: str = "cpu") -> LoadedFilterBun
         manifest["rescale_gaps"],
         manifest["fallback"],
     )
-
-
-# ---------------------------------------------------------------------------------------------- the hub
-def _hub() -> Any:
-    try:
-        import huggingface_hub
-    except ImportError as error:
-        raise ImportError(
-            "sharing a bundle on the Hugging Face hub needs huggingface_hub: pip install huggingface-hub"
-        ) from error
-    return huggingface_hub
-
-
-def push_filter_bundle(
-    folder: PathLike, repo_id: str, token: str | None = None, private: bool = False, commit_message: str | None = None
-) -> str:
-    """Upload a bundle to a model repository of the Hugging Face hub (created if it does not exist).
-
-    The bundle is verified first, and only its own files (the manifest and those it lists) are uploaded.
-
-    :param folder: the bundle's folder.
-    :param repo_id: the repository, ``"<user or organisation>/<name>"``.
-    :param token: a hub token with write access (default: the one ``huggingface-cli login`` stored).
-    :param private: create the repository as a private one (an existing repository keeps its visibility).
-    :param commit_message: the commit's message (default: names the bundle).
-    :return: the commit's URL.
-    """
-    folder = Path(folder)
-    manifest = verify_filter_bundle(folder)
-    hub = _hub()
-    api = hub.HfApi(token=token, library_name="sb3_hjsafe", library_version=package_versions()["sb3_hjsafe"])
-    api.create_repo(repo_id=repo_id, token=token, private=private, repo_type="model", exist_ok=True)
-    # allow_patterns are fnmatch patterns: escape the names so that each matches itself only
-    files = [glob.escape(relative) for relative in [MANIFEST_FILE, *manifest["files"]]]
-    commit = api.upload_folder(
-        repo_id=repo_id,
-        folder_path=str(folder),
-        repo_type="model",
-        allow_patterns=files,
-        commit_message=commit_message or f"Upload the safety filter bundle {manifest['name']}",
-        token=token,
-    )
-    return str(getattr(commit, "commit_url", commit))
-
-
-def pull_filter_bundle(
-    repo_id: str, local_dir: PathLike | None = None, revision: str | None = None, token: str | None = None
-) -> Path:
-    """Download a bundle from the Hugging Face hub and verify it; :func:`load_filter_bundle` loads the result.
-
-    :param repo_id: the repository, ``"<user or organisation>/<name>"``.
-    :param local_dir: the folder to download into (default: the hub's cache).
-    :param revision: a branch, tag or commit (default: the main branch).
-    :param token: a hub token (private repositories).
-    :return: the bundle's local folder.
-    """
-    hub = _hub()
-    path = hub.snapshot_download(
-        repo_id=repo_id,
-        repo_type="model",
-        revision=revision,
-        local_dir=None if local_dir is None else str(local_dir),
-        token=token,
-        library_name="sb3_hjsafe",
-        library_version=package_versions()["sb3_hjsafe"],
-    )
-    folder = Path(str(path))
-    verify_filter_bundle(folder)
-    return folder
