@@ -122,7 +122,9 @@ def test_evaluate_runs_under_protocol_and_rule_files_and_records_them(tmp_path, 
     checkpoints = EvaluationProtocol(checkpoints=True)
     checkpoints.save(tmp_path / "checkpoints.yml")
     assert main([*base, "--protocol", str(tmp_path / "checkpoints.yml"), "--rule", str(tmp_path / "fixed.yml")]) == 2
-    assert "--checkpoints needs --tau auto (got --tau 0.1)" in capsys.readouterr().err
+    assert "chooses tau (checkpoints: True), but tau is fixed at 0.1: give --tau auto" in capsys.readouterr().err
+    assert main([*base, "--checkpoints"]) == 2  # options, no files: the option is named
+    assert "--checkpoints needs --tau auto (got --tau 0.0)" in capsys.readouterr().err
 
 
 def test_a_rule_makes_its_filter():

@@ -63,9 +63,15 @@ def protocol_and_rule(args: argparse.Namespace) -> tuple[EvaluationProtocol, Shi
     if rule.tau != "auto":
         chosen = EvaluationProtocol()
         for name in TAU_CHOICE_FIELDS:
-            if getattr(protocol, name) != getattr(chosen, name):
-                option = "--" + next(o for o, f in PROTOCOL_OPTIONS.items() if f == name).replace("_", "-")
-                raise ValueError(f"{option} needs --tau auto (got --tau {rule.tau}): it is part of how tau is chosen")
+            if getattr(protocol, name) == getattr(chosen, name):
+                continue
+            if args.protocol is not None:  # the file says how tau is chosen: the rule must leave it to it
+                raise ValueError(
+                    f"the protocol {args.protocol} chooses tau ({name}: {getattr(protocol, name)}), but tau is fixed at "
+                    f"{rule.tau}: give --tau auto (or a rule file with tau: auto)"
+                )
+            option = "--" + next(o for o, f in PROTOCOL_OPTIONS.items() if f == name).replace("_", "-")
+            raise ValueError(f"{option} needs --tau auto (got --tau {rule.tau}): it is part of how tau is chosen")
     return protocol, rule
 
 
