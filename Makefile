@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export PYTHONHASHSEED := 0
 export HF_HUB_OFFLINE := 1
 
-.PHONY: quickstart test test-all test-gpu test-network lint type format bench check-codestyle clean
+.PHONY: quickstart test test-all test-gpu test-network lint type format results bench check-codestyle clean
 
 # The virtual environment is created and filled on first use, from the pinned versions in constraints.txt.
 $(STAMP): setup.py constraints.txt
@@ -45,6 +45,9 @@ format: $(STAMP)
 
 type: $(STAMP)
 	$(BIN)/mypy sb3_hjsafe
+
+results: $(STAMP)  ## the generated tables of docs/results/ from benchmarks/results/*.json
+	$(BIN)/python -m benchmarks.pages
 
 bench: $(STAMP)  ## performance benchmarks; results in benchmarks/results/
 	$(BIN)/python -m benchmarks.run_all

@@ -1,24 +1,35 @@
 """The results pages' generated tables are what their results files give: a page that drifts from its JSON fails.
 
-Each entry names a page, the results file its table is generated from, and the command that generates it
-(``sb3-hjsafe report <results.json>``, the same function as below).
+The tables and their files are listed in ``benchmarks/pages.py``; ``python -m benchmarks.pages`` (``make results``)
+writes them.
 """
 
-import json
-from pathlib import Path
+from __future__ import annotations
 
 import pytest
 
-from sb3_hjsafe.grid.report import closed_loop_markdown, closed_loop_rows
-
-ROOT = Path(__file__).resolve().parents[1]
-#: page -> the grid results file whose closed-loop table it shows
-GENERATED = {"docs/results/dubins.md": "benchmarks/results/dubins_pretrained.json"}
+from benchmarks.pages import ROOT, TABLES, Table
 
 
-@pytest.mark.parametrize("page, results", list(GENERATED.items()))
-def test_a_pages_generated_table_is_its_results_files(page, results):
-    cells = json.loads((ROOT / results).read_text())["cells"]
-    table = closed_loop_markdown(closed_loop_rows(cells))
-    assert table in (ROOT / page).read_text(), f"{page}'s table differs from {results}: sb3-hjsafe report {results}"
-    assert f"sb3-hjsafe report {results}" in (ROOT / page).read_text()  # the page names the command
+@pytest.mark.parametrize("table", TABLES, ids=lambda table: table.results.rsplit("/", 1)[-1])
+def test_a_pages_generated_table_is_its_results_files(table: Table):
+    text = (ROOT / table.page).read_text()
+    assert table.section(text) == table.generated(), f"{table.page} differs from {table.results}: make results"
+
+
+def test_a_stale_table_is_written_and_a_page_without_its_marker_is_named(tmp_path, monkeypatch):
+    import benchmarks.pages as pages
+
+    page = tmp_path / "docs" / "page.md"
+    page.parent.mkdir()
+    table = Table("docs/page.md", "benchmarks/results/highway_fast_preferred.json", pages.highway_fast)
+    monkeypatch.setattr(pages, "ROOT", tmp_path)
+    (tmp_path / "benchmarks" / "results").mkdir(parents=True)
+    (tmp_path / table.results).write_text((ROOT / table.results).read_text())
+    page.write_text(f"# A page\n\n{table.marker}\n| an old table |\n{pages.END}\n\nMore text.\n")
+    assert table.write() and not table.write()  # written once, then already current
+    text = page.read_text()
+    assert "| seed0 | -2 | 0.14 | 25% |" in text and "| an old table |" not in text and text.endswith("More text.\n")
+    page.write_text("# A page without its marker\n")
+    with pytest.raises(ValueError, match="has no marker"):
+        table.write()
