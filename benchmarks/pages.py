@@ -69,7 +69,8 @@ def highway_fast(record: dict[str, Any]) -> str:
     runs, summary = record["runs"], record["summary"]
     alone = runs[0]["alone"]
     lines = [
-        "| critic run | tau (m) | crashes / episode | crashes kept | mean speed (m/s) | speed kept | interventions / episode |",
+        "| critic run | tau (m) | crashes / episode | crashes kept | mean speed (m/s) | speed kept "
+        "| interventions / episode |",
         "|---|---:|---:|---:|---:|---:|---:|",
         f"| DQN alone | - | {alone['violations_per_episode']:.2f} | 100% | {runs[0]['mean_speed']['alone']:.1f} | 100% | 0 |",
     ]
