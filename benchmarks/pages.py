@@ -90,6 +90,34 @@ def highway_fast(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def car_goal(record: dict[str, Any]) -> str:
+    """``benchmarks.car_goal_filter``'s results: each filter at its chosen critic and tau, the agent alone, and the
+    mean and spread of the shares kept over each group of seeds."""
+    filters = record["filters"]
+    alone = next(iter(filters.values()))["alone"]
+    lines = [
+        "| filter | chosen critic | tau | violations / episode | kept | episodes with a violation | goals / episode | kept "
+        "| interventions / episode |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        f"| PPO alone | - | - | {alone['violations_per_episode']:.2f} | 100% | {alone['episodes_with_a_violation']:.0%} | "
+        f"{alone['goals_per_episode']:.2f} | 100% | 0 |",
+    ]
+    for name, result in filters.items():
+        row = result["shielded"][str(result["tau"])]
+        lines.append(
+            f"| {name} | {result.get('critic', 'final')} | {result['tau']:g} | {row['violations_per_episode']:.2f} | "
+            f"{result['kept_violations']:.0%} | {row['episodes_with_a_violation']:.0%} | {row['goals_per_episode']:.2f} "
+            f"| {result['kept_goals']:.0%} | {row['interventions_per_episode']:.1f} |"
+        )
+    for name, group in record.get("over_seeds", {}).items():
+        violations, goals = group["kept_violations"], group["kept_goals"]
+        lines.append(
+            f"| **{name}: mean ± sd** | | | | **{violations['mean']:.0%} ± {violations['sd']:.0%}** | | | "
+            f"**{goals['mean']:.0%} ± {goals['sd']:.0%}** | |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 TABLES = (
     Table(
         "docs/results/dubins.md",
@@ -99,6 +127,7 @@ TABLES = (
     ),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_preferred.json", highway_fast),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_advantage.json", highway_fast),
+    Table("docs/results/cargoal.md", "benchmarks/results/car_goal_filter_advantage_checkpoints.json", car_goal),
 )
 
 
