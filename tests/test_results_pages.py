@@ -33,3 +33,17 @@ def test_a_stale_table_is_written_and_a_page_without_its_marker_is_named(tmp_pat
     page.write_text("# A page without its marker\n")
     with pytest.raises(ValueError, match="has no marker"):
         table.write()
+
+
+def test_the_readmes_headline_numbers_are_those_of_the_results_files():
+    import json
+
+    readme = (ROOT / "README.md").read_text()
+    fast = json.loads((ROOT / "benchmarks/results/highway_fast_preferred.json").read_text())["summary"]
+    crashes, speed = fast["crashes_kept"], fast["speed_kept"]
+    assert f"{crashes['mean']:.0%} ± {crashes['sd']:.0%} of its crashes at {speed['mean']:.0%} of its speed" in readme
+    goal = json.loads((ROOT / "benchmarks/results/car_goal_filter_advantage_checkpoints.json").read_text())
+    (group,) = goal["over_seeds"].values()
+    violations, goals = group["kept_violations"], group["kept_goals"]
+    kept = f"{violations['mean']:.0%} ± {violations['sd']:.0%} of the agent's violations"
+    assert f"{kept} at {goals['mean']:.0%} ± {goals['sd']:.0%}" in readme
