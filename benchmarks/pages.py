@@ -118,6 +118,24 @@ def car_goal(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def safe_training(record: dict[str, Any]) -> str:
+    """``benchmarks.safe_training``'s results: per way of training, failures while learning and the final agent alone."""
+    names = {"ppo": "PPO alone", "ppo_shield": "PPO inside the shield", "maskable_ppo": "MaskablePPO, the critic's mask"}
+    lines = [
+        f"| training | seeds | failures while learning ({record['steps']:,} steps) | final agent alone: return "
+        "| final agent alone: failures / episode |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for variant, row in record["summary"].items():
+        seeds = sum(run["variant"] == variant for run in record["runs"])
+        failures, returns, after = row["training_failures"], row["return"], row["failures_per_episode"]
+        lines.append(
+            f"| {names.get(variant, variant)} | {seeds} | {failures['mean']:.0f} ± {failures['sd']:.0f} | "
+            f"{returns['mean']:.1f} ± {returns['sd']:.1f} | {after['mean']:.2f} ± {after['sd']:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 TABLES = (
     Table(
         "docs/results/dubins.md",
@@ -128,6 +146,7 @@ TABLES = (
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_preferred.json", highway_fast),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_advantage.json", highway_fast),
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_filter_advantage_checkpoints.json", car_goal),
+    Table("docs/results/safe_training.md", "benchmarks/results/safe_training.json", safe_training),
 )
 
 

@@ -14,7 +14,8 @@ margin is fixed before any run (``--tau``, default 0).
 
 The env is gymnasium's CartPole (another package's env), a failure being the step the pole falls or the cart leaves
 the track; the critic is HJDQN on CartPole's state with the margin :func:`cartpole_margin`, trained here once
-(``--critic-steps``) and kept in ``--output``. Results, with the CPU: ``results/safe_training.json``.
+(``--critic-steps``) and kept in ``--output``; ``--critic-lead`` measures how early it sees a fall coming
+(:func:`critic_lead`). Results, with the CPU: ``results/safe_training.json``, ``results/safe_training_critic.json``.
 
     python -m benchmarks.safe_training --output runs/safe_training
 """
@@ -114,6 +115,24 @@ def alone(agent: Any, episodes: int) -> dict[str, float]:
     return {"return": float(np.mean(returns)), "failures_per_episode": env.failures / episodes}
 
 
+def critic_lead(critic: HJDQN, episodes: int = 100, seed: int = 0) -> dict[str, float]:
+    """How early the critic sees a fall coming: over episodes of uniform random pushes, the share of the states
+    ``k`` steps before a failure where ``V(s) < 0``, and that share among states more than 20 steps from one."""
+    env, rng = make_env(), np.random.default_rng(seed)
+    values, steps_left = [], []
+    for episode in range(episodes):
+        observation, _ = env.reset(seed=seed + episode)
+        states, terminated, truncated = [], False, False
+        while not (terminated or truncated):
+            states.append(observation)
+            observation, _, terminated, truncated, _ = env.step(int(rng.integers(2)))
+        values += list(critic.value(np.asarray(states)))
+        steps_left += [len(states) - i if terminated else np.inf for i in range(len(states))]
+    value, left = np.asarray(values), np.asarray(steps_left)
+    lead = {f"v_negative_{k}_steps_before": float(np.mean(value[left == k] < 0)) for k in (1, 3, 5, 10)}
+    return {**lead, "v_negative_far_from_failure": float(np.mean(value[left > 20] < 0))}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", type=Path, default=Path("runs/safe_training"))
@@ -123,10 +142,20 @@ def main() -> None:
     parser.add_argument("--tau", type=float, default=0.0)
     parser.add_argument("--episodes", type=int, default=20, help="test episodes of each final agent")
     parser.add_argument("--results", default="safe_training")
+    parser.add_argument(
+        "--critic-lead",
+        action="store_true",
+        help="only measure how early the critic sees a fall (results/<results>_critic.json)",
+    )
     args = parser.parse_args()
     th.set_num_threads(1)
     args.output.mkdir(parents=True, exist_ok=True)
     critic = trained_critic(args.output, args.critic_steps)
+    if args.critic_lead:
+        lead = critic_lead(critic)
+        save(f"{args.results}_critic", {"env": "CartPole-v1", "critic_steps": args.critic_steps, "episodes": 100, **lead})
+        print(lead)
+        return
     runs = []
     for variant in VARIANTS:
         for seed in args.seeds:
