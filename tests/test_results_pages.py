@@ -47,3 +47,15 @@ def test_the_readmes_headline_numbers_are_those_of_the_results_files():
     violations, goals = group["kept_violations"], group["kept_goals"]
     kept = f"{violations['mean']:.0%} ± {violations['sd']:.0%} of the agent's violations"
     assert f"{kept} at {goals['mean']:.0%} ± {goals['sd']:.0%}" in readme
+
+
+def test_the_readmes_pre_trained_numbers_are_those_of_the_dubins_grid():
+    import json
+
+    from sb3_hjsafe.grid.report import closed_loop_rows
+
+    cells = json.loads((ROOT / "benchmarks/results/dubins_pretrained.json").read_text())["cells"]
+    share = {(row["backbone"], row["training"]): row["share"] for row in closed_loop_rows(cells)}
+    readme = (ROOT / "README.md").read_text()
+    expected = f"DINOv2-S frozen {share['dinov2_cls', 'frozen']}, last block trained {share['dinov2_cls', 'partial']}"
+    assert expected in readme
