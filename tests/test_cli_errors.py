@@ -157,3 +157,16 @@ def test_minigrids_mission_is_named_as_the_key_sb3_cannot_batch(tmp_path, capsys
     err = capsys.readouterr().err
     assert "observation key 'mission' of MiniGrid-LavaGapS7-v0 is a MissionSpace space" in err
     assert "filter_keys: ['direction', 'image']" in err and "Traceback" not in err
+
+
+def test_the_console_script_finds_a_margin_function_in_the_current_folder(tmp_path):
+    script = Path(sys.executable).with_name("sb3-hjsafe")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"OMP_NUM_THREADS": "1"}
+    (tmp_path / "pole_margin.py").write_text("def margin(observation, info):\n    return 0.2 - abs(observation[2])\n")
+    config = tmp_path / "hjdqn.yml"
+    config.write_text(yaml.safe_dump({"CartPole-v1": {"policy": "MlpPolicy", "buffer_size": 100, "learning_starts": 10}}))
+    argv = ["train", "--algo", "hjdqn", "--env", "CartPole-v1", "--config", str(config), "--n-timesteps", "20"]
+    argv += ["--output", str(tmp_path / "run"), "--hyperparams", "margin=pole_margin:margin"]  # no --gym-packages
+    done = subprocess.run([str(script), *argv], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert yaml.safe_load((tmp_path / "run" / "config.yml").read_text())["margin"] == "pole_margin:margin"

@@ -16,6 +16,8 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from torch import nn
 
+from sb3_hjsafe.common.utils import import_user_module
+
 MarginFn = Callable[[Any, dict[str, Any]], float]
 
 #: ``margin: {KIND: PATH}`` in a config: the class (as ``"module:Class"``) whose ``load(PATH)`` gives an object
@@ -230,7 +232,7 @@ class NamedMargin(CallableMargin):
         if self._fn is None:
             module, _, function = self.reference.partition(":")
             try:
-                found = getattr(importlib.import_module(module), function)
+                found = getattr(import_user_module(module), function)  # a module in the current folder too
             except (ImportError, AttributeError) as error:
                 raise ValueError(f"cannot import the {self.name}: {error}") from error
             if not callable(found):

@@ -219,3 +219,15 @@ def polyak_update_unshared(params: Iterable[th.Tensor], target_params: Iterable[
     """
     pairs = [(p, t) for p, t in zip(params, target_params, strict=True) if not _same_memory(p, t)]
     polyak_update([p for p, _ in pairs], [t for _, t in pairs], tau)
+
+
+def import_user_module(name: str) -> Any:
+    """``importlib.import_module(name)`` with the current folder on ``sys.path`` too, as ``python -m`` has it (a
+    console script does not), after the installed packages: a user's own module (an env, a margin function) is
+    found, and a local file never shadows an installed package."""
+    import importlib
+    import sys
+
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.append(os.getcwd())
+    return importlib.import_module(name)

@@ -5,12 +5,12 @@ from __future__ import annotations
 import difflib
 import importlib
 import os
-import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
 
+from sb3_hjsafe.common.utils import import_user_module
 from sb3_hjsafe.envs.dubins import DubinsCarEnv, DubinsConfig
 from sb3_hjsafe.envs.nominal import DubinsPID
 
@@ -65,12 +65,10 @@ def import_env_packages(packages: Sequence[str]) -> dict[str, str]:
     :param packages: module names.
     :return: each package's name -> the file it was imported from (``"built-in"`` for one without a file).
     """
-    if packages and os.getcwd() not in sys.path and "" not in sys.path:
-        sys.path.append(os.getcwd())  # after the installed packages: a local file never shadows one
     imported = {}
     for package in packages:
         try:
-            module = importlib.import_module(package)
+            module = import_user_module(package)
         except ImportError as error:
             raise ValueError(
                 f"cannot import the environment package {package!r} ({type(error).__name__}: {error}); it must be "
