@@ -48,6 +48,7 @@ def test_values_go_to_yaml_and_back_and_every_shipped_file_reads(tmp_path):
         ({"tau_candidates": [0, float("nan")]}, "a tau candidate must be a finite number, got nan"),
         ({"starts": "inside"}, r"unknown starts 'inside'; valid: \['auto', 'all', 'recoverable'\]"),
         ({"nominal_mode": "greedy"}, "unknown nominal mode 'greedy'"),
+        ({"checkpoints": "yes"}, "checkpoints must be true or false, got 'yes'"),
     ],
 )
 def test_a_bad_protocol_is_named_with_the_valid_choices(fields, message):

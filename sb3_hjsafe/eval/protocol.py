@@ -26,6 +26,7 @@ from typing import Any
 import yaml
 
 from sb3_hjsafe.common.utils import check_finite_number, write_text_atomic
+from sb3_hjsafe.eval.nominal_mode import parse_nominal_mode
 
 #: the first test seed, the first validation seed and their counts: the defaults of every evaluation
 TEST_SEED, TEST_EPISODES = 10_000, 50
@@ -107,8 +108,8 @@ class EvaluationProtocol:
         if not candidates:
             raise ValueError("protocol field tau_candidates must hold at least one tau")
         object.__setattr__(self, "tau_candidates", candidates)
-        from sb3_hjsafe.eval.nominal_mode import parse_nominal_mode
-
+        if not isinstance(self.checkpoints, bool):
+            raise ValueError(f"protocol field checkpoints must be true or false, got {self.checkpoints!r}")
         parse_nominal_mode(self.nominal_mode)
 
     @property
