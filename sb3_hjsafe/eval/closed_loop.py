@@ -113,15 +113,7 @@ def run_episodes(
     :param info_means: ``info`` keys whose values are summed over each episode's steps (``info_sums``; the
         summary's ``info_means`` are their per-step means): highway-env's ``"speed"``.
     """
-    if n_episodes < 1:
-        raise ValueError(f"n_episodes must be at least 1, got {n_episodes}")
-    bar = tqdm(total=n_episodes, desc=desc, disable=not progress_bar, leave=False)
-    results = []
-    for index in range(n_episodes):
-        results += _run_slots([env], policy, [seed + index], max_steps, failure_key, success_key, False, info_means)
-        bar.update(1)
-    bar.close()
-    return results
+    return _episodes([env], policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key, info_means)
 
 
 def run_episodes_side_by_side(
@@ -152,15 +144,36 @@ def run_episodes_side_by_side(
     :param policy: anything with SB3's ``predict`` that takes a batch of observations (SB3 models and policies,
         :class:`ShieldedPolicy`); a controller that reads the state of the environment it is bound to must be bound
         to ``envs`` as a ``DummyVecEnv`` (the package's ``DubinsPID(vec_env)``).
+
+    The other parameters are :func:`run_episodes`'s.
     """
     envs = list(envs.envs if isinstance(envs, DummyVecEnv) else envs)
-    if n_episodes < 1:
-        raise ValueError(f"n_episodes must be at least 1, got {n_episodes}")
     if not envs:
         raise ValueError("envs must hold at least one environment")
+    return _episodes(
+        envs, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key, info_means, batched=True
+    )
+
+
+def _episodes(
+    envs: Sequence[gym.Env],
+    policy: NominalPolicy,
+    n_episodes: int,
+    seed: int,
+    max_steps: int,
+    failure_key: str,
+    desc: str,
+    progress_bar: bool,
+    success_key: str | None,
+    info_means: Sequence[str],
+    batched: bool = False,
+) -> list[EpisodeResult]:
+    """What both runners do: the episodes of seeds ``seed ...`` in ``envs`` (:func:`_run_slots`), with a progress bar."""
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be at least 1, got {n_episodes}")
     seeds = [seed + index for index in range(n_episodes)]
     with tqdm(total=n_episodes, desc=desc, disable=not progress_bar, leave=False) as bar:
-        return _run_slots(envs, policy, seeds, max_steps, failure_key, success_key, True, info_means, bar)
+        return _run_slots(envs, policy, seeds, max_steps, failure_key, success_key, batched, info_means, bar)
 
 
 @dataclass
