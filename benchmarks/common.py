@@ -14,6 +14,7 @@ import torch as th
 
 from sb3_hjsafe.common.cpu import cpu_flags, cpu_model
 from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic
+from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -87,15 +88,16 @@ def shield_rule(rescale_gaps: bool, fallback: str) -> tuple[dict[str, Any], str]
 
     :param rescale_gaps: ``SafetyFilter(rescale_gaps=...)``.
     :param fallback: ``SafetyFilter(fallback=...)``.
-    :return: the protocol entries (none for the default rule) and the suffix ``[_rescaled][_<fallback>]``.
+    :return: the protocol entries (none for the default rule) and the suffix ``[_rescaled][_<fallback>]``: the
+        rule's own output name (``ShieldRule.output_name``) after its ``evaluation`` stem.
     """
-    entries: dict[str, Any] = {}
-    suffix = ""
-    if rescale_gaps:
-        entries["rescale_gaps"], suffix = True, "_rescaled"
-    if fallback != "safest":
-        entries["fallback"], suffix = fallback, f"{suffix}_{fallback}"
-    return entries, suffix
+    rule = ShieldRule(rescale_gaps=rescale_gaps, fallback=fallback)  # (checks the fallback)
+    entries = {
+        name: getattr(rule, name)
+        for name in ("rescale_gaps", "fallback")
+        if getattr(rule, name) != getattr(ShieldRule(), name)
+    }
+    return entries, rule.output_name(EvaluationProtocol()).removeprefix("evaluation")
 
 
 def filter_results(

@@ -16,6 +16,7 @@ from sb3_hjsafe.cli.common import (
     optional_key,
     tau_option,
 )
+from sb3_hjsafe.eval.from_args import option_defaults
 from sb3_hjsafe.eval.protocol import STARTS, TEST_EPISODES, TEST_SEED, VALIDATION_EPISODES, VALIDATION_SEED
 
 
@@ -25,11 +26,10 @@ def add_parsers(commands: Any) -> None:
     ev.add_argument("--model", required=True, help="saved HJDQN/HJDDPG model (.zip)")
     ev.add_argument("--env", required=True, help="gymnasium env id (see train --env)")
     add_gym_packages(ev)
-    ev.add_argument("--failure-key", default="failure", help="the info key that flags a failure (default: failure)")
+    ev.add_argument("--failure-key", help="the info key that flags a failure (default: failure)")
     ev.add_argument(
         "--success-key",
         type=optional_key,
-        default="success",
         help="the info key that flags task success, or 'none' where the env has none (default: success)",
     )
     ev.add_argument(
@@ -87,14 +87,13 @@ def add_parsers(commands: Any) -> None:
     )
     ev.add_argument(
         "--tau-criterion",
-        default="auto",
         help="what a tau chosen by --tau auto keeps of the nominal's performance: success_rate, successes (per "
-        "episode: goals reached), return; auto (default): the success rate where the env reports one, else the return",
+        "episode: goals reached), return, speed (the mean of info['speed']); auto (default): the success rate "
+        "where the env reports one, else the return",
     )
     ev.add_argument(
         "--tau-tolerance",
         type=float,
-        default=0.9,
         help="the share of that performance a chosen tau keeps (default: 0.9)",
     )
     ev.add_argument(
@@ -122,11 +121,10 @@ def add_parsers(commands: Any) -> None:
     ev.add_argument(
         "--starts",
         choices=STARTS,
-        default="auto",
         help="'recoverable': starts outside the true BRS (Dubins cars only, solved on a grid first); 'all': the env's "
         "own starts; 'auto' (default): recoverable for the Dubins cars, all elsewhere",
     )
-    ev.add_argument("--max-steps", type=int, default=500)
+    ev.add_argument("--max-steps", type=int, help="cut episodes after this many steps (default: 500)")
     ev.add_argument(
         "--env-kwargs",
         type=key_value,
@@ -136,6 +134,8 @@ def add_parsers(commands: Any) -> None:
         help="environment options, e.g. image_size=128 (the model's training size)",
     )
     ev.add_argument("--output", default=None, help="folder for evaluation[_lookahead].json/.md (default: beside the model)")
+    # the protocol's and rule's own defaults, in one place: what --protocol / --rule files are checked against
+    ev.set_defaults(**option_defaults())
 
 
 def _evaluate(args: argparse.Namespace) -> int:

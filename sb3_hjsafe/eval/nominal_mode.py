@@ -82,7 +82,7 @@ class ActingNominal:
         if self.mode.kind != "epsilon":
             return action, state
         action = np.array(action)
-        one_shape = np.shape(self.action_space.sample())
+        one_shape = self.action_space.shape or ()
         rows = action.reshape((-1, *one_shape)) if action.ndim > len(one_shape) else action.reshape((1, *one_shape))
         for row in np.flatnonzero(self.rng.random(len(rows)) < self.mode.epsilon):
             rows[row] = self.action_space.sample()
