@@ -10,7 +10,7 @@ from sb3_hjsafe import HJDDPG, HJDQN
 from sb3_hjsafe.common.augmentation import image_keys, random_shift
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-ENV = {"image_size": 32, "init_box": 3.0, "init_in_failure": True, "terminate_on_failure": False}
+ENV = {"image_size": 32, "start_box": 3.0, "start_in_failure": True, "terminate_on_failure": False}
 
 
 def shifted_by_hand(image: np.ndarray, dy: int, dx: int, pad: int) -> np.ndarray:

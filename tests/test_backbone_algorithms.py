@@ -24,7 +24,7 @@ from sb3_hjsafe.wrappers.latent import LatentVecEnv
 
 IMAGE = 32
 CASES = [(HJDQN, "sb3_hjsafe/DubinsCar-v0"), (HJDDPG, "sb3_hjsafe/DubinsCarContinuous-v0")]
-ENV = {"image_size": IMAGE, "init_box": 3.0, "init_in_failure": True, "terminate_on_failure": False}
+ENV = {"image_size": IMAGE, "start_box": 3.0, "start_in_failure": True, "terminate_on_failure": False}
 #: name -> make_backbone arguments of a tiny random-init build
 TINY = {
     "scratch_cnn": {"size": "tiny", "image_size": IMAGE},

@@ -39,7 +39,7 @@ SIDE = 32
 TINY_CNN = {"size": "tiny", "image_size": SIDE}
 #: a tiny head and short runs: a few hundred frames, a handful of epochs
 FAST = {"backbone": "scratch_cnn", "backbone_kwargs": TINY_CNN, "hidden": [32, 16], "batch_size": 32, "n_epochs": 6}
-ENV = {"image_size": SIDE, "init_box": 3.0, "init_in_failure": True, "terminate_on_failure": False}
+ENV = {"image_size": SIDE, "start_box": 3.0, "start_in_failure": True, "terminate_on_failure": False}
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -22,8 +22,8 @@ ENV_ID = "sb3_hjsafe/DubinsCar-v0"
 SIDE = 32
 DATASET = "datasets/dubins"  # the README's own relative path
 #: episodes that start anywhere, failure set included, so that the classifier sees failure frames
-COLLECT = ["--episodes", "6", "--max-episode-steps", "20", "--env-kwargs", f"image_size={SIDE}", "init_box=3.0"]
-COLLECT += ["init_in_failure=true"]
+COLLECT = ["--episodes", "6", "--max-episode-steps", "20", "--env-kwargs", f"image_size={SIDE}", "start_box=3.0"]
+COLLECT += ["start_in_failure=true"]
 #: a world model small enough to train in seconds
 TINY_WM = {
     "backbone_size": "tiny",

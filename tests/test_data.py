@@ -23,7 +23,7 @@ from sb3_hjsafe.envs import DubinsPID
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"
 SMALL = {"n_episodes": 5, "max_episode_steps": 20, "env_kwargs": {"image_size": 32}, "seed": 7, "chunk_size": 2}
-COLLECTION_KWARGS = {"proprio": True, "terminate_on_failure": False, "init_in_failure": False, "image_size": 32}
+COLLECTION_KWARGS = {"proprio": True, "terminate_on_failure": False, "start_in_failure": False, "image_size": 32}
 
 
 class Interrupted(Exception):

@@ -128,3 +128,14 @@ def test_bad_configuration_and_actions_are_refused():
 def test_unknown_env_id_gets_a_suggestion():
     with pytest.raises(ValueError, match="Did you mean 'sb3_hjsafe/DubinsCar-v0'"):
         check_env_id("sb3_hjsafe/DubinsCr-v0")
+
+
+def test_start_options_take_their_earlier_names_with_a_warning():
+    with pytest.warns(FutureWarning, match="'init_box' is now 'start_box'"):
+        env = gym.make("sb3_hjsafe/DubinsCar-v0", init_box=1.0, init_in_failure=True, init_clearance=0.1).unwrapped
+    assert (env.config.start_box, env.config.start_in_failure, env.config.start_clearance) == (1.0, True, 0.1)
+    renamed = [env.reset(seed=s)[1]["state"] for s in range(5)]
+    current = DubinsCarEnv(start_box=1.0, start_in_failure=True, start_clearance=0.1)
+    np.testing.assert_array_equal(renamed, [current.reset(seed=s)[1]["state"] for s in range(5)])
+    with pytest.raises(TypeError, match="'init_box' and 'start_box' name one option"):
+        DubinsCarEnv(init_box=1.0, start_box=2.0)

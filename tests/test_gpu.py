@@ -14,7 +14,7 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore:backbone=.* with random weights:UserWarning"),
 ]
 
-ENV = {"image_size": 32, "init_box": 3.0, "init_in_failure": True, "terminate_on_failure": False}
+ENV = {"image_size": 32, "start_box": 3.0, "start_in_failure": True, "terminate_on_failure": False}
 SMALL = {"buffer_size": 300, "learning_starts": 32, "batch_size": 16, "policy_kwargs": {"net_arch": [16]}}
 
 

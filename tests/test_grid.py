@@ -355,7 +355,7 @@ def test_a_grid_with_a_dataset_classifier_world_model_and_lookahead(tmp_path):
             "episodes": 12,
             "max_episode_steps": 12,
             "noise": 0.5,
-            "env_kwargs": {"init_box": 3.0, "init_in_failure": True},
+            "env_kwargs": {"start_box": 3.0, "start_in_failure": True},
         },
         # seed 1: a split of these 12 episodes with failure frames on both sides
         "classifier": {"hyperparams": {"n_epochs": 1, "hidden": [16], "batch_size": 16, "val_fraction": 0.5, "seed": 1}},

@@ -14,7 +14,7 @@ from sb3_hjsafe import HJDDPG, HJDQN, GammaSchedule
 from sb3_hjsafe.common.buffers import MarginDictReplayBuffer, MarginReplayBuffer
 
 CASES = [(HJDQN, "sb3_hjsafe/DubinsCar-v0"), (HJDDPG, "sb3_hjsafe/DubinsCarContinuous-v0")]
-TRAIN_ENV = {"image_size": SMALL_IMAGE, "init_box": 3.0, "init_in_failure": True, "terminate_on_failure": False}
+TRAIN_ENV = {"image_size": SMALL_IMAGE, "start_box": 3.0, "start_in_failure": True, "terminate_on_failure": False}
 
 
 TINY_MULTI = {"features_extractor_kwargs": {"cnn_output_dim": 16}, "net_arch": [16]}

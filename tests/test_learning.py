@@ -26,7 +26,7 @@ class CarState(gym.ObservationWrapper):
 @pytest.mark.expensive
 def test_hjdqn_on_car_states_learns_the_brs_and_shield_lowers_violations():
     train_kwargs = dict(
-        proprio=True, image_size=16, init_box=3.0, init_in_failure=True, terminate_on_failure=False, max_episode_steps=100
+        proprio=True, image_size=16, start_box=3.0, start_in_failure=True, terminate_on_failure=False, max_episode_steps=100
     )
     env = make_vec_env("sb3_hjsafe/DubinsCar-v0", n_envs=4, seed=0, wrapper_class=CarState, env_kwargs=train_kwargs)
     model = HJDQN(

@@ -21,7 +21,7 @@ pytestmark = [
 ]
 
 IMAGE = 32
-ENV = {"image_size": IMAGE, "init_box": 3.0, "init_in_failure": True, "terminate_on_failure": False}
+ENV = {"image_size": IMAGE, "start_box": 3.0, "start_in_failure": True, "terminate_on_failure": False}
 #: DINOv2-S on tiny images: twelve blocks, small enough to train here
 VIT_S = {"size": "S", "image_size": 28}
 #: the smallest size of every registry backbone, at an image size it accepts

@@ -38,7 +38,7 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore:backbone=.* with random weights:UserWarning"),
 ]
 
-ENV = {"image_size": 32, "init_box": 3.0, "init_in_failure": True, "terminate_on_failure": False, "max_episode_steps": 30}
+ENV = {"image_size": 32, "start_box": 3.0, "start_in_failure": True, "terminate_on_failure": False, "max_episode_steps": 30}
 SMALL = {"buffer_size": 300, "learning_starts": 16, "batch_size": 8, "train_freq": 1, "policy_kwargs": {"net_arch": [16]}}
 SMALL["device"] = "cpu"
 #: (algorithm, env id, backbone options): the buffer each keeps

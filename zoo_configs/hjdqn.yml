@@ -27,8 +27,8 @@ sb3_hjsafe/DubinsCar-v0:
   # Training episodes start anywhere (also inside hazards) and go on through failures, so the critic sees the
   # failure set; short episodes keep the starts spread over the whole state space.
   env_kwargs:
-    init_box: 3.0
-    init_in_failure: true
+    start_box: 3.0
+    start_in_failure: true
     terminate_on_failure: false
     max_episode_steps: 100
   gamma: 0.95

@@ -40,7 +40,7 @@ from sb3_hjsafe.envs import check_env_id, reference_controller
 #: leave them (no termination on failure), from safe starts, with proprioception beside the image (and, for
 #: CarGoal, the privileged goal state a trained nominal agent reads).
 COLLECTION_ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    "sb3_hjsafe.envs.dubins:DubinsCarEnv": {"proprio": True, "terminate_on_failure": False, "init_in_failure": False},
+    "sb3_hjsafe.envs.dubins:DubinsCarEnv": {"proprio": True, "terminate_on_failure": False, "start_in_failure": False},
     "sb3_hjsafe.envs.bullet_car_goal:BulletCarGoalEnv": {"obs_keys": ["image", "proprio", "state"]},
 }
 
@@ -83,7 +83,7 @@ def collect_dataset(
     :param action_noise: ``Discrete`` actions: probability of a uniformly random action; ``Box`` actions: standard
         deviation of the Gaussian noise added (then clipped to the bounds).
     :param env_kwargs: environment options; they override the collection defaults (for the Dubins car
-        ``proprio=True, terminate_on_failure=False, init_in_failure=False``).
+        ``proprio=True, terminate_on_failure=False, start_in_failure=False``).
     :param max_episode_steps: time limit of an episode.
     :param seed: episode ``i`` is reset with seed ``seed + i``.
     :param chunk_size: episodes per chunk (the most an interruption can cost).

@@ -9,6 +9,7 @@ safe), ``failure`` (``margin < 0``) and ``success`` (the goal was reached).
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -46,11 +47,11 @@ class DubinsConfig:
     """Observe ``{"image": ..., "proprio": (x, y, theta)}`` instead of the image alone."""
     terminate_on_failure: bool = True
     """End the episode when a hazard is entered (training); ``False`` keeps going and counts violations."""
-    init_box: float = 2.0
-    """Initial positions are drawn uniformly from ``[-init_box, init_box]^2``, outside the goal."""
-    init_clearance: float = 0.0
+    start_box: float = 2.0
+    """Initial positions are drawn uniformly from ``[-start_box, start_box]^2``, outside the goal."""
+    start_clearance: float = 0.0
     """Minimum margin of initial positions (e.g. 0.8, the turning radius, for starts that every filter can save)."""
-    init_in_failure: bool = False
+    start_in_failure: bool = False
     """Also start inside hazards (for HJ training: the critic then sees the failure set); else safe starts only."""
     reward: str = "margin"
     """``"margin"``: the reward is the margin of the new state; ``"goal"``: progress toward the goal + 1 on arrival."""
@@ -67,13 +68,33 @@ class DubinsConfig:
             raise ValueError(f"image_size must be at least 16 pixels, got {self.image_size!r}")
         if self.reward not in ("margin", "goal"):
             raise ValueError(f"reward must be one of ('margin', 'goal'), got {self.reward!r}")
-        if self.init_clearance < 0:
-            raise ValueError(f"init_clearance must be >= 0, got {self.init_clearance!r}")
-        if not 0 < self.init_box <= self.arena:
-            raise ValueError(f"init_box must be in (0, arena={self.arena}], got {self.init_box!r}")
+        if self.start_clearance < 0:
+            raise ValueError(f"start_clearance must be >= 0, got {self.start_clearance!r}")
+        if not 0 < self.start_box <= self.arena:
+            raise ValueError(f"start_box must be in (0, arena={self.arena}], got {self.start_box!r}")
         if self.extra:
             valid = sorted(f.name for f in fields(self) if f.name != "extra")
             raise TypeError(f"unknown Dubins option(s) {sorted(self.extra)}; valid options: {valid}")
+
+
+#: the start options' earlier names, accepted for one release: every env of the package (and the guide for yours)
+#: names its starts ``start_*`` (CarGoal's ``start_clearance``) and its failure handling ``terminate_on_failure``
+OPTION_ALIASES = {"init_box": "start_box", "init_clearance": "start_clearance", "init_in_failure": "start_in_failure"}
+
+
+def renamed_options(options: dict[str, Any]) -> dict[str, Any]:
+    """``options`` with the earlier names of :data:`OPTION_ALIASES` replaced by the current ones (with a warning)."""
+    renamed = dict(options)
+    earlier = [old for old in OPTION_ALIASES if old in renamed]
+    for old in earlier:
+        new = OPTION_ALIASES[old]
+        if new in renamed:
+            raise TypeError(f"Dubins options {old!r} and {new!r} name one option (its earlier and current name): give {new!r}")
+        renamed[new] = renamed.pop(old)
+    if earlier:
+        changes = ", ".join(f"{old!r} is now {OPTION_ALIASES[old]!r}" for old in earlier)
+        warnings.warn(f"Dubins options renamed: {changes}; the earlier names go in a later release", FutureWarning, stacklevel=3)
+    return renamed
 
 
 class DubinsCarEnv(gym.Env):
@@ -107,6 +128,7 @@ class DubinsCarEnv(gym.Env):
         **overrides: Any,
     ) -> None:
         base = asdict(config) if config is not None else {}
+        overrides = renamed_options(overrides)
         known = {f.name for f in fields(DubinsConfig)}
         base.update({k: v for k, v in overrides.items() if k in known})
         base["extra"] = {k: v for k, v in overrides.items() if k not in known}
@@ -249,11 +271,11 @@ class DubinsCarEnv(gym.Env):
     def _sample_state(self) -> np.ndarray:
         cfg = self.config
         for _ in range(10_000):
-            x, y = self.np_random.uniform(-cfg.init_box, cfg.init_box, size=2)
-            clear = cfg.init_in_failure or self.margin(x, y) > cfg.init_clearance
+            x, y = self.np_random.uniform(-cfg.start_box, cfg.start_box, size=2)
+            clear = cfg.start_in_failure or self.margin(x, y) > cfg.start_clearance
             if clear and self.goal_distance(x, y) > cfg.goal_radius:
                 return np.array([x, y, self.np_random.uniform(-np.pi, np.pi)])
-        raise RuntimeError(f"no safe initial state found in init_box={cfg.init_box}; check the hazard layout")
+        raise RuntimeError(f"no safe initial state found in start_box={cfg.start_box}; check the hazard layout")
 
     def _observation(self) -> Any:
         image = self.render_state(*self.state)

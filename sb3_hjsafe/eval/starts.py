@@ -65,7 +65,7 @@ class RecoverableStarts(gym.Wrapper):
                 if redraws == self.max_draws:
                     raise RuntimeError(
                         f"no start with true value >= {self.min_value} in {self.max_draws} draws (seed {seed}): lower "
-                        "min_value, or widen the env's start distribution (init_box, init_clearance)"
+                        "min_value, or widen the env's start distribution (start_box, start_clearance)"
                     )
                 redraws += 1
                 obs, info = self.env.reset()  # the same generator: deterministic per seed

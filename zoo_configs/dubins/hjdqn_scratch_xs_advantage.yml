@@ -16,8 +16,8 @@ sb3_hjsafe/DubinsCar-v0:
     activation_fn: LeakyReLU
   n_envs: 4
   env_kwargs:
-    init_box: 3.0
-    init_in_failure: true
+    start_box: 3.0
+    start_in_failure: true
     terminate_on_failure: false
     max_episode_steps: 100
   gamma: 0.95

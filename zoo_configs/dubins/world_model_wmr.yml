@@ -2,7 +2,7 @@
 # reconstruction loss (weight 30, foreground pixels weighted 5x, VICReg variance term), images only as in the paper's Dubins
 # setting. DINO-WM's frameskip 5: over 5 steps the car's motion is visible, so the encoder must carry its position
 # and heading. Train it on a dataset that covers the states the HJ critic will see:
-#   sb3-hjsafe collect --output datasets/dubins_broad --episodes 100 --noise 0.5 --env-kwargs init_box=3.0 init_in_failure=true
+#   sb3-hjsafe collect --output datasets/dubins_broad --episodes 100 --noise 0.5 --env-kwargs start_box=3.0 start_in_failure=true
 #   sb3-hjsafe train-wm --dataset datasets/dubins_broad --config zoo_configs/dubins/world_model_wmr.yml --output runs/wm/wmr
 preset: cpu
 backbone: wmr

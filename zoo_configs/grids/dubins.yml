@@ -14,7 +14,7 @@ modes: [critic, lookahead]
 dataset:
   episodes: 200
   noise: 0.5
-  env_kwargs: {init_box: 3.0, init_in_failure: true}
+  env_kwargs: {start_box: 3.0, start_in_failure: true}
 # The main job's protocol: tau chosen on validation seeds, 50 recoverable test starts.
 evaluate:
   episodes: 50
