@@ -93,7 +93,8 @@ def renamed_options(options: dict[str, Any]) -> dict[str, Any]:
         renamed[new] = renamed.pop(old)
     if earlier:
         changes = ", ".join(f"{old!r} is now {OPTION_ALIASES[old]!r}" for old in earlier)
-        warnings.warn(f"Dubins options renamed: {changes}; the earlier names go in a later release", FutureWarning, stacklevel=3)
+        message = f"Dubins options renamed: {changes}; the earlier names go in a later release"
+        warnings.warn(message, FutureWarning, stacklevel=3)
     return renamed
 
 
