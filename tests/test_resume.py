@@ -31,7 +31,7 @@ from sb3_hjsafe.zoo.resume import (
     load_resume_point,
     read_resume_point,
 )
-from sb3_hjsafe.zoo.run import TrainingStopped, train, training_parts
+from sb3_hjsafe.zoo.run import TrainingStopped, run_checkpoints, train, training_parts
 
 pytestmark = [
     pytest.mark.usefixtures("one_thread"),
@@ -72,8 +72,8 @@ class StopAt(ResumePointCallback):
             self.request_stop()
         return super()._on_step()
 
-    def take_point(self):
-        super().take_point()
+    def take_point(self, stop=False):
+        super().take_point(stop)
         model = self.model
         self.at_point = {
             "buffer": {k: v.copy() for k, v in buffer_arrays(model.replay_buffer).items()},
@@ -188,7 +188,10 @@ def test_a_stopped_train_resumes_to_the_uninterrupted_runs_step_count_with_one_l
     monkeypatch.setattr(ResumePointCallback, "_on_step", original_on_step)
     again = train(output_dir=tmp_path / "parts", checkpoint_freq=40, **run)
 
-    assert again.resumed_from == tmp_path / "parts" / "checkpoints" / "checkpoint_100_steps.zip"
+    # the stop point resumed the run but is no checkpoint: an evaluation's candidates are the grid's every 40 steps
+    assert again.resumed_from == tmp_path / "parts" / "checkpoints" / "stopped_100_steps.zip"
+    assert [steps for steps, _ in run_checkpoints(tmp_path / "parts" / "checkpoints")] == [40, 80, 120, 160, 200]
+    assert not (tmp_path / "parts" / "checkpoints" / "stopped_100_steps.zip").exists()  # superseded at 120
     assert HJDQN.load(again.model_path).num_timesteps == HJDQN.load(whole.model_path).num_timesteps == 240
     assert training_parts(tmp_path / "parts") == [
         {"start_step": 0, "end_step": 100, "n_timesteps": 240, "stopped": True},

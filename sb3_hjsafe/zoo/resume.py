@@ -3,7 +3,9 @@
 A *resume point* is what SB3 does not keep in a model file but a run needs to go on where it stopped:
 
 * the model itself, as SB3 saves it (parameters, optimizers, step and update counts, schedules' progress, the
-  margin source where it is saved with the model): the run's newest ``checkpoint_<steps>_steps.zip``;
+  margin source where it is saved with the model): the run's newest ``checkpoint_<steps>_steps.zip``, or
+  ``stopped_<steps>_steps.zip`` where a stop was asked for between two checkpoints (a stop point is no checkpoint:
+  it is not among the critics an evaluation chooses from, and it is removed once a later point supersedes it);
 * the replay buffer (``save_replay_buffer``: every margin buffer the HJ models use, the compact latent and
   trunk-token ones included);
 * the random states of Python, NumPy, torch and the model's action space (exploration, buffer sampling, action
@@ -27,7 +29,7 @@ import random
 import signal
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -41,6 +43,8 @@ from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, 
 from sb3_hjsafe.common.utils import atomic_path, write_json_atomic
 
 RESUME_FILE = "resume.json"
+#: the model file prefix of a point taken where a stop was asked for (the checkpoints' is the callback's ``prefix``)
+STOP_PREFIX = "stopped"
 LOG_FILE = "progress.csv"
 _STEP_COLUMN = "time/total_timesteps"
 
@@ -70,14 +74,16 @@ def set_random_states(model: BaseAlgorithm, states: dict[str, Any]) -> None:
     model.action_space.np_random.bit_generator.state = states["action_space"]
 
 
-def save_resume_point(model: BaseAlgorithm, folder: str | Path, prefix: str = "checkpoint") -> Path:
+def save_resume_point(model: BaseAlgorithm, folder: str | Path, prefix: str = "checkpoint", stop: bool = False) -> Path:
     """Write ``model`` (``<prefix>_<steps>_steps.zip``), its replay buffer and its random states into ``folder``.
 
+    :param stop: a point taken where a stop was asked for: its model is ``stopped_<steps>_steps.zip`` (no checkpoint),
+        removed again when a later point supersedes it.
     :return: the path of ``resume.json``, which names the three and is written last.
     """
     folder = Path(folder)
     steps = model.num_timesteps
-    model_path = folder / f"{prefix}_{steps}_steps.zip"
+    model_path = folder / f"{STOP_PREFIX if stop else prefix}_{steps}_steps.zip"
     buffer_path = folder / f"replay_buffer_{steps}_steps.pkl"
     with atomic_path(model_path) as tmp:
         model.save(tmp)
@@ -88,12 +94,21 @@ def save_resume_point(model: BaseAlgorithm, folder: str | Path, prefix: str = "c
         "num_timesteps": steps,
         "model": model_path.name,
         "replay_buffer": buffer_path.name,
+        "stop": stop,
         "random_states": random_states(model),
     }
     resume_file = write_json_atomic(folder / RESUME_FILE, record)
-    if previous is not None and previous["replay_buffer"] != buffer_path.name:  # one buffer on disk: they are large
-        (folder / previous["replay_buffer"]).unlink(missing_ok=True)
+    if previous is not None:
+        _remove_superseded(folder, previous, keep={model_path.name, buffer_path.name})
     return resume_file
+
+
+def _remove_superseded(folder: Path, record: dict[str, Any], keep: Collection[str] = ()) -> None:
+    """Remove an earlier point's replay buffer (one on disk: they are large) and its model where it was a stop point."""
+    names = [record["replay_buffer"], *([record["model"]] if record.get("stop") else [])]
+    for name in names:
+        if name not in keep:
+            (folder / name).unlink(missing_ok=True)
 
 
 def read_resume_point(folder: str | Path) -> dict[str, Any] | None:
@@ -112,11 +127,11 @@ def read_resume_point(folder: str | Path) -> dict[str, Any] | None:
 
 
 def discard_resume_point(folder: str | Path) -> None:
-    """Remove ``folder``'s resume record and its replay buffer; its model checkpoints stay."""
+    """Remove ``folder``'s resume record, its replay buffer and its stop point's model; the checkpoints stay."""
     record = read_resume_point(folder)
     (Path(folder) / RESUME_FILE).unlink(missing_ok=True)
     if record is not None:
-        (Path(folder) / record["replay_buffer"]).unlink(missing_ok=True)
+        _remove_superseded(Path(folder), record)
 
 
 def load_resume_point(cls: type[BaseAlgorithm], folder: str | Path, env: Any, device: str = "auto") -> BaseAlgorithm:
@@ -162,19 +177,21 @@ class ResumePointCallback(BaseCallback):
         self._last_saved: int | None = None
 
     def _init_callback(self) -> None:
-        self._last_saved = self.num_timesteps
+        # the model's count: the callback's own is 0 until its first step, which would make a resumed run's first
+        # rollout start a checkpoint of the resume step
+        self._last_saved = self.model.num_timesteps
 
     def _on_rollout_start(self) -> None:
         assert self._last_saved is not None
         due = self.num_timesteps // self.save_freq > self._last_saved // self.save_freq
         if (due or self.stop_requested) and self.stopped_at is None:
-            self.take_point()
+            self.take_point(stop=self.stop_requested and not due)
             if self.stop_requested:
                 self.stopped_at = self.num_timesteps
 
-    def take_point(self) -> None:
-        """Write a resume point of the model now (:func:`save_resume_point`)."""
-        save_resume_point(self.model, self.folder, self.prefix)
+    def take_point(self, stop: bool = False) -> None:
+        """Write a resume point of the model now (:func:`save_resume_point`; ``stop``: a stop point, no checkpoint)."""
+        save_resume_point(self.model, self.folder, self.prefix, stop=stop)
         self._last_saved = self.num_timesteps
 
     def _on_step(self) -> bool:
