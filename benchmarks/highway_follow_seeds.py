@@ -1,12 +1,14 @@
 """HighwayFollow filters over training seeds: tau on validation seeds, then PID vs shielded PID on 50 test seeds.
 
-Each run folder is one ``sb3-hjsafe train --algo hjdqn --env sb3_hjsafe/HighwayFollow-v0 --seed S`` output. For
-each, tau is chosen on 20 validation episodes (seeds 20000-20019) among :data:`TAU_CANDIDATES` (metres, the
-margin's unit) as the one with the fewest collisions that keeps 90% of the PID's return (the return is the
-distance travelled, see ``HighwayFollowEnv._reward``); then ``FollowPID`` alone and shielded drive the 50 test
-seeds 10000-10049, with collisions (highway-env's ``crashed``) ending the episode. The summary gives each seed's
-share of the PID's collisions kept and of its distance, and their mean and spread over the seeds; a figure shows
-one test episode with the shield's interventions marked. Results: ``results/highway_follow_seeds.json``.
+Each run folder is one ``sb3-hjsafe train --algo hjdqn --env sb3_hjsafe/HighwayFollow-v0 --seed S`` output. The
+protocol and the shield rule are files (``--protocol``, default ``zoo_configs/protocols/highway_follow.yml``: tau
+chosen on 20 validation seeds among 0 to 8 m of margin as the fewest collisions that keep 90% of the PID's return,
+the distance travelled, see ``HighwayFollowEnv._reward``; then ``FollowPID`` alone and shielded on 50 test seeds,
+highway-env's ``crashed`` ending the episode; ``--rule``, default ``zoo_configs/rules/auto_tau.yml``), run by
+:func:`sb3_hjsafe.eval.under_protocol.evaluate_under`; the results file records both files' hashes and the commit.
+The summary gives each seed's share of the PID's collisions kept and of its distance, and their mean and spread
+over the seeds; a figure shows one test episode with the shield's interventions marked. Results:
+``results/highway_follow_seeds.json``.
 
     python -m benchmarks.highway_follow_seeds runs/highway_follow/seed0 runs/highway_follow/seed1 runs/highway_follow/seed2
 """
@@ -26,20 +28,18 @@ from benchmarks.bench_highway import FIGURES, TEST_SEED
 from benchmarks.common import cached_evaluation, save, save_figure, spread
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.envs.highway_follow import ACCELERATION_RANGE, FollowPID
-from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, select_tau
-from sb3_hjsafe.eval.protocol import TEST_EPISODES as N_EPISODES
-from sb3_hjsafe.eval.protocol import VALIDATION_EPISODES as N_VALIDATION
-from sb3_hjsafe.eval.protocol import VALIDATION_SEED
+from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule, provenance
+from sb3_hjsafe.eval.under_protocol import evaluate_under
 from sb3_hjsafe.shield import ShieldedPolicy
 from sb3_hjsafe.zoo.run import trained_observation_options
 
 ENV_ID = "sb3_hjsafe/HighwayFollow-v0"
-#: the switching margins tried, in metres of margin
-TAU_CANDIDATES = (0.0, 1.0, 2.0, 4.0, 6.0, 8.0)
+CONFIGS = Path(__file__).resolve().parents[1] / "zoo_configs"
+#: the steps of the figure's episode (the protocol's episode length)
 MAX_STEPS = 200
-KEYS = {"failure_key": "crashed", "success_key": None}
-#: each run's evaluation, kept in its folder: a benchmark run again (more seeds trained) evaluates only new runs
-CACHE = "highway_follow_evaluation.json"
+#: each run's evaluation, kept in its folder per rule (``highway_follow_<output name of the rule>.json``): a benchmark
+#: run again (more seeds trained) evaluates only new runs
+CACHE = "highway_follow"
 
 
 def observation_options(run: Path) -> dict[str, Any]:
@@ -47,33 +47,21 @@ def observation_options(run: Path) -> dict[str, Any]:
     return trained_observation_options(run / "model.zip", ENV_ID)
 
 
-def evaluate_run(run: Path, n_episodes: int, n_validation: int = N_VALIDATION) -> dict[str, Any]:
-    """Tau on the validation seeds, then the test comparison, for one trained run folder."""
+def evaluate_run(run: Path, protocol: EvaluationProtocol, rule: ShieldRule, files: dict[str, Path]) -> dict[str, Any]:
+    """Tau on the validation seeds (where the rule says ``auto``), then the test comparison, for one run folder."""
     model = load_safety_model(run / "model.zip", device="cpu")
     options = observation_options(run)
 
     def make_env() -> gym.Env:
         return gym.make(ENV_ID, **options)
 
-    tau, validation = select_tau(
-        make_env,
-        FollowPID,
-        model,
-        candidates=TAU_CANDIDATES,
-        n_episodes=n_validation,
-        seed=VALIDATION_SEED,
-        max_steps=MAX_STEPS,
-        **KEYS,
-    )
-    report = compare_with_and_without_shield(
-        make_env, FollowPID, model, tau=tau, n_episodes=n_episodes, seed=TEST_SEED, max_steps=MAX_STEPS, **KEYS
-    )
+    report = evaluate_under(protocol, rule, make_env, FollowPID, {"final": model}, files=files)
     pid, shielded = report["unshielded"], report["shielded"]
     return {
         "run": str(run),
         "options": options,
-        "tau": tau,
-        "tau_validation": validation,
+        "tau": report["tau"],
+        "tau_validation": report["tau_validation"],
         "pid": pid,
         "shielded": shielded,
         "collisions_kept": shielded["violations_per_episode"] / max(pid["violations_per_episode"], 1e-9),
@@ -176,21 +164,27 @@ def episode_figure(path: Path, traces: dict[str, Any], tau: float, seed: int) ->
 
 def main(
     runs: list[Path],
-    n_episodes: int = N_EPISODES,
-    n_validation: int = N_VALIDATION,
+    protocol_file: Path = CONFIGS / "protocols" / "highway_follow.yml",
+    rule_file: Path = CONFIGS / "rules" / "auto_tau.yml",
     results_name: str = "highway_follow_seeds",
     figure: bool = True,
 ) -> dict[str, Any]:
     th.set_num_threads(1)
-    protocol = {"episodes": n_episodes, "validation_episodes": n_validation, "tau_candidates": list(TAU_CANDIDATES)}
+    protocol, rule = EvaluationProtocol.load(protocol_file), ShieldRule.load(rule_file)
+    files = {"protocol": protocol_file, "rule": rule_file}
+    made = provenance(protocol, rule, files)
+    key = {"protocol": made["protocol"], "rule": made["rule"]}
     results = [
-        cached_evaluation(run / CACHE, protocol, lambda run=run: evaluate_run(run, n_episodes, n_validation)) for run in runs
+        cached_evaluation(
+            run / f"{CACHE}_{rule.output_name(protocol)}.json", key, lambda run=run: evaluate_run(run, protocol, rule, files)
+        )
+        for run in runs
     ]
     summary = {key: spread([r[key] for r in results]) for key in ("collisions_kept", "distance_kept")}
     summary["pid_collisions_per_episode"] = spread([r["pid"]["violations_per_episode"] for r in results])
     summary["shielded_collisions_per_episode"] = spread([r["shielded"]["violations_per_episode"] for r in results])
     summary["interventions_per_episode"] = spread([r["shielded"]["interventions_per_episode"] for r in results])
-    save(results_name, {"summary": summary, "runs": results})
+    save(results_name, {**made, "summary": summary, "runs": results})
     if not figure:
         return summary
     first = results[0]
@@ -202,11 +196,11 @@ def main(
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run folders of sb3-hjsafe train (model.zip, config.yml)")
-    parser.add_argument("--episodes", type=int, default=N_EPISODES, help="test episodes per run")
-    parser.add_argument("--validation-episodes", type=int, default=N_VALIDATION, help="episodes that choose tau")
+    parser.add_argument("--protocol", type=Path, default=CONFIGS / "protocols" / "highway_follow.yml")
+    parser.add_argument("--rule", type=Path, default=CONFIGS / "rules" / "auto_tau.yml")
     parser.add_argument("--results", default="highway_follow_seeds", help="name of the results file (results/NAME.json)")
     parser.add_argument("--no-figure", action="store_true", help="skip the episode figure")
     args = parser.parse_args()
-    summary = main(args.runs, args.episodes, args.validation_episodes, args.results, not args.no_figure)
+    summary = main(args.runs, args.protocol, args.rule, args.results, not args.no_figure)
     for key, value in summary.items():
         print(key, value)

@@ -1,0 +1,64 @@
+"""The task experiments of benchmarks/ run under a protocol file and a rule file, and record both."""
+
+import json
+
+import gymnasium as gym
+import pytest
+import yaml
+
+import benchmarks.common
+from sb3_hjsafe import HJDQN
+from sb3_hjsafe.common.utils import sha256_file
+
+#: a protocol of the experiments' form, small enough for a test
+SMALL_PROTOCOL = {
+    "test_seed": 10000,
+    "test_episodes": 2,
+    "validation_seed": 20000,
+    "validation_episodes": 2,
+    "max_steps": 8,
+    "starts": "all",
+    "tau_criterion": "return",
+    "tau_tolerance": 0.9,
+    "tau_candidates": [0.0, 4.0],
+    "checkpoints": False,
+    "nominal_mode": "deterministic",
+    "failure_key": "crashed",
+    "success_key": None,
+}
+
+
+@pytest.fixture
+def results(tmp_path, monkeypatch):
+    folder = tmp_path / "results"
+    folder.mkdir()
+    monkeypatch.setattr(benchmarks.common, "RESULTS", folder)
+    return folder
+
+
+def test_highway_follow_seeds_runs_under_its_protocol_and_rule_files_and_caches_per_run(tmp_path, results, monkeypatch):
+    from benchmarks import highway_follow_seeds
+
+    env = gym.make("sb3_hjsafe/HighwayFollow-v0")
+    run = tmp_path / "seed0"
+    critic = HJDQN("MultiInputPolicy", env, backbone="scratch_cnn", backbone_kwargs={"size": "tiny"}, buffer_size=10)
+    critic.save(run / "model")
+    protocol = tmp_path / "protocol.yml"
+    protocol.write_text(yaml.safe_dump(SMALL_PROTOCOL))
+    rule = highway_follow_seeds.CONFIGS / "rules" / "auto_tau.yml"
+
+    summary = highway_follow_seeds.main([run], protocol, rule, "follow", figure=False)
+    record = json.loads((results / "follow.json").read_text())
+    assert record["protocol_sha256"] == sha256_file(protocol) and record["rule_sha256"] == sha256_file(rule)
+    assert record["protocol"]["tau_candidates"] == [0.0, 4.0] and record["rule"]["tau"] == "auto"
+    (evaluated,) = record["runs"]
+    assert evaluated["tau"] in (0.0, 4.0) and [row["tau"] for row in evaluated["tau_validation"]] == [0.0, 4.0]
+    assert len(evaluated["episodes"]["pid"]) == 2 and summary["collisions_kept"]["mean"] >= 0
+
+    def no_evaluation(*args, **kwargs):
+        raise AssertionError("the run's evaluation under the same protocol and rule was not read back")
+
+    monkeypatch.setattr(highway_follow_seeds, "evaluate_under", no_evaluation)
+    again = highway_follow_seeds.main([run], protocol, rule, "follow", figure=False)
+    assert {key: value["mean"] for key, value in again.items()} == {key: value["mean"] for key, value in summary.items()}
+    assert (run / "highway_follow_evaluation.json").is_file()  # the cache, named by the rule's output name
