@@ -1,21 +1,21 @@
 """CarGoal filters around the PPO agent: tau on validation seeds, then the trade-off over tau on 50 test seeds.
 
-Each filter is a critic run (``sb3-hjsafe train --algo hjdqn --env sb3_hjsafe/BulletCarGoal-v0 ...``) with its own
-tau grid, in its margin's units: metres for the true margin, ``h`` for a failure classifier's. For each, tau is
-chosen on 20 validation episodes (seeds 20000-20019) as the one with the fewest violations that keeps half the
-agent's goals (``select_tau(criterion="successes", success_tolerance=0.5)``); then the PPO agent, alone and under
-the filter at every tau of the grid, drives the 50 test seeds 10000-10049 (300 steps each). The agent reads the
-privileged goal state; the critic the camera frames and the proprioception. Results:
-``results/car_goal_filter.json``; the trade-off figure ``docs/figures/cargoal_tau_tradeoff.png`` (``--results NAME``:
-``results/NAME.json`` and ``docs/figures/NAME_tradeoff.png``, so that other filters do not replace these).
-``--fallback preferred`` replaces a rejected action with the agent's favourite among those the critic passes
-(``SafetyFilter(fallback="preferred")``), ``--rescale-gaps`` switches on advantage-learning critics' values with
-their widened gaps undone (``SafetyFilter(rescale_gaps=True)``). ``--checkpoints`` chooses each run's critic among
-its checkpoints and final model together with tau, by the same rule on the same validation episodes
-(``select_critic``), and drives the test seeds with the chosen one. Each choice is cached apart.
+Each filter is a critic run (``sb3-hjsafe train --algo hjdqn --env sb3_hjsafe/BulletCarGoal-v0 ...``), optionally
+with its own tau grid in its margin's units (metres for the true margin, ``h`` for a failure classifier's). The
+protocol and the shield rule are files (``--protocol``, default ``zoo_configs/protocols/car_goal.yml``: the critic
+among each run's checkpoints and tau chosen together on 20 validation episodes as the fewest violations that keep
+half the agent's goals, then 50 test episodes of 300 steps; ``--rule``, default ``zoo_configs/rules/car_goal.yml``:
+the agent reads the privileged goal state, the critic the camera frames and the proprioception, a rejected action
+is replaced by the agent's favourite among those the critic passes), run by
+:func:`sb3_hjsafe.eval.under_protocol.tradeoff_under`: the agent alone and under the chosen critic at every tau of
+the grid drive the test seeds. ``--fallback``, ``--rescale-gaps`` and ``--checkpoints`` / ``--no-checkpoints``
+replace the files' fields (the results file lists them as overrides). Each evaluation is cached in its run folder
+per rule. Results: ``results/car_goal_filter.json`` (both files' hashes and the commit); the trade-off figure
+``docs/figures/cargoal_tau_tradeoff.png`` (``--results NAME``: ``results/NAME.json`` and
+``docs/figures/NAME_tradeoff.png``, so that other filters do not replace these).
 
     python -m benchmarks.car_goal_filter --agent runs/cargoal_ppo.zip \\
-        --filter "true margin=runs/cargoal_true:0,0.1,0.2,0.4,0.6" --filter "classifier h(z)=runs/cargoal_clf_hj:0,1,2,4"
+        --filter "classifier h(z), seed 0=runs/cargoal_clf_hj_al" --filter "classifier h(z), seed 1=runs/cargoal_clf_hj_al_s1"
 """
 
 from __future__ import annotations
@@ -28,59 +28,45 @@ import gymnasium as gym
 import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
-from benchmarks.bench_car_goal import FIGURES, TEST_SEED, summary_row
-from benchmarks.common import SEED_SUFFIX, filter_results, over_seeds, save, save_figure, shield_rule
+from benchmarks.bench_car_goal import FIGURES, summary_row
+from benchmarks.common import (
+    SEED_SUFFIX,
+    filter_results,
+    over_seeds,
+    parse_filter,
+    protocol_and_rule,
+    save,
+    save_figure,
+    tradeoff_rows,
+)
 from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import sha256_file
-from sb3_hjsafe.eval.closed_loop import run_episodes, select_critic
-from sb3_hjsafe.eval.protocol import TEST_EPISODES as N_EPISODES
-from sb3_hjsafe.eval.protocol import VALIDATION_EPISODES as N_VALIDATION
-from sb3_hjsafe.eval.protocol import VALIDATION_SEED
-from sb3_hjsafe.shield import FALLBACKS, KeyedPolicy, ShieldedPolicy
+from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule
+from sb3_hjsafe.eval.under_protocol import tradeoff_under
+from sb3_hjsafe.shield import FALLBACKS
 from sb3_hjsafe.zoo.run import run_critics
 
 ENV_ID = "sb3_hjsafe/BulletCarGoal-v0"
-MAX_STEPS = 300
-#: what a chosen tau keeps: half the agent's goals per episode
-CRITERION, TOLERANCE = "successes", 0.5
-KEYS = {"nominal_keys": "state", "critic_keys": ["image", "proprio"]}
-CACHE = "car_goal_evaluation.json"
+CONFIGS = Path(__file__).resolve().parents[1] / "zoo_configs"
+PROTOCOL_FILE, RULE_FILE = CONFIGS / "protocols" / "car_goal.yml", CONFIGS / "rules" / "car_goal.yml"
+#: the shipped protocol's episode length and the shipped rule's observation keys (for the task's other experiments)
+MAX_STEPS = EvaluationProtocol.load(PROTOCOL_FILE).max_steps
+KEYS = {name: keys for name, keys in ShieldRule.load(RULE_FILE).filter_options().items() if name.endswith("_keys")}
+#: each run's evaluation, kept in its folder per rule (``car_goal_<output name of the rule>.json``)
+CACHE = "car_goal"
 
 
 def make_env() -> gym.Env:
     return gym.make(ENV_ID, obs_keys=("image", "proprio", "state"))
 
 
-def evaluate_filter(
-    run: Path, agent_path: str, taus: list[float], n_episodes: int, fallback: str, rescale_gaps: bool, checkpoints: bool
-) -> dict[str, Any]:
+def evaluate_filter(run: Path, agent_path: str, protocol: EvaluationProtocol, rule: ShieldRule) -> dict[str, Any]:
     from stable_baselines3 import PPO
 
     agent = PPO.load(agent_path, device="cpu")
     model = run / "model.zip"
-    critics = run_critics(model) if checkpoints else {"final": load_safety_model(model, device="cpu")}
-    name, chosen, validation = select_critic(
-        make_env,
-        lambda env: agent,
-        critics,
-        candidates=taus,
-        n_episodes=N_VALIDATION,
-        seed=VALIDATION_SEED,
-        max_steps=MAX_STEPS,
-        success_tolerance=TOLERANCE,
-        criterion=CRITERION,
-        fallback=fallback,
-        rescale_gaps=rescale_gaps,
-        **KEYS,
-    )
-    env = make_env()
-    alone = run_episodes(env, KeyedPolicy(agent, "state"), n_episodes, TEST_SEED, MAX_STEPS, desc="agent alone")
-    shielded = {}
-    for tau in taus:
-        policy = ShieldedPolicy(agent, critics[name], tau=tau, fallback=fallback, rescale_gaps=rescale_gaps, **KEYS)
-        shielded[str(tau)] = summary_row(run_episodes(env, policy, n_episodes, TEST_SEED, MAX_STEPS, desc=f"tau={tau}"))
-    env.close()
-    return {"critic": name, "tau": chosen, "tau_validation": validation, "alone": summary_row(alone), "shielded": shielded}
+    critics = run_critics(model) if protocol.checkpoints else {"final": load_safety_model(model, device="cpu")}
+    return tradeoff_rows(tradeoff_under(protocol, rule, make_env, lambda env: agent, critics), summary_row)
 
 
 def tradeoff_figure(
@@ -118,46 +104,33 @@ def tradeoff_figure(
     return save_figure(fig, path)
 
 
-def parse_filter(text: str) -> tuple[str, Path, list[float]]:
-    """``"NAME=RUN:TAU,TAU,..."`` -> (name, run folder, taus)."""
-    name, sep, rest = text.partition("=")
-    run, sep2, taus = rest.rpartition(":")
-    if not (sep and sep2 and name and run and taus):
-        raise argparse.ArgumentTypeError(f"expected NAME=RUN:TAU,TAU,..., got {text!r}")
-    return name, Path(run), [float(tau) for tau in taus.split(",")]
-
-
 #: the results file's default name
 RESULTS = "car_goal_filter"
 
 
 def main(
     agent_path: str,
-    filters: list[tuple[str, Path, list[float]]],
-    n_episodes: int = N_EPISODES,
+    filters: list[tuple[str, Path, list[float] | None]],
     results_name: str = RESULTS,
-    fallback: str = "safest",
-    rescale_gaps: bool = False,
-    checkpoints: bool = False,
+    protocol_file: Path = PROTOCOL_FILE,
+    rule_file: Path = RULE_FILE,
+    protocol_fields: dict[str, Any] | None = None,
+    rule_fields: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     th.set_num_threads(1)
+    protocol, rule, made = protocol_and_rule(protocol_file, rule_file, protocol_fields, rule_fields)
     # the agent's digest, not only its path: an agent trained again at the same path is evaluated again
-    agent = {"path": agent_path, "sha256": sha256_file(agent_path)}
-    protocol = {"agent": agent, "episodes": n_episodes, "criterion": [CRITERION, TOLERANCE]}
-    rule, suffix = shield_rule(rescale_gaps, fallback)
-    protocol.update(rule)
-    if checkpoints:
-        protocol["checkpoints"], suffix = True, f"{suffix}_checkpoints"
-    cache = CACHE.replace(".json", f"{suffix}.json")
+    key = {"agent": {"path": agent_path, "sha256": sha256_file(agent_path)}, "rule": made["rule"]}
     results = filter_results(
         filters,
         protocol,
-        cache,
-        lambda run, taus: evaluate_filter(run, agent_path, taus, n_episodes, fallback, rescale_gaps, checkpoints),
+        key,
+        f"{CACHE}_{rule.output_name(protocol)}.json",
+        lambda run, own: evaluate_filter(run, agent_path, own, rule),
         progress=("goals_per_episode", "goals"),
     )
-    summary = {"env": ENV_ID, "test_seed": TEST_SEED, "max_steps": MAX_STEPS, "filters": results}
-    save(results_name, {**summary, "over_seeds": over_seeds(results, "goals")})
+    record = {"env": ENV_ID, "agent": agent_path, **made, "filters": results}
+    save(results_name, {**record, "over_seeds": over_seeds(results, "goals")})
     figure = "cargoal_tau_tradeoff.png" if results_name == RESULTS else f"{results_name}_tradeoff.png"
     tradeoff_figure(FIGURES / figure, results)
     return results
@@ -167,14 +140,24 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--agent", required=True, help="the saved PPO agent on the goal state (.zip)")
     draws = f"'NAME{SEED_SUFFIX}K' is draw K of NAME, summarised over seeds"
-    parser.add_argument("--filter", type=parse_filter, action="append", required=True, help=f"NAME=RUN:TAU,TAU,... ({draws})")
-    parser.add_argument("--episodes", type=int, default=N_EPISODES)
+    parser.add_argument("--filter", type=parse_filter, action="append", required=True, help=f"NAME=RUN[:TAU,...] ({draws})")
     parser.add_argument("--results", default=RESULTS, help="name of the results file in results/ (and of the figure)")
-    parser.add_argument("--fallback", default="safest", choices=FALLBACKS, help="what replaces a rejected action")
-    parser.add_argument("--rescale-gaps", action="store_true", help="undo advantage-learning critics' widened gaps")
-    parser.add_argument("--checkpoints", action="store_true", help="choose each run's checkpoint with its tau on validation")
+    parser.add_argument("--protocol", type=Path, default=PROTOCOL_FILE, help="the evaluation protocol's file")
+    parser.add_argument("--rule", type=Path, default=RULE_FILE, help="the shield rule's file")
+    parser.add_argument("--episodes", type=int, help="test episodes (default: the protocol's)")
+    parser.add_argument("--fallback", choices=FALLBACKS, help="what replaces a rejected action (default: the rule's)")
+    parser.add_argument("--rescale-gaps", action=argparse.BooleanOptionalAction, help="undo advantage learning's gaps")
+    parser.add_argument("--checkpoints", action=argparse.BooleanOptionalAction, help="choose each run's checkpoint too")
     args = parser.parse_args()
-    results = main(args.agent, args.filter, args.episodes, args.results, args.fallback, args.rescale_gaps, args.checkpoints)
+    results = main(
+        args.agent,
+        args.filter,
+        args.results,
+        args.protocol,
+        args.rule,
+        {"test_episodes": args.episodes, "checkpoints": args.checkpoints},
+        {"fallback": args.fallback, "rescale_gaps": args.rescale_gaps},
+    )
     for name, result in results.items():
         kept = f"kept {result['kept_violations']:.0%} of the violations, {result['kept_goals']:.0%} of the goals"
         print(name, result.get("critic", "final"), "tau", result["tau"], kept)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import json
 import platform
 import statistics
@@ -14,7 +16,7 @@ import torch as th
 
 from sb3_hjsafe.common.cpu import cpu_flags, cpu_model
 from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic
-from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule
+from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule, provenance
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -83,52 +85,89 @@ def cached_evaluation(path: Path, protocol: dict[str, Any], evaluate: Callable[[
     return result
 
 
-def shield_rule(rescale_gaps: bool, fallback: str) -> tuple[dict[str, Any], str]:
-    """What a shield rule other than the default adds to an evaluation's protocol, and to its cache file's name.
+def parse_filter(text: str) -> tuple[str, Path, list[float] | None]:
+    """``"NAME=RUN:TAU,TAU,..."`` -> (name, run folder, taus); ``"NAME=RUN"`` -> (name, run folder, ``None``: the
+    protocol's candidates)."""
+    name, sep, rest = text.partition("=")
+    run, sep2, taus = rest.rpartition(":")
+    if not (sep and name and rest):
+        raise argparse.ArgumentTypeError(f"expected NAME=RUN or NAME=RUN:TAU,TAU,..., got {text!r}")
+    if not sep2:
+        return name, Path(rest), None
+    try:
+        return name, Path(run), [float(tau) for tau in taus.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"the taus of {text!r} must be numbers: NAME=RUN:TAU,TAU,...") from None
 
-    :param rescale_gaps: ``SafetyFilter(rescale_gaps=...)``.
-    :param fallback: ``SafetyFilter(fallback=...)``.
-    :return: the protocol entries (none for the default rule) and the suffix ``[_rescaled][_<fallback>]``: the
-        rule's own output name (``ShieldRule.output_name``) after its ``evaluation`` stem.
-    """
-    rule = ShieldRule(rescale_gaps=rescale_gaps, fallback=fallback)  # (checks the fallback)
-    entries = {
-        name: getattr(rule, name)
-        for name in ("rescale_gaps", "fallback")
-        if getattr(rule, name) != getattr(ShieldRule(), name)
+
+def protocol_and_rule(
+    protocol_file: Path,
+    rule_file: Path,
+    protocol_fields: dict[str, Any] | None = None,
+    rule_fields: dict[str, Any] | None = None,
+) -> tuple[EvaluationProtocol, ShieldRule, dict[str, Any]]:
+    """The protocol and the rule of two files, with the fields a command line replaces (``None`` values: as the file
+    says), and what a results file records of them (:func:`~sb3_hjsafe.eval.protocol.provenance`, the replaced fields
+    under ``overrides``: then the values differ from the files' hashes)."""
+    protocol, rule = EvaluationProtocol.load(protocol_file), ShieldRule.load(rule_file)
+    replaced = {
+        "protocol": {k: v for k, v in (protocol_fields or {}).items() if v is not None and v != getattr(protocol, k)},
+        "rule": {k: v for k, v in (rule_fields or {}).items() if v is not None and v != getattr(rule, k)},
     }
-    return entries, rule.output_name(EvaluationProtocol()).removeprefix("evaluation")
+    protocol, rule = dataclasses.replace(protocol, **replaced["protocol"]), dataclasses.replace(rule, **replaced["rule"])
+    made = provenance(protocol, rule, {"protocol": protocol_file, "rule": rule_file})
+    if replaced["protocol"] or replaced["rule"]:
+        made["overrides"] = {name: fields for name, fields in replaced.items() if fields}
+    return protocol, rule, made
 
 
 def filter_results(
-    filters: list[tuple[str, Path, list[float]]],
-    protocol: dict[str, Any],
+    filters: list[tuple[str, Path, list[float] | None]],
+    protocol: EvaluationProtocol,
+    key: dict[str, Any],
     cache: str,
-    evaluate: Callable[[Path, list[float]], dict[str, Any]],
+    evaluate: Callable[[Path, EvaluationProtocol], dict[str, Any]],
     progress: tuple[str, str],
 ) -> dict[str, Any]:
     """Each filter run's evaluation (cached in its folder), with the share of the nominal's violations and of its
     progress that the validation-chosen tau keeps.
 
-    :param filters: ``(name, run folder, taus)`` of each filter.
-    :param protocol: what every evaluation depends on besides the run and its taus.
+    :param filters: ``(name, run folder, taus)`` of each filter; its taus (in its margin's units) replace the
+        protocol's candidates, ``None`` keeps them.
+    :param protocol: the evaluation protocol.
+    :param key: what every evaluation depends on besides the run and its protocol (the agent, the rule).
     :param cache: the cache file's name inside each run folder.
-    :param evaluate: ``evaluate(run, taus)`` -> ``{"tau", "alone", "shielded": {str(tau): row}, ...}``.
+    :param evaluate: ``evaluate(run, protocol)`` -> ``{"tau", "alone", "shielded": {str(tau): row}, ...}``.
     :param progress: ``(row key, name)`` of the task's progress, e.g. ``("success_rate", "success")``: the share
         kept is stored as ``kept_<name>``.
     """
-    key, name_of_progress = progress
+    row_key, name_of_progress = progress
     results: dict[str, Any] = {}
     for name, run, taus in filters:
-        result = cached_evaluation(run / cache, {**protocol, "taus": taus}, lambda run=run, taus=taus: evaluate(run, taus))
+        own = protocol if taus is None else dataclasses.replace(protocol, tau_candidates=tuple(taus))
+        result = cached_evaluation(
+            run / cache, {**key, "protocol": own.to_dict()}, lambda run=run, own=own: evaluate(run, own)
+        )
         chosen, alone = result["shielded"][str(result["tau"])], result["alone"]
         results[name] = {
             "run": str(run),
             **result,
             "kept_violations": chosen["violations_per_episode"] / max(alone["violations_per_episode"], 1e-9),
-            f"kept_{name_of_progress}": chosen[key] / max(alone[key], 1e-9),
+            f"kept_{name_of_progress}": chosen[row_key] / max(alone[row_key], 1e-9),
         }
     return results
+
+
+def tradeoff_rows(made: dict[str, Any], summary_row: Callable[[list[Any]], dict[str, Any]]) -> dict[str, Any]:
+    """:func:`~sb3_hjsafe.eval.under_protocol.tradeoff_under`'s episodes as a task's summary rows (``summary_row``),
+    the shielded ones keyed by ``str(tau)``."""
+    return {
+        "critic": made["critic"],
+        "tau": made["tau"],
+        "tau_validation": made["tau_validation"],
+        "alone": summary_row(made["alone"]),
+        "shielded": {str(tau): summary_row(episodes) for tau, episodes in made["shielded"].items()},
+    }
 
 
 #: a filter named "NAME, seed K" is one training draw of the filter NAME

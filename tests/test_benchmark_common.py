@@ -1,12 +1,17 @@
-"""The benchmarks' summary over training seeds."""
+"""The experiments' shared parts: the summary over training seeds, filters on the command line, protocol files."""
 
 from __future__ import annotations
 
+import argparse
 import math
+from pathlib import Path
 
 import pytest
 
-from benchmarks.common import over_seeds, shield_rule
+from benchmarks.common import over_seeds, parse_filter, protocol_and_rule
+from sb3_hjsafe.common.utils import sha256_file
+
+CONFIGS = Path(__file__).resolve().parents[1] / "zoo_configs"
 
 
 def draw(violations: float, goals: float) -> dict[str, float]:
@@ -36,7 +41,25 @@ def test_one_draw_has_no_spread() -> None:
     assert math.isnan(group["kept_violations"]["sd"])
 
 
-def test_shield_rule_names_only_what_differs_from_the_default():
-    assert shield_rule(False, "safest") == ({}, "")
-    assert shield_rule(True, "safest") == ({"rescale_gaps": True}, "_rescaled")
-    assert shield_rule(True, "preferred") == ({"rescale_gaps": True, "fallback": "preferred"}, "_rescaled_preferred")
+def test_a_filter_names_its_run_and_optionally_its_own_taus():
+    assert parse_filter("classifier h(z), seed 0=runs/clf:-1,0,0.5") == (
+        "classifier h(z), seed 0",
+        Path("runs/clf"),
+        [-1.0, 0.0, 0.5],
+    )
+    assert parse_filter("true margin=runs/true") == ("true margin", Path("runs/true"), None)  # the protocol's taus
+    for bad in ("runs/clf", "name=", "name=runs/clf:0,high"):
+        with pytest.raises(argparse.ArgumentTypeError, match="NAME=RUN"):
+            parse_filter(bad)
+
+
+def test_protocol_and_rule_files_with_the_fields_a_command_line_replaces():
+    protocol_file, rule_file = CONFIGS / "protocols" / "car_goal.yml", CONFIGS / "rules" / "car_goal.yml"
+    protocol, rule, made = protocol_and_rule(protocol_file, rule_file, {"checkpoints": None}, {"fallback": None})
+    assert protocol.checkpoints and rule.fallback == "preferred" and "overrides" not in made  # None: as the file says
+    assert made["protocol_sha256"] == sha256_file(protocol_file) and made["rule_sha256"] == sha256_file(rule_file)
+    protocol, rule, made = protocol_and_rule(protocol_file, rule_file, {"checkpoints": False}, {"fallback": "safest"})
+    assert not protocol.checkpoints and rule.fallback == "safest" and made["protocol"]["checkpoints"] is False
+    assert made["overrides"] == {"protocol": {"checkpoints": False}, "rule": {"fallback": "safest"}}
+    with pytest.raises(ValueError, match="unknown fallback 'nearest'"):
+        protocol_and_rule(protocol_file, rule_file, rule_fields={"fallback": "nearest"})

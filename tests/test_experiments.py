@@ -62,3 +62,31 @@ def test_highway_follow_seeds_runs_under_its_protocol_and_rule_files_and_caches_
     again = highway_follow_seeds.main([run], protocol, rule, "follow", figure=False)
     assert {key: value["mean"] for key, value in again.items()} == {key: value["mean"] for key, value in summary.items()}
     assert (run / "highway_follow_evaluation.json").is_file()  # the cache, named by the rule's output name
+
+
+def test_car_goal_filter_runs_the_trade_off_under_the_shipped_rule_with_command_line_overrides(tmp_path, results, monkeypatch):
+    from stable_baselines3 import PPO
+
+    from benchmarks import car_goal_filter
+
+    monkeypatch.setattr(car_goal_filter, "FIGURES", tmp_path)
+    agent = tmp_path / "ppo.zip"
+    PPO("MlpPolicy", gym.make(car_goal_filter.ENV_ID, obs_keys=("state",)), n_steps=8, batch_size=8).save(agent)
+    run = tmp_path / "critic"
+    critic_env = gym.make(car_goal_filter.ENV_ID, obs_keys=("image", "proprio"))
+    HJDQN("MultiInputPolicy", critic_env, backbone="scratch_cnn", backbone_kwargs={"size": "tiny"}, buffer_size=10).save(
+        run / "model"
+    )
+    protocol = tmp_path / "protocol.yml"
+    protocol.write_text(yaml.safe_dump({**SMALL_PROTOCOL, "failure_key": "failure", "success_key": "success"}))
+    fields = {"checkpoints": False, "test_episodes": 1}  # the run saved no checkpoints
+    filters = [("classifier h(z), seed 0", run, [-1.0, 0.0]), ("classifier h(z), seed 1", run, None)]
+    found = car_goal_filter.main(str(agent), filters, "goal", protocol, car_goal_filter.RULE_FILE, fields)
+    record = json.loads((results / "goal.json").read_text())
+    assert record["rule"]["fallback"] == "preferred" and record["rule"]["critic_keys"] == ["image", "proprio"]
+    assert record["overrides"] == {"protocol": {"test_episodes": 1}}  # the file's checkpoints were false already
+    assert list(found["classifier h(z), seed 0"]["shielded"]) == ["-1.0", "0.0"]  # the filter's own taus
+    assert list(found["classifier h(z), seed 1"]["shielded"]) == ["0.0", "4.0"]  # the protocol's
+    assert len(found["classifier h(z), seed 0"]["alone"]["episodes"]) == 1
+    assert record["over_seeds"]["classifier h(z)"]["seeds"] == ["classifier h(z), seed 0", "classifier h(z), seed 1"]
+    assert (tmp_path / "goal_tradeoff.png").is_file()

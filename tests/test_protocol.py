@@ -141,3 +141,25 @@ def test_a_rule_makes_its_filter():
         SafetyFilter.from_rule(PushCritic(), rule)
     with pytest.raises(ValueError, match=r"the rule fixes tau=0\.5; got tau=0\.1"):
         SafetyFilter.from_rule(PushCritic(), ShieldRule(tau=0.5), tau=0.1)
+
+
+def test_the_trade_off_under_a_protocol_tests_every_candidate_tau_with_the_chosen_critic():
+    from sb3_hjsafe.eval.under_protocol import tradeoff_under
+
+    protocol = EvaluationProtocol(
+        test_episodes=3, validation_episodes=3, max_steps=60, starts="all", tau_criterion="return",
+        tau_candidates=(-2.0, 0.0), checkpoints=True, success_key=None,
+    )  # fmt: skip
+    critics = {"balances": HandCritic(True), "pushes left": HandCritic(False)}
+    made = tradeoff_under(protocol, ShieldRule(), make_env, lambda env: PushLeft(), critics, progress_bar=False)
+    assert (made["critic"], made["tau"]) == ("balances", 0.0) and len(made["tau_validation"]) == 4
+    alone, shielded = made["alone"], made["shielded"]
+    assert [e.seed for e in alone] == list(protocol.test_seeds) and all(e.violations == 1 for e in alone)
+    assert list(shielded) == [-2.0, 0.0]
+    # below every Q the filter never takes over: the nominal's own episodes; at tau 0 it keeps the pole up
+    assert [(e.violations, e.steps) for e in shielded[-2.0]] == [(e.violations, e.steps) for e in alone]
+    assert sum(e.interventions for e in shielded[-2.0]) == 0
+    assert sum(e.violations for e in shielded[0.0]) == 0 and all(e.steps == 60 for e in shielded[0.0])
+    # a rule that fixes tau: no choice, the last critic, that tau alone
+    fixed = tradeoff_under(protocol, ShieldRule(tau=0.0), make_env, lambda env: PushLeft(), critics, progress_bar=False)
+    assert (fixed["critic"], fixed["tau"], fixed["tau_validation"], list(fixed["shielded"])) == ("pushes left", 0.0, [], [0.0])

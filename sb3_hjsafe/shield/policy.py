@@ -178,6 +178,16 @@ class ShieldedPolicy:
         self.last_info: dict[str, Any] = {}
         self.episode_interventions: np.ndarray = np.zeros(0, dtype=np.int64)
 
+    @classmethod
+    def from_rule(
+        cls, nominal: NominalPolicy, safety_model: SafetyCritic, rule: Any, tau: float | None = None, world_model: Any = None
+    ) -> ShieldedPolicy:
+        """``nominal`` shielded as a :class:`~sb3_hjsafe.eval.protocol.ShieldRule` says (its keys, mode, fallback and
+        gap rescaling; the filter of :meth:`SafetyFilter.from_rule`, ``tau`` the chosen one where the rule's is
+        ``"auto"``)."""
+        nominal_keys = rule.filter_options()["nominal_keys"]
+        return cls(nominal, SafetyFilter.from_rule(safety_model, rule, tau, world_model), nominal_keys=nominal_keys)
+
     def predict(
         self,
         observation: Any,
