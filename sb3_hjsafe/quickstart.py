@@ -31,15 +31,10 @@ from sb3_hjsafe.common.backbone_setup import cpp_compiler_available
 from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
 from sb3_hjsafe.envs import DubinsCarEnv, DubinsPID
 from sb3_hjsafe.eval.brs import DubinsBRS, GroundTruthCritic, brs_comparison, dubins_options_of, solve_dubins_brs
-from sb3_hjsafe.eval.closed_loop import (
-    EvaluationSummary,
-    compare_with_and_without_shield,
-    format_rate,
-    run_episodes,
-    select_tau,
-)
+from sb3_hjsafe.eval.closed_loop import EvaluationSummary, format_rate, run_episodes
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule, provenance
 from sb3_hjsafe.eval.starts import RecoverableStarts
+from sb3_hjsafe.eval.under_protocol import evaluate_under
 from sb3_hjsafe.wrappers import ShieldedPolicy
 from sb3_hjsafe.zoo.config import config_path, find_config, load_hyperparameters
 from sb3_hjsafe.zoo.run import train
@@ -123,31 +118,13 @@ def _run(
     def make_recoverable_env() -> gym.Env:
         return RecoverableStarts(make_eval_env(), truth)
 
-    validation: list[dict[str, Any]] = []
-    if tau is None:
-        tau, validation = select_tau(
-            make_recoverable_env,
-            DubinsPID,
-            model,
-            candidates=protocol.tau_candidates,
-            n_episodes=protocol.validation_episodes,
-            seed=protocol.validation_seed,
-            max_steps=protocol.max_steps,
-            success_tolerance=protocol.tau_tolerance,
-            criterion=protocol.tau_criterion,
-            progress_bar=progress_bar,
-        )
-    compare = functools.partial(
-        compare_with_and_without_shield,
-        make_nominal=DubinsPID,
-        safety=model,
-        tau=tau,
-        n_episodes=n_episodes,
-        seed=protocol.test_seed,
-        max_steps=protocol.max_steps,
-        progress_bar=progress_bar,
-    )
-    recoverable, report = compare(make_recoverable_env), compare(make_eval_env)
+    # tau chosen on the validation episodes from recoverable starts (the protocol's), then kept for the ordinary ones
+    rule = ShieldRule(tau="auto" if tau is None else tau)
+    files = {"protocol": find_config(PROTOCOL_FILE)}
+    under = functools.partial(evaluate_under, protocol, make_nominal=DubinsPID, critics={"final": model}, files=files)
+    recoverable = under(rule, make_recoverable_env, progress_bar=progress_bar)
+    tau, validation = recoverable["tau"], recoverable["tau_validation"]
+    report = under(dataclasses.replace(rule, tau=tau), make_eval_env, progress_bar=progress_bar)
     brs = brs_comparison(model, dubins, figure_path=output_dir / "brs.png", truth=truth, progress_bar=progress_bar)
     results = {
         "model": str(trained.model_path),
@@ -175,7 +152,7 @@ def _run(
         "n_episodes": n_episodes,
         "test_seeds": [protocol.test_seeds[0], protocol.test_seeds[-1]],
         "validation_seeds": [protocol.validation_seeds[0], protocol.validation_seeds[-1]],
-        **provenance(protocol, ShieldRule(tau="auto" if tau is None else tau), {"protocol": find_config(PROTOCOL_FILE)}),
+        **provenance(protocol, rule, files),
         "train_seconds": round(train_seconds, 1),
     }
     episodes = {
