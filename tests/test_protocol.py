@@ -163,3 +163,24 @@ def test_the_trade_off_under_a_protocol_tests_every_candidate_tau_with_the_chose
     # a rule that fixes tau: no choice, the last critic, that tau alone
     fixed = tradeoff_under(protocol, ShieldRule(tau=0.0), make_env, lambda env: PushLeft(), critics, progress_bar=False)
     assert (fixed["critic"], fixed["tau"], fixed["tau_validation"], list(fixed["shielded"])) == ("pushes left", 0.0, [], [0.0])
+
+
+def test_a_rule_makes_its_shielded_policy_and_its_wrappers():
+    from stable_baselines3.common.env_util import make_vec_env
+    from test_action_mask import PushCritic
+
+    from sb3_hjsafe import SafetyShieldVecEnv, SafetyShieldWrapper, ShieldedPolicy
+
+    rule = ShieldRule(tau="auto", nominal_keys=["state"])
+    policy = ShieldedPolicy.from_rule(PushLeft(), PushCritic(), rule, tau=0.25)
+    assert policy.nominal_keys == "state" and (policy.filter.tau, policy.filter.fallback) == (0.25, "safest")
+    wrapped = SafetyShieldWrapper.from_rule(gym.make("CartPole-v1"), PushCritic(), ShieldRule(tau=0.5))
+    vec = SafetyShieldVecEnv.from_rule(make_vec_env("CartPole-v1", n_envs=2), PushCritic(), ShieldRule(tau=0.5))
+    assert wrapped.filter.tau == vec.filter.tau == 0.5
+    wrapped.reset(seed=0)
+    wrapped.env.unwrapped.state = np.array([0.0, 0.0, 0.05, 0.0])  # leaning right: Q(left) = -0.5 < 0.5
+    assert wrapped.step(0)[-1]["shield"]["intervened"]
+    with pytest.raises(ValueError, match="fallback='preferred' ranks by"):
+        SafetyShieldWrapper.from_rule(gym.make("CartPole-v1"), PushCritic(), ShieldRule(tau=0.5, fallback="preferred"))
+    with pytest.raises(ValueError, match="the rule's tau is 'auto'"):
+        ShieldedPolicy.from_rule(PushLeft(), PushCritic(), rule)

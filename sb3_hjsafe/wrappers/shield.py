@@ -28,7 +28,21 @@ def refuse_preferred_fallback(safety_filter: SafetyFilter, wrapper: str) -> None
         )
 
 
-class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
+class FromRule:
+    """``from_rule``: a shield built as a :class:`~sb3_hjsafe.eval.protocol.ShieldRule` says."""
+
+    @classmethod
+    def from_rule(
+        cls, env: Any, safety_model: SafetyCritic, rule: Any, tau: float | None = None, world_model: Any = None
+    ) -> Any:
+        """``env`` shielded by the filter of :meth:`SafetyFilter.from_rule` (``tau``: the chosen one where the rule's
+        is ``"auto"``). The agent reads the whole observation here (the rule's ``nominal_keys`` are
+        :class:`~sb3_hjsafe.shield.ShieldedPolicy`'s); a rule whose fallback needs the agent's preferences is
+        refused."""
+        return cls(env, SafetyFilter.from_rule(safety_model, rule, tau, world_model))  # type: ignore[call-arg]
+
+
+class SafetyShieldWrapper(FromRule, gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     """Filter every action the agent sends to the environment through a safety filter.
 
     The agent's action is the nominal one; the environment receives the filtered action. ``info["shield"]``
@@ -96,7 +110,7 @@ class SafetyShieldWrapper(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, info
 
 
-class SafetyShieldVecEnv(VecEnvWrapper):
+class SafetyShieldVecEnv(FromRule, VecEnvWrapper):
     """Filter the actions an agent sends to every environment of an SB3 VecEnv, in one batched decision per step.
 
     ``infos[i]["shield"]`` reports, for environment ``i``, what :class:`SafetyShieldWrapper` reports;
