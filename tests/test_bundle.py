@@ -122,6 +122,22 @@ def test_loaded_bundle_makes_the_same_decisions(critic, observations, saved):
     np.testing.assert_allclose(ours[1]["value"], theirs[1]["value"], rtol=0, atol=1e-6)
 
 
+def test_a_rule_makes_its_bundle_and_a_loaded_bundle_gives_its_rule(critic, saved, tmp_path):
+    from sb3_hjsafe.eval.protocol import ShieldRule
+
+    tau = saved[1]
+    rule = ShieldRule(tau="auto", fallback="preferred")
+    bundle = FilterBundle.from_rule(critic, rule, tau=tau, env_id="sb3_hjsafe/DubinsCar-v0")
+    assert (bundle.tau, bundle.mode, bundle.fallback, bundle.rescale_gaps) == (tau, "critic", "preferred", False)
+    loaded = load_filter_bundle(bundle.save(tmp_path / "ruled"))
+    assert loaded.rule == ShieldRule(tau=tau, fallback="preferred")
+    assert load_filter_bundle(saved[0]).rule == ShieldRule(tau=tau)  # a fixed tau, the default rule
+    with pytest.raises(ValueError, match="the rule's tau is 'auto'"):
+        FilterBundle.from_rule(critic, rule)
+    with pytest.raises(ValueError, match="the rule fixes tau=0.5; got tau=0.25"):
+        FilterBundle.from_rule(critic, ShieldRule(tau=0.5), tau=0.25)
+
+
 def test_layout_and_manifest(critic, saved, evaluation):
     folder, tau, _ = saved
     name = "hjdqn-sb3_hjsafe-DubinsCar-v0"  # huggingface_sb3's <algorithm>-<env> with the env id of the critic's env

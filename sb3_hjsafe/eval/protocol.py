@@ -175,6 +175,17 @@ class ShieldRule:
         name += "_checkpoints" if protocol.checkpoints else ""
         return name + ("" if protocol.nominal_mode == "deterministic" else "_" + protocol.nominal_mode.replace(":", ""))
 
+    def chosen_tau(self, tau: float | None = None) -> float:
+        """The rule's tau where it fixes one, else ``tau`` (the one an evaluation chose); a ``tau`` other than the
+        rule's fixed one is refused, and so is none where the rule's is ``"auto"``."""
+        if self.tau == "auto":
+            if tau is None:
+                raise ValueError("the rule's tau is 'auto' (chosen by an evaluation): pass the chosen tau=...")
+            return check_finite_number("tau", tau)
+        if tau is not None and float(tau) != float(self.tau):
+            raise ValueError(f"the rule fixes tau={self.tau}; got tau={tau}")
+        return float(self.tau)
+
     def filter_options(self) -> dict[str, Any]:
         """The keyword options of the evaluation functions that this rule sets (not tau, not the world model)."""
         options: dict[str, Any] = {"mode": self.mode, "rescale_gaps": self.rescale_gaps, "fallback": self.fallback}

@@ -47,6 +47,7 @@ from sb3_hjsafe.common.utils import (
     write_json_atomic,
     write_text_atomic,
 )
+from sb3_hjsafe.eval.protocol import ShieldRule
 from sb3_hjsafe.shield.bundle_card import finite_or_none, model_card, results_of
 from sb3_hjsafe.shield.bundle_format import (
     BUNDLE_FORMAT,
@@ -230,6 +231,23 @@ class FilterBundle:
             raise TypeError(f"evaluation must be a JSON mapping or None, not {type(self.evaluation).__name__}")
         if self.evaluation is not None:
             self._check_evaluation(self.evaluation)
+
+    @classmethod
+    def from_rule(
+        cls,
+        critic: PathLike | HJDQN | HJDDPG,
+        rule: ShieldRule,
+        tau: float | None = None,
+        world_model: PathLike | LatentWorldModel | None = None,
+        **fields: Any,
+    ) -> FilterBundle:
+        """The bundle of the filter a :class:`~sb3_hjsafe.eval.protocol.ShieldRule` describes: its mode, fallback and
+        gap rescaling, ``tau`` the chosen one where the rule's is ``"auto"`` (a rule with a number keeps it), the
+        world model the rule names unless one is given; ``fields``: the bundle's others (``classifier``, ``env_id``,
+        ``evaluation``)."""
+        world_model = rule.world_model if world_model is None else world_model
+        options = {"rescale_gaps": rule.rescale_gaps, "fallback": rule.fallback}
+        return cls(critic, rule.chosen_tau(tau), rule.mode, world_model, **options, **fields)
 
     def _check_evaluation(self, evaluation: Mapping[str, Any]) -> None:
         # The card publishes the evaluation's numbers as this filter's: an evaluation of another tau or mode (an
@@ -537,6 +555,19 @@ class LoadedFilterBundle:
     def evaluation(self) -> dict[str, Any] | None:
         """The evaluation saved with the filter, if any."""
         return self.manifest.get("evaluation")
+
+    @property
+    def rule(self) -> ShieldRule:
+        """The bundle's filter as a :class:`~sb3_hjsafe.eval.protocol.ShieldRule` (its tau fixed; the world model's
+        folder inside the bundle)."""
+        world_model = self.manifest.get("world_model")
+        return ShieldRule(
+            tau=self.tau,
+            mode=self.mode,
+            fallback=self.fallback,
+            rescale_gaps=self.rescale_gaps,
+            world_model=None if world_model is None else str(self.folder / world_model),
+        )
 
     def safety_filter(self, encoder_dtype: str = "float32", critic_keys: Keys = None) -> SafetyFilter:
         """A new :class:`~sb3_hjsafe.shield.SafetyFilter` with the bundle's critic, ``tau``, mode and world model.

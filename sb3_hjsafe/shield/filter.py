@@ -168,14 +168,10 @@ class SafetyFilter:
         :param world_model: the loaded world model of a ``lookahead`` rule (the rule names its folder).
         :param options: the filter's other options (``encoder_dtype``, ``backend``, ...).
         """
-        if rule.tau == "auto" and tau is None:
-            raise ValueError("the rule's tau is 'auto' (chosen by an evaluation): pass the chosen tau=...")
-        if rule.tau != "auto" and tau is not None and float(tau) != float(rule.tau):
-            raise ValueError(f"the rule fixes tau={rule.tau}; got tau={tau}")
         rule_options = rule.filter_options()
         return cls(
             safety_model,
-            tau=float(rule.tau if tau is None else tau),
+            tau=rule.chosen_tau(tau),
             mode=rule_options["mode"],
             world_model=world_model,
             critic_keys=rule_options["critic_keys"],
