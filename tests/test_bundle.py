@@ -134,7 +134,7 @@ def test_a_rule_makes_its_bundle_and_a_loaded_bundle_gives_its_rule(critic, save
     assert load_filter_bundle(saved[0]).rule == ShieldRule(tau=tau)  # a fixed tau, the default rule
     with pytest.raises(ValueError, match="the rule's tau is 'auto'"):
         FilterBundle.from_rule(critic, rule)
-    with pytest.raises(ValueError, match="the rule fixes tau=0.5; got tau=0.25"):
+    with pytest.raises(ValueError, match=r"the rule fixes tau=0\.5; got tau=0\.25"):
         FilterBundle.from_rule(critic, ShieldRule(tau=0.5), tau=0.25)
 
 
