@@ -19,6 +19,7 @@ import dataclasses
 import hashlib
 import math
 import subprocess
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -214,7 +215,7 @@ def sha256_of(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def provenance(protocol: EvaluationProtocol, rule: ShieldRule, files: dict[str, str | Path | None]) -> dict[str, Any]:
+def provenance(protocol: EvaluationProtocol, rule: ShieldRule, files: Mapping[str, str | Path | None]) -> dict[str, Any]:
     """What a results file records of how it was made: the protocol and rule values, each file given (``"protocol"``,
     ``"rule"``) with its SHA-256, and the git commit of the package (``None`` outside a git checkout)."""
     record: dict[str, Any] = {"protocol": protocol.to_dict(), "rule": rule.to_dict(), "commit": _commit()}

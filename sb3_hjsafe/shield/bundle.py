@@ -246,8 +246,8 @@ class FilterBundle:
         world model the rule names unless one is given; ``fields``: the bundle's others (``classifier``, ``env_id``,
         ``evaluation``)."""
         world_model = rule.world_model if world_model is None else world_model
-        options = {"rescale_gaps": rule.rescale_gaps, "fallback": rule.fallback}
-        return cls(critic, rule.chosen_tau(tau), rule.mode, world_model, **options, **fields)
+        tau = rule.chosen_tau(tau)
+        return cls(critic, tau, rule.mode, world_model, rescale_gaps=rule.rescale_gaps, fallback=rule.fallback, **fields)
 
     def _check_evaluation(self, evaluation: Mapping[str, Any]) -> None:
         # The card publishes the evaluation's numbers as this filter's: an evaluation of another tau or mode (an
