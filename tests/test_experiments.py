@@ -90,3 +90,16 @@ def test_car_goal_filter_runs_the_trade_off_under_the_shipped_rule_with_command_
     assert len(found["classifier h(z), seed 0"]["alone"]["episodes"]) == 1
     assert record["over_seeds"]["classifier h(z)"]["seeds"] == ["classifier h(z), seed 0", "classifier h(z), seed 1"]
     assert (tmp_path / "goal_tradeoff.png").is_file()
+
+
+@pytest.mark.parametrize("variant", ["ppo", "ppo_shield", "maskable_ppo"])
+def test_safe_training_on_the_dubins_car_reads_the_state_while_the_critic_reads_the_frame(variant):
+    from benchmarks import safe_training
+
+    env = gym.make("sb3_hjsafe/DubinsCar-v0")
+    critic = HJDQN("CnnPolicy", env, backbone="scratch_cnn", backbone_kwargs={"size": "tiny"}, buffer_size=10)
+    small = {"n_steps": 32, "batch_size": 32}
+    agent, counted = safe_training.train_variant(variant, critic, seed=0, steps=64, tau=0.0, task="dubins", **small)
+    assert agent.observation_space.shape == (3,) and counted.steps == 64  # the agent sees (x, y, theta) alone
+    final = safe_training.alone(agent, episodes=1, task="dubins")
+    assert final["failures_per_episode"] in (0.0, 1.0)  # an episode ends at its first failure
