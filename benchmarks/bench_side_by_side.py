@@ -22,8 +22,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from benchmarks.common import interleaved, save, timed
 from sb3_hjsafe import DubinsPID
-from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.eval.closed_loop import run_episodes, run_episodes_side_by_side
+from sb3_hjsafe.hj.algorithms import load_safety_model
 from sb3_hjsafe.shield import ShieldedPolicy
 
 

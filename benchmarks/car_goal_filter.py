@@ -39,10 +39,10 @@ from benchmarks.common import (
     save_figure,
     tradeoff_rows,
 )
-from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.common.utils import sha256_file
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule
 from sb3_hjsafe.eval.under_protocol import tradeoff_under
+from sb3_hjsafe.hj.algorithms import load_safety_model
 from sb3_hjsafe.shield import FALLBACKS
 from sb3_hjsafe.zoo.run import run_critics
 

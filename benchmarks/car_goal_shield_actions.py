@@ -23,8 +23,8 @@ import torch as th
 from benchmarks.bench_car_goal import TEST_SEED
 from benchmarks.car_goal_filter import KEYS, MAX_STEPS, make_env, parse_filter
 from benchmarks.common import save
-from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.envs.bullet_car_goal import DISCRETE_ACTION_NAMES
+from sb3_hjsafe.hj.algorithms import load_safety_model
 from sb3_hjsafe.shield import ShieldedPolicy
 
 

@@ -34,9 +34,9 @@ import yaml
 
 from benchmarks.common import cached_evaluation, save, spread
 from sb3_hjsafe.cli import NOMINAL_ALGOS
-from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule, provenance
 from sb3_hjsafe.eval.under_protocol import evaluate_under
+from sb3_hjsafe.hj.algorithms import load_safety_model
 from sb3_hjsafe.wrappers import GreyscaleHistory
 from sb3_hjsafe.wrappers.highway import HighwayMargin
 

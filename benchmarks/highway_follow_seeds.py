@@ -26,10 +26,10 @@ import torch as th
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_highway import FIGURES, TEST_SEED
 from benchmarks.common import cached_evaluation, save, save_figure, spread
-from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.envs.highway_follow import ACCELERATION_RANGE, FollowPID
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule, provenance
 from sb3_hjsafe.eval.under_protocol import evaluate_under
+from sb3_hjsafe.hj.algorithms import load_safety_model
 from sb3_hjsafe.shield import ShieldedPolicy
 from sb3_hjsafe.zoo.run import trained_observation_options
 

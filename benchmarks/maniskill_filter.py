@@ -27,10 +27,10 @@ import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_maniskill import ENV_ID, FIGURES, summary_row
 from benchmarks.car_goal_filter import tradeoff_figure
 from benchmarks.common import filter_results, over_seeds, parse_filter, protocol_and_rule, save, tradeoff_rows
-from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.envs.maniskill_apple import PickAndPlaceScript
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule
 from sb3_hjsafe.eval.under_protocol import tradeoff_under
+from sb3_hjsafe.hj.algorithms import load_safety_model
 
 CONFIGS = Path(__file__).resolve().parents[1] / "zoo_configs"
 PROTOCOL_FILE, RULE_FILE = CONFIGS / "protocols" / "maniskill.yml", CONFIGS / "rules" / "auto_tau.yml"

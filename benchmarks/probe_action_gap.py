@@ -139,7 +139,7 @@ def probe(
 
 def critic_gaps(model_path: str, truth: DubinsBRS, n: int = 2000, seed: int = 0) -> dict[str, float]:
     """A trained critic's gaps on the probe's test states (the same draws as :func:`probe`'s test batch)."""
-    from sb3_hjsafe.common.algorithms import load_safety_model
+    from sb3_hjsafe.hj.algorithms import load_safety_model
 
     env = DubinsCarEnv()
     states = random_states(env, n, np.random.default_rng(seed))

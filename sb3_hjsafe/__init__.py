@@ -7,8 +7,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from sb3_hjsafe.common.reach_avoid import GammaSchedule, reach_avoid_target
 from sb3_hjsafe.envs import DubinsCarEnv, DubinsPID, register_envs
+from sb3_hjsafe.hj.reach_avoid import GammaSchedule, reach_avoid_target
 from sb3_hjsafe.hj_ddpg import HJDDPG
 from sb3_hjsafe.hj_dqn import HJDQN
 from sb3_hjsafe.shield import SafetyFilter, ShieldedPolicy

@@ -26,8 +26,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from sb3_hjsafe.common.algorithms import load_safety_model
-from sb3_hjsafe.common.backbone_setup import cpp_compiler_available
+from sb3_hjsafe.backbones.setup import cpp_compiler_available
 from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
 from sb3_hjsafe.envs import DubinsCarEnv, DubinsPID
 from sb3_hjsafe.eval.brs import DubinsBRS, GroundTruthCritic, brs_comparison, dubins_options_of, solve_dubins_brs
@@ -35,6 +34,7 @@ from sb3_hjsafe.eval.closed_loop import EvaluationSummary, format_rate, run_epis
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule, provenance
 from sb3_hjsafe.eval.starts import RecoverableStarts
 from sb3_hjsafe.eval.under_protocol import evaluate_under
+from sb3_hjsafe.hj.algorithms import load_safety_model
 from sb3_hjsafe.wrappers import ShieldedPolicy
 from sb3_hjsafe.zoo.config import config_path, find_config, load_hyperparameters
 from sb3_hjsafe.zoo.run import train

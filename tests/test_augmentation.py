@@ -7,7 +7,7 @@ from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_hjsafe import HJDDPG, HJDQN
-from sb3_hjsafe.common.augmentation import image_keys, random_shift
+from sb3_hjsafe.hj.augmentation import image_keys, random_shift
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 ENV = {"image_size": 32, "start_box": 3.0, "start_in_failure": True, "terminate_on_failure": False}

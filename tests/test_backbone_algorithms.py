@@ -19,7 +19,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_hjsafe import HJDDPG, HJDQN, SafetyShieldWrapper
 from sb3_hjsafe.backbones import Backbone, LatentExtractor, make_backbone
-from sb3_hjsafe.common.compact_buffers import CompactMarginDictReplayBuffer
+from sb3_hjsafe.hj.compact_buffers import CompactMarginDictReplayBuffer
 from sb3_hjsafe.wrappers.latent import LatentVecEnv
 
 IMAGE = 32

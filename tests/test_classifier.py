@@ -32,8 +32,8 @@ from sb3_hjsafe.classifier import (
     train_classifier,
     trajectory_correlation,
 )
-from sb3_hjsafe.common.margins import make_margin_source
 from sb3_hjsafe.data import split_episodes
+from sb3_hjsafe.hj.margins import make_margin_source
 
 SIDE = 32
 TINY_CNN = {"size": "tiny", "image_size": SIDE}

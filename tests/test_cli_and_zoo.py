@@ -7,7 +7,7 @@ import yaml
 from helpers import SMALL_IMAGE, TINY_HJDQN, cli_overrides
 
 from sb3_hjsafe.cli import main
-from sb3_hjsafe.common.algorithms import get_algorithm, load_safety_model
+from sb3_hjsafe.hj.algorithms import get_algorithm, load_safety_model
 from sb3_hjsafe.zoo.config import config_path, load_hyperparameters
 from sb3_hjsafe.zoo.run import latest_checkpoint, run_checkpoints, train
 
@@ -247,7 +247,7 @@ def test_quickstart_trains_eagerly_and_says_so_without_a_cpp_compiler(tmp_path, 
 
     assert load_hyperparameters(config_path("hjdqn", None), "sb3_hjsafe/DubinsCar-v0")["compile_backbone"] is True
     assert training_overrides(None) == {}  # this machine has a compiler
-    monkeypatch.setattr("sb3_hjsafe.common.backbone_setup.shutil.which", lambda name: None)
+    monkeypatch.setattr("sb3_hjsafe.backbones.setup.shutil.which", lambda name: None)
     with pytest.warns(UserWarning, match="no C.. compiler .* trains its encoder eagerly .compile_backbone=False."):
         assert training_overrides(None) == {"compile_backbone": False}
     eager = tmp_path / "eager.yml"  # a config that does not compile needs nothing changed

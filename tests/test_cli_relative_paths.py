@@ -12,8 +12,8 @@ import yaml
 from helpers import SMALL_IMAGE, TINY_HJDQN, cli_overrides
 
 from sb3_hjsafe.cli import main
-from sb3_hjsafe.common.algorithms import load_safety_model
 from sb3_hjsafe.data import TrajectoryDataset, split_episodes
+from sb3_hjsafe.hj.algorithms import load_safety_model
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -9,9 +9,9 @@ import pytest
 import torch as th
 from gymnasium import spaces
 
-from sb3_hjsafe.common import compact_buffers
-from sb3_hjsafe.common.buffers import MarginDictReplayBuffer, MarginReplayBuffer, MarginReplayBufferSamples
-from sb3_hjsafe.common.compact_buffers import (
+from sb3_hjsafe.hj import compact_buffers
+from sb3_hjsafe.hj.buffers import MarginDictReplayBuffer, MarginReplayBuffer, MarginReplayBufferSamples
+from sb3_hjsafe.hj.compact_buffers import (
     CompactMarginDictReplayBuffer,
     CompactMarginReplayBuffer,
     check_buffer_memory,

@@ -59,7 +59,7 @@ def test_compile_backbone_needs_a_backbone():
 
 
 def test_compile_backbone_without_a_cpp_compiler_is_a_clear_error(monkeypatch):
-    monkeypatch.setattr("sb3_hjsafe.common.backbone_setup.shutil.which", lambda name: None)
+    monkeypatch.setattr("sb3_hjsafe.backbones.setup.shutil.which", lambda name: None)
     with pytest.raises(RuntimeError, match=r"compile_backbone=True needs a C\+\+ compiler"):
         make(HJDQN, ENV_ID, finetune=True, compile_backbone=True)
 

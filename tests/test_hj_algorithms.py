@@ -11,7 +11,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 
 from sb3_hjsafe import HJDDPG, HJDQN, GammaSchedule
-from sb3_hjsafe.common.buffers import MarginDictReplayBuffer, MarginReplayBuffer
+from sb3_hjsafe.hj.buffers import MarginDictReplayBuffer, MarginReplayBuffer
 
 CASES = [(HJDQN, "sb3_hjsafe/DubinsCar-v0"), (HJDDPG, "sb3_hjsafe/DubinsCarContinuous-v0")]
 TRAIN_ENV = {"image_size": SMALL_IMAGE, "start_box": 3.0, "start_in_failure": True, "terminate_on_failure": False}

@@ -194,9 +194,9 @@ def test_the_papers_pipeline_through_the_command_line(tmp_path):
     with roll-in starts, and shield the script with it: every step of the results page, in miniature."""
     pytest.importorskip("minari")
     from sb3_hjsafe.cli import main
-    from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.data import TrajectoryDataset
     from sb3_hjsafe.eval.closed_loop import run_episodes
+    from sb3_hjsafe.hj.algorithms import load_safety_model
     from sb3_hjsafe.shield import ShieldedPolicy
 
     env_id = "sb3_hjsafe/G1PlaceAppleInBowl-v0"

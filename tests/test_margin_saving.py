@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sb3_hjsafe import HJDDPG, HJDQN
-from sb3_hjsafe.common.margins import CallableMargin, InfoMargin, UnsavedMargin
+from sb3_hjsafe.hj.margins import CallableMargin, InfoMargin, UnsavedMargin
 
 ALGOS = {HJDQN: "CartPole-v1", HJDDPG: "Pendulum-v1"}
 TINY = {"buffer_size": 200, "learning_starts": 20, "batch_size": 8, "policy_kwargs": {"net_arch": [8]}}

@@ -14,8 +14,8 @@ from helpers import SMALL_IMAGE
 from sb3_hjsafe import HJDQN
 from sb3_hjsafe.backbones import make_backbone
 from sb3_hjsafe.classifier import ClassifierMargin, FailureClassifier
-from sb3_hjsafe.common.algorithms import load_safety_model
-from sb3_hjsafe.common.margins import MARGIN_FILES, InfoMargin, MarginSource, make_margin_source
+from sb3_hjsafe.hj.algorithms import load_safety_model
+from sb3_hjsafe.hj.margins import MARGIN_FILES, InfoMargin, MarginSource, make_margin_source
 from sb3_hjsafe.zoo.run import train
 
 ENV_ID = "sb3_hjsafe/DubinsCar-v0"

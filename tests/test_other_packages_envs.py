@@ -14,7 +14,6 @@ from stable_baselines3 import DQN
 
 from sb3_hjsafe import HJDQN
 from sb3_hjsafe.cli import main
-from sb3_hjsafe.common.margins import make_margin_source
 from sb3_hjsafe.envs import check_env_id, is_package_env
 from sb3_hjsafe.eval.closed_loop import (
     EvaluationSummary,
@@ -23,6 +22,7 @@ from sb3_hjsafe.eval.closed_loop import (
     run_episodes,
     select_tau,
 )
+from sb3_hjsafe.hj.margins import make_margin_source
 
 #: a package of its own that registers a car-following toy on import, with highway-env's conventions
 PACKAGE = '''

@@ -2,7 +2,7 @@ import pytest
 import torch as th
 
 from sb3_hjsafe import GammaSchedule, reach_avoid_target
-from sb3_hjsafe.common.reach_avoid import advantage_learning_target, check_advantage_learning
+from sb3_hjsafe.hj.reach_avoid import advantage_learning_target, check_advantage_learning
 
 
 def col(*values: float) -> th.Tensor:

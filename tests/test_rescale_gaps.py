@@ -16,8 +16,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_hjsafe import HJDQN, SafetyFilter
 from sb3_hjsafe.cli import main
-from sb3_hjsafe.common.reach_avoid import advantage_learning_target, reach_avoid_target
 from sb3_hjsafe.eval.closed_loop import select_tau
+from sb3_hjsafe.hj.reach_avoid import advantage_learning_target, reach_avoid_target
 from sb3_hjsafe.shield import ShieldedPolicy
 from sb3_hjsafe.shield.bundle import load_filter_bundle, save_filter_bundle
 from sb3_hjsafe.shield.onnx_shield import OnnxShield

@@ -23,8 +23,8 @@ from helpers import TINY_HJDQN
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_hjsafe import HJDDPG, HJDQN
-from sb3_hjsafe.common.compact_buffers import CompactStorage
 from sb3_hjsafe.grid import load_grid, run_grid
+from sb3_hjsafe.hj.compact_buffers import CompactStorage
 from sb3_hjsafe.zoo.resume import (
     RESUME_FILE,
     ResumePointCallback,

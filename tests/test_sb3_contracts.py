@@ -37,7 +37,7 @@ from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 
 from sb3_hjsafe import HJDDPG, HJDQN
-from sb3_hjsafe.common.buffers import MarginDictReplayBuffer, MarginReplayBuffer
+from sb3_hjsafe.hj.buffers import MarginDictReplayBuffer, MarginReplayBuffer
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -41,8 +41,8 @@ from sb3_hjsafe.backbones import Backbone
 from sb3_hjsafe.backbones.encoding import ENCODE_BATCH, LatentEncoder, image_space_of
 from sb3_hjsafe.backbones.spec import BackboneSpec
 from sb3_hjsafe.classifier.head import HEAD_OPTIONS, HIDDEN, ClassifierHead, batched_forward, latent_space, select_inputs
-from sb3_hjsafe.common.margins import CallableMargin
 from sb3_hjsafe.common.utils import atomic_path, observation_batch, package_versions, read_safetensors
+from sb3_hjsafe.hj.margins import CallableMargin
 
 #: what a classifier file says it is, in its safetensors metadata
 FILE_FORMAT = "sb3_hjsafe.failure_classifier"

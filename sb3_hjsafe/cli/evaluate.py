@@ -141,12 +141,12 @@ def add_parsers(commands: Any) -> None:
 def _evaluate(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
-    from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
     from sb3_hjsafe.envs import check_env_id, is_package_env
     from sb3_hjsafe.eval.closed_loop import markdown_table
     from sb3_hjsafe.eval.from_args import protocol_and_rule
     from sb3_hjsafe.eval.under_protocol import evaluate_under
+    from sb3_hjsafe.hj.algorithms import load_safety_model
     from sb3_hjsafe.zoo.run import run_critics, trained_observation_options
 
     protocol, rule = protocol_and_rule(args)  # both checked before anything is loaded or run

@@ -82,9 +82,9 @@ def _probe_report(args: argparse.Namespace) -> int:
 
 
 def _brs(args: argparse.Namespace) -> int:
-    from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.envs import DubinsCarEnv
     from sb3_hjsafe.eval.brs import brs_comparison, dubins_options_of
+    from sb3_hjsafe.hj.algorithms import load_safety_model
 
     model = load_safety_model(args.model, device="cpu")
     figure = Path(args.output) if args.output else Path(args.model).parent / "brs.png"

@@ -119,7 +119,7 @@ class ShieldSource:
 
 def _shield_critic(args: argparse.Namespace) -> ShieldSource:
     """The critic of ``--filter`` and its settings: a bundle's own, unless given on the command line."""
-    from sb3_hjsafe.common.algorithms import load_safety_model
+    from sb3_hjsafe.hj.algorithms import load_safety_model
 
     path = Path(args.filter)
     if not (path.exists() or path.with_suffix(".zip").is_file()):

@@ -184,7 +184,7 @@ def closed_loop_markdown(rows: list[dict[str, Any]]) -> str:
 
 def first_seed_critics(cells: list[dict[str, Any]]) -> list[tuple[dict[str, Any], Any]]:
     """Each backbone and training variant's first-seed cell with its critic, loaded once for every figure and table."""
-    from sb3_hjsafe.common.algorithms import load_safety_model
+    from sb3_hjsafe.hj.algorithms import load_safety_model
 
     return [(cell, load_safety_model(Path(cell["folder"]) / "model.zip", device="cpu")) for cell in _first_seeds(cells)]
 
@@ -310,9 +310,9 @@ def cell_brs(folder: Path, env_id: str, truths: dict[float, Any]) -> dict[str, A
     import gymnasium as gym
     import yaml
 
-    from sb3_hjsafe.common.algorithms import load_safety_model
     from sb3_hjsafe.envs.dubins import DubinsCarEnv
     from sb3_hjsafe.eval.brs import brs_comparison, solve_dubins_brs
+    from sb3_hjsafe.hj.algorithms import load_safety_model
 
     if (folder / BRS_FILE).is_file():
         return json.loads((folder / BRS_FILE).read_text())

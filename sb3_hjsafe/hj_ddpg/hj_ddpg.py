@@ -11,12 +11,12 @@ from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.td3.policies import TD3Policy
 from torch.nn import functional as F
 
-from sb3_hjsafe.common.backbone_setup import BackboneMixin
-from sb3_hjsafe.common.buffers import MarginReplayBufferSamples
-from sb3_hjsafe.common.hj_mixin import HJMixin
-from sb3_hjsafe.common.margins import MarginFn, MarginSource
-from sb3_hjsafe.common.reach_avoid import GammaSchedule
+from sb3_hjsafe.backbones.setup import BackboneMixin
 from sb3_hjsafe.common.utils import polyak_update_unshared
+from sb3_hjsafe.hj.buffers import MarginReplayBufferSamples
+from sb3_hjsafe.hj.margins import MarginFn, MarginSource
+from sb3_hjsafe.hj.mixin import HJMixin
+from sb3_hjsafe.hj.reach_avoid import GammaSchedule
 
 if TYPE_CHECKING:
     from sb3_hjsafe.backbones import Backbone
@@ -34,7 +34,7 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
     backbone in front of the actor, the critic and their targets, held once for all four: frozen, each observation
     is encoded once per environment step and the replay buffer stores latents; fine-tuned, it trains through the
     critic loss at ``backbone_lr`` (the actor uses its features without updating it; see
-    :mod:`sb3_hjsafe.common.backbone_setup`). ``predict``, ``q_value``, ``value`` and ``safe_action`` take raw
+    :mod:`sb3_hjsafe.backbones.setup`). ``predict``, ``q_value``, ``value`` and ``safe_action`` take raw
     observations either way.
 
     Papers: Tabbara et al., "Designing Latent Safety Filters using Pre-Trained Vision Models"; Fisac et al.,
@@ -43,7 +43,7 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
     :param policy: ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a TD3 policy class.
     :param env: the environment (must report margins, see ``margin``).
     :param margin: where ``h(s)`` comes from: ``"info"`` (``info[margin_key]``), ``"reward"``, a callable
-        ``fn(obs, info) -> float``, a :class:`~sb3_hjsafe.common.margins.MarginSource`, or a trained
+        ``fn(obs, info) -> float``, a :class:`~sb3_hjsafe.hj.margins.MarginSource`, or a trained
         :class:`~sb3_hjsafe.classifier.FailureClassifier` on this model's backbone (its ``h(z)``).
     :param margin_key: the ``info`` key read by ``margin="info"``.
     :param gamma_schedule: anneal the discount toward 1 (a :class:`GammaSchedule` or its fields as a dict);
@@ -129,7 +129,7 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
         actor_losses, critic_losses, unsafe_fractions = [], [], []
         for _ in range(gradient_steps):
             self._n_updates += 1
-            # The margin buffers return margins beside the transitions (see common/buffers.py).
+            # The margin buffers return margins beside the transitions (see hj/buffers.py).
             data = cast(MarginReplayBufferSamples, self.replay_buffer.sample(batch_size, env=self._vec_normalize_env))  # type: ignore[union-attr]
             data = self._augmented(data)
             with th.no_grad():

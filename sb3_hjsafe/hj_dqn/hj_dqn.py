@@ -12,12 +12,12 @@ from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.dqn.policies import DQNPolicy
 from torch.nn import functional as F
 
-from sb3_hjsafe.common.backbone_setup import BackboneMixin
-from sb3_hjsafe.common.buffers import MarginReplayBufferSamples
-from sb3_hjsafe.common.hj_mixin import HJMixin
-from sb3_hjsafe.common.margins import MarginFn, MarginSource
-from sb3_hjsafe.common.reach_avoid import GammaSchedule, advantage_learning_target, check_advantage_learning
+from sb3_hjsafe.backbones.setup import BackboneMixin
 from sb3_hjsafe.common.utils import polyak_update_unshared
+from sb3_hjsafe.hj.buffers import MarginReplayBufferSamples
+from sb3_hjsafe.hj.margins import MarginFn, MarginSource
+from sb3_hjsafe.hj.mixin import HJMixin
+from sb3_hjsafe.hj.reach_avoid import GammaSchedule, advantage_learning_target, check_advantage_learning
 
 if TYPE_CHECKING:
     from sb3_hjsafe.backbones import Backbone, BackboneExtractor, LatentExtractor
@@ -35,7 +35,7 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
     ``backbone="dinov2_cls"`` (any name of :func:`~sb3_hjsafe.backbones.list_backbones`) puts a pre-trained vision
     backbone in front of the Q-networks, held once for the Q and target networks: frozen, each observation is
     encoded once per environment step and the replay buffer stores latents; fine-tuned, it trains through the
-    loss at ``backbone_lr`` (see :mod:`sb3_hjsafe.common.backbone_setup`). ``predict``, ``q_value``, ``value`` and
+    loss at ``backbone_lr`` (see :mod:`sb3_hjsafe.backbones.setup`). ``predict``, ``q_value``, ``value`` and
     ``safe_action`` take raw observations either way.
 
     >>> import sb3_hjsafe
@@ -50,7 +50,7 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
     :param policy: ``"MlpPolicy"``, ``"CnnPolicy"``, ``"MultiInputPolicy"`` or a DQN policy class.
     :param env: the environment (must report margins, see ``margin``).
     :param margin: where ``h(s)`` comes from: ``"info"`` (``info[margin_key]``), ``"reward"``, a callable
-        ``fn(obs, info) -> float``, a :class:`~sb3_hjsafe.common.margins.MarginSource`, or a trained
+        ``fn(obs, info) -> float``, a :class:`~sb3_hjsafe.hj.margins.MarginSource`, or a trained
         :class:`~sb3_hjsafe.classifier.FailureClassifier` on this model's backbone (its ``h(z)``).
     :param margin_key: the ``info`` key read by ``margin="info"``.
     :param gamma_schedule: anneal the discount toward 1 (a :class:`GammaSchedule` or its fields as a dict);
@@ -144,7 +144,7 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
 
         losses, unsafe_fractions = [], []
         for _ in range(gradient_steps):
-            # The margin buffers return margins beside the transitions (see common/buffers.py).
+            # The margin buffers return margins beside the transitions (see hj/buffers.py).
             data = cast(MarginReplayBufferSamples, self.replay_buffer.sample(batch_size, env=self._vec_normalize_env))  # type: ignore[union-attr]
             data = self._augmented(data)
             with th.no_grad():

@@ -38,7 +38,6 @@ from typing import TYPE_CHECKING, Any
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.utils import get_system_info
 
-from sb3_hjsafe.common.algorithms import ALGOS, load_safety_model
 from sb3_hjsafe.common.utils import (
     check_finite_number,
     package_versions,
@@ -48,6 +47,7 @@ from sb3_hjsafe.common.utils import (
     write_text_atomic,
 )
 from sb3_hjsafe.eval.protocol import ShieldRule
+from sb3_hjsafe.hj.algorithms import ALGOS, load_safety_model
 from sb3_hjsafe.shield.bundle_card import finite_or_none, model_card, results_of
 from sb3_hjsafe.shield.bundle_format import (
     BUNDLE_FORMAT,

@@ -21,9 +21,9 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, OrnsteinUhlenbeckActionNoise
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_hjsafe.common.algorithms import get_algorithm, load_safety_model
 from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic, write_text_atomic
 from sb3_hjsafe.envs import check_env_id, check_observation_space, import_env_packages, observation_options
+from sb3_hjsafe.hj.algorithms import get_algorithm, load_safety_model
 from sb3_hjsafe.zoo.config import config_path, env_wrapper, load_hyperparameters, split_hyperparameters
 from sb3_hjsafe.zoo.resume import (
     ResumePointCallback,

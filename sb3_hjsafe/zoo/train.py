@@ -12,7 +12,7 @@ import sys
 from collections.abc import Sequence
 
 import sb3_hjsafe  # noqa: F401  (registers the environments)
-from sb3_hjsafe.common.algorithms import ALGOS
+from sb3_hjsafe.hj.algorithms import ALGOS
 from sb3_hjsafe.zoo.config import config_path
 
 

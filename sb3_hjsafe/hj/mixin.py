@@ -5,7 +5,7 @@
 * the margin of the state the agent is in is saved with the model, so that ``load(..., force_reset=False)``
   continues with it;
 * the reach-avoid target replaces the reward target (one call, :meth:`HJMixin.hj_target`);
-* the discount follows an optional :class:`~sb3_hjsafe.common.reach_avoid.GammaSchedule`;
+* the discount follows an optional :class:`~sb3_hjsafe.hj.reach_avoid.GammaSchedule`;
 * the logger records the discount and the fractions of sampled states and next states inside the failure set.
 """
 
@@ -27,10 +27,12 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
-from sb3_hjsafe.common.augmentation import Samples, image_keys, shift_samples
-from sb3_hjsafe.common.buffers import MarginDictReplayBuffer, MarginReplayBuffer, MarginReplayBufferSamples, MarginStorage
-from sb3_hjsafe.common.compact_buffers import CompactMarginDictReplayBuffer, CompactMarginReplayBuffer, CompactStorage
-from sb3_hjsafe.common.margins import (
+from sb3_hjsafe.common.torch_layers import resolve_class_names
+from sb3_hjsafe.common.utils import atomic_path
+from sb3_hjsafe.hj.augmentation import Samples, image_keys, shift_samples
+from sb3_hjsafe.hj.buffers import MarginDictReplayBuffer, MarginReplayBuffer, MarginReplayBufferSamples, MarginStorage
+from sb3_hjsafe.hj.compact_buffers import CompactMarginDictReplayBuffer, CompactMarginReplayBuffer, CompactStorage
+from sb3_hjsafe.hj.margins import (
     CallableMargin,
     MarginFn,
     MarginSource,
@@ -38,9 +40,7 @@ from sb3_hjsafe.common.margins import (
     check_finite_margins,
     make_margin_source,
 )
-from sb3_hjsafe.common.reach_avoid import GammaSchedule, reach_avoid_target
-from sb3_hjsafe.common.torch_layers import resolve_class_names
-from sb3_hjsafe.common.utils import atomic_path
+from sb3_hjsafe.hj.reach_avoid import GammaSchedule, reach_avoid_target
 
 SelfHJMixin = TypeVar("SelfHJMixin", bound="HJMixin")
 
@@ -108,7 +108,7 @@ class HJMixin:
             if self.replay_buffer_class is not None and issubclass(self.replay_buffer_class, buffer_class):
                 raise ValueError(
                     f"replay_buffer_class={self.replay_buffer_class.__name__} is not supported: {reason}. Leave "
-                    "replay_buffer_class=None for the margin buffers of sb3_hjsafe.common.buffers"
+                    "replay_buffer_class=None for the margin buffers of sb3_hjsafe.hj.buffers"
                 )
         if self.replay_buffer_class is None:
             is_dict = isinstance(self.observation_space, spaces.Dict)
@@ -119,7 +119,7 @@ class HJMixin:
         elif not issubclass(self.replay_buffer_class, MarginStorage):
             raise ValueError(
                 f"replay_buffer_class={self.replay_buffer_class.__name__} does not keep safety margins; use "
-                f"MarginReplayBuffer or MarginDictReplayBuffer from sb3_hjsafe.common.buffers (or a subclass)"
+                f"MarginReplayBuffer or MarginDictReplayBuffer from sb3_hjsafe.hj.buffers (or a subclass)"
             )
         if self.gamma_schedule is not None:
             self.gamma = self.gamma_schedule(0)
@@ -154,7 +154,7 @@ class HJMixin:
     def set_margin(self, margin: str | MarginFn | MarginSource | Any, margin_key: str = "margin") -> None:
         """Give the model a margin source, e.g. after loading one trained with a margin function (never saved).
 
-        :param margin: any margin :func:`~sb3_hjsafe.common.margins.make_margin_source` takes.
+        :param margin: any margin :func:`~sb3_hjsafe.hj.margins.make_margin_source` takes.
         :param margin_key: the ``info`` key read by ``margin="info"``.
         """
         source = make_margin_source(margin, margin_key)

@@ -8,7 +8,7 @@
 A transition added without them (SB3 code that knows nothing of margins) is stored with ``NaN`` margins, which
 mark it as unknown: sampling it raises a ``ValueError``, so that no reach-avoid target is ever computed from a
 made-up margin. HJDQN and HJDDPG add the transitions they collect with their margins (see
-:mod:`sb3_hjsafe.common.hj_mixin`).
+:mod:`sb3_hjsafe.hj.mixin`).
 """
 
 from __future__ import annotations

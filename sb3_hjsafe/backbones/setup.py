@@ -33,7 +33,7 @@
   (:func:`~sb3_hjsafe.backbones.polyak_update_unshared`), which SB3's ``polyak_update`` would scale in place.
 * **saving**: the saved data holds the backbone's :class:`~sb3_hjsafe.backbones.spec.BackboneSpec` (registry
   name, size, image size, builder options, weight source, SHA-256 of its state), never the module
-  (:mod:`sb3_hjsafe.common.backbone_saving`).
+  (:mod:`sb3_hjsafe.backbones.saving`).
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 from torch import nn
 
-from sb3_hjsafe.common.backbone_saving import BackboneSaving
+from sb3_hjsafe.backbones.saving import BackboneSaving
 
 if TYPE_CHECKING:
     from sb3_hjsafe.backbones import Backbone

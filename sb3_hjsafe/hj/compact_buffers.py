@@ -13,7 +13,7 @@ keep, beside the observations:
   ended an episode. An entry goes when its index is overwritten, so the store holds one observation per episode end
   in the buffer (a buffer of 1-step episodes holds as much as SB3's).
 
-Sampling returns what :class:`~sb3_hjsafe.common.buffers.MarginReplayBuffer` (or its dict version) holding the same
+Sampling returns what :class:`~sb3_hjsafe.hj.buffers.MarginReplayBuffer` (or its dict version) holding the same
 transitions returns, for the same ``np.random`` state: the next observation of ``(i, e)`` is the side-store entry
 if there is one, the pending one if ``i`` is the newest index, else ``observations[(i + 1) % buffer_size, e]``.
 
@@ -56,7 +56,7 @@ from stable_baselines3.common.preprocessing import get_action_dim, get_obs_shape
 from stable_baselines3.common.type_aliases import TensorDict
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_hjsafe.common.buffers import (
+from sb3_hjsafe.hj.buffers import (
     MarginDictReplayBuffer,
     MarginReplayBuffer,
     MarginReplayBufferSamples,
@@ -96,7 +96,7 @@ def transition_nbytes(observation_space: spaces.Space, action_space: spaces.Spac
     :param observation_space: the observation space.
     :param action_space: the action space.
     :param compact: ``True``: the layout of :class:`CompactMarginReplayBuffer` (each observation once);
-        ``False``: that of :class:`~sb3_hjsafe.common.buffers.MarginReplayBuffer` (SB3's, with
+        ``False``: that of :class:`~sb3_hjsafe.hj.buffers.MarginReplayBuffer` (SB3's, with
         ``next_observations``).
     :return: the bytes of the observation (twice if not ``compact``), the action (float64 actions are stored as
         float32, as SB3 does), the reward, done and timeout flags, and the two float32 margins. Not counted: the
@@ -351,7 +351,7 @@ class CompactStorage(MarginStorage):
 
 
 class CompactMarginReplayBuffer(CompactStorage, MarginReplayBuffer):
-    """:class:`~sb3_hjsafe.common.buffers.MarginReplayBuffer` that stores each observation once.
+    """:class:`~sb3_hjsafe.hj.buffers.MarginReplayBuffer` that stores each observation once.
 
     :param buffer_size: the transitions it holds, over all environments (SB3's meaning).
     :param observation_space: the observation space (not a dict space).
@@ -419,7 +419,7 @@ class CompactMarginReplayBuffer(CompactStorage, MarginReplayBuffer):
 
 
 class CompactMarginDictReplayBuffer(CompactStorage, MarginDictReplayBuffer):
-    """:class:`~sb3_hjsafe.common.buffers.MarginDictReplayBuffer` that stores each observation once.
+    """:class:`~sb3_hjsafe.hj.buffers.MarginDictReplayBuffer` that stores each observation once.
 
     :param buffer_size: the transitions it holds, over all environments (SB3's meaning).
     :param observation_space: the dict observation space.
