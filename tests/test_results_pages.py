@@ -47,6 +47,11 @@ def test_the_readmes_headline_numbers_are_those_of_the_results_files():
     violations, goals = group["kept_violations"], group["kept_goals"]
     kept = f"{violations['mean']:.0%} ± {violations['sd']:.0%} of the agent's violations"
     assert f"{kept} at {goals['mean']:.0%} ± {goals['sd']:.0%}" in readme
+    apple = json.loads((ROOT / "benchmarks/results/maniskill_filter.json").read_text())
+    (group,) = apple["over_seeds"].values()
+    violations, success = group["kept_violations"], group["kept_success"]
+    kept = f"{violations['mean']:.0%} ± {violations['sd']:.0%} of the script's violations"
+    assert f"{kept} at {success['mean']:.0%} ± {success['sd']:.0%} of its success" in readme
 
 
 def test_the_readmes_pre_trained_numbers_are_those_of_the_dubins_grid():

@@ -5,7 +5,7 @@ sb3_hjsafe/DubinsCar-v0:
   # The registry's scratch_cnn (stride-2 convolutions, a linear projection of the whole map, LayerNorm) trained
   # end to end with the critic: the paper's "Scratch" encoder in CNN form. The flattened map keeps where the car
   # is and where its nose points; a keypoint CNN (zoo_configs/dubins/hjdqn_keypoint_cnn.yml) did worse.
-  # Results of both: docs/results/dubins.md.
+  # Results of both: docs/notes/history_dubins.md.
   backbone: scratch_cnn
   # XS (16-32-64-64 channels): a quarter of the S encoder's compute per image. Fewer gradient steps (train_freq: 2)
   # and smaller batches (zoo_configs/dubins/hjdqn_scratch_xs_batch32.yml) are faster and did worse; what was

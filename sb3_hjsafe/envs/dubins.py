@@ -60,7 +60,7 @@ class DubinsConfig:
     nose_offset: float = 0.45
     """Heading marker: a disc of ``nose_radius`` drawn ``nose_offset`` ahead of the body, so theta is visible.
     The heading is what an image critic struggles to see (``benchmarks/probe_action_gap.py``, which compares this
-    marker with a smaller one; results in ``docs/results/dubins.md``)."""
+    marker with a smaller one; results in ``docs/notes/history_dubins.md``)."""
     extra: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
