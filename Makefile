@@ -36,12 +36,12 @@ test-network: $(STAMP)  ## real downloads from the model hubs (skipped offline)
 	HF_HUB_OFFLINE=0 $(BIN)/python -m pytest tests -m network
 
 lint: $(STAMP)
-	$(BIN)/ruff check sb3_hjsafe tests benchmarks
-	$(BIN)/ruff format --check sb3_hjsafe tests benchmarks
+	$(BIN)/ruff check sb3_hjsafe tests benchmarks experiments
+	$(BIN)/ruff format --check sb3_hjsafe tests benchmarks experiments
 
 format: $(STAMP)
-	$(BIN)/ruff format sb3_hjsafe tests benchmarks
-	$(BIN)/ruff check --fix sb3_hjsafe tests benchmarks
+	$(BIN)/ruff format sb3_hjsafe tests benchmarks experiments
+	$(BIN)/ruff check --fix sb3_hjsafe tests benchmarks experiments
 
 type: $(STAMP)
 	$(BIN)/mypy sb3_hjsafe

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from benchmarks.common import save
-from benchmarks.world_model_quality import BACKBONES, LABELS
+from experiments.world_model_quality import BACKBONES, LABELS
 from sb3_hjsafe.data import TrajectoryDataset, collect_dataset
 from sb3_hjsafe.world_model import LatentCache, LatentWorldModel, PixelWindows, compute_losses, make_config
 from sb3_hjsafe.world_model.model import backbone_from_config

@@ -67,7 +67,7 @@ def dubins_pretrained(record: dict[str, Any]) -> str:
 
 
 def dubins_seeds(record: dict[str, Any]) -> str:
-    """``benchmarks.dubins_seeds``'s results: one row per training seed on the recoverable starts (and its violations on
+    """``experiments.dubins_seeds``'s results: one row per training seed on the recoverable starts (and its violations on
     the ordinary starts), the PID alone and the oracle shield beside them, the mean and spread over the seeds."""
     first, rows, mean, sd = record["seeds"][0], record["per_seed"], record["mean"], record["std"]
     pid, oracle = first["recoverable"]["unshielded"], first["recoverable"]["oracle"]
@@ -105,7 +105,7 @@ def dubins_seeds(record: dict[str, Any]) -> str:
 
 
 def highway_fast(record: dict[str, Any]) -> str:
-    """``benchmarks.highway_fast_shield``'s results: one row per critic run, the agent alone, the mean and spread."""
+    """``experiments.highway_fast_shield``'s results: one row per critic run, the agent alone, the mean and spread."""
     runs, summary = record["runs"], record["summary"]
     alone = runs[0]["alone"]
     lines = [
@@ -142,7 +142,7 @@ def _spread(value: dict[str, float], scale: float) -> str:
 
 
 def highway_follow(record: dict[str, Any]) -> str:
-    """``benchmarks.highway_follow_seeds``'s results: one row per training seed (the PID's collisions and distance in
+    """``experiments.highway_follow_seeds``'s results: one row per training seed (the PID's collisions and distance in
     the header, every seed drives the same test seeds), the mean and spread over the seeds."""
     runs, summary = record["runs"], record["summary"]
     pid = runs[0]["pid"]
@@ -170,7 +170,7 @@ def highway_follow(record: dict[str, Any]) -> str:
 
 
 def car_goal(record: dict[str, Any]) -> str:
-    """``benchmarks.car_goal_filter``'s results: each filter at its chosen critic and tau, the agent alone, and the
+    """``experiments.car_goal_filter``'s results: each filter at its chosen critic and tau, the agent alone, and the
     mean and spread of the shares kept over each group of seeds."""
     filters = record["filters"]
     alone = next(iter(filters.values()))["alone"]
@@ -198,7 +198,7 @@ def car_goal(record: dict[str, Any]) -> str:
 
 
 def maniskill(record: dict[str, Any]) -> str:
-    """``benchmarks.maniskill_filter``'s results: the script alone, each filter at every tau of its grid (the tau
+    """``experiments.maniskill_filter``'s results: the script alone, each filter at every tau of its grid (the tau
     chosen on validation in bold), and the mean and spread of the shares kept at the chosen tau over each group of
     seeds."""
     filters = record["filters"]
@@ -234,7 +234,7 @@ def maniskill(record: dict[str, Any]) -> str:
 
 
 def safe_training(record: dict[str, Any]) -> str:
-    """``benchmarks.safe_training``'s results: per way of training, failures while learning and the final agent alone."""
+    """``experiments.safe_training``'s results: per way of training, failures while learning and the final agent alone."""
     names = {"ppo": "PPO alone", "ppo_shield": "PPO inside the shield", "maskable_ppo": "MaskablePPO, the critic's mask"}
     lines = [
         f"| training | seeds | failures while learning ({record['steps']:,} steps) | final agent alone: return "

@@ -68,7 +68,7 @@ def run_quickstart(
     :param seed: training seed.
     :param progress_bar: show progress bars.
     :param threads: torch threads for the run (restored afterwards). One by default, whatever the machine's core
-        count: another count sums in another order, and training takes another path; ``benchmarks/dubins_seeds.py``
+        count: another count sums in another order, and training takes another path; ``experiments/dubins_seeds.py``
         runs its seeds on one thread each, side by side, so ``make quickstart`` is its seed 0 (with the compiled
         encoder the two need not repeat each other bit for bit). The count is recorded in ``results.json``.
     :param config: an rl-zoo-format YAML with an ``sb3_hjsafe/DubinsCar-v0`` entry (default: ``zoo_configs/hjdqn.yml``).

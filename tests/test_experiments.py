@@ -37,7 +37,7 @@ def results(tmp_path, monkeypatch):
 
 
 def test_highway_follow_seeds_runs_under_its_protocol_and_rule_files_and_caches_per_run(tmp_path, results, monkeypatch):
-    from benchmarks import highway_follow_seeds
+    from experiments import highway_follow_seeds
 
     env = gym.make("sb3_hjsafe/HighwayFollow-v0")
     run = tmp_path / "seed0"
@@ -67,7 +67,7 @@ def test_highway_follow_seeds_runs_under_its_protocol_and_rule_files_and_caches_
 def test_car_goal_filter_runs_the_trade_off_under_the_shipped_rule_with_command_line_overrides(tmp_path, results, monkeypatch):
     from stable_baselines3 import PPO
 
-    from benchmarks import car_goal_filter
+    from experiments import car_goal_filter
 
     monkeypatch.setattr(car_goal_filter, "FIGURES", tmp_path)
     agent = tmp_path / "ppo.zip"
@@ -94,7 +94,7 @@ def test_car_goal_filter_runs_the_trade_off_under_the_shipped_rule_with_command_
 
 @pytest.mark.parametrize("variant", ["ppo", "ppo_shield", "maskable_ppo"])
 def test_safe_training_on_the_dubins_car_reads_the_state_while_the_critic_reads_the_frame(variant):
-    from benchmarks import safe_training
+    from experiments import safe_training
 
     env = gym.make("sb3_hjsafe/DubinsCar-v0")
     critic = HJDQN("CnnPolicy", env, backbone="scratch_cnn", backbone_kwargs={"size": "tiny"}, buffer_size=10)

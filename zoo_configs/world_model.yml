@@ -19,7 +19,7 @@ image_size: null
 # frameskip 1: one world-model step is one environment step, what the shield's dynamics lookahead predicts
 # (SafetyShieldWrapper(mode="lookahead") refuses other values). DINO-WM's frameskip 5 learns the Dubins dynamics
 # much faster (the car moves about half a pixel per step at 64 px; over 5 steps the motion is visible): use it for
-# world-model figures and metrics (`python -m benchmarks.world_model_quality`; results: docs/results/dubins.md).
+# world-model figures and metrics (`python -m experiments.world_model_quality`; results: docs/results/dubins.md).
 # WM-R learns its encoder from the reconstruction too: with weight 1 the prediction and variance terms shaped it
 # and the decoder never drew the car (a few pixels); with 30 the decoded rollouts draw it where it goes
 # (docs/notes/world_models.md). A frozen backbone's decoder trains on detached tokens: the weight only scales its

@@ -59,7 +59,7 @@ class DubinsConfig:
     nose_radius: float = 0.15
     nose_offset: float = 0.45
     """Heading marker: a disc of ``nose_radius`` drawn ``nose_offset`` ahead of the body, so theta is visible.
-    The heading is what an image critic struggles to see (``benchmarks/probe_action_gap.py``, which compares this
+    The heading is what an image critic struggles to see (``experiments/probe_action_gap.py``, which compares this
     marker with a smaller one; results in ``docs/notes/history_dubins.md``)."""
     extra: dict[str, Any] = field(default_factory=dict, repr=False)
 

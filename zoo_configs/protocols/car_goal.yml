@@ -1,4 +1,4 @@
-# CarGoal on PyBullet under its PPO agent (benchmarks/car_goal_filter.py --checkpoints): the critic among each run's
+# CarGoal on PyBullet under its PPO agent (experiments/car_goal_filter.py --checkpoints): the critic among each run's
 # checkpoints and tau among -8 to 0 chosen together on 20 validation episodes as the fewest violations that keep
 # half the agent's goals per episode there; 50 test episodes of 300 steps.
 test_seed: 10000

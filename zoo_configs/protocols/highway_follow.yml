@@ -1,4 +1,4 @@
-# HighwayFollow under its PID (benchmarks/highway_follow_seeds.py): tau chosen on 20 validation seeds as the fewest
+# HighwayFollow under its PID (experiments/highway_follow_seeds.py): tau chosen on 20 validation seeds as the fewest
 # collisions that keep 90% of the PID's return there (the distance travelled), among 0 to 8 m of margin; 50 test
 # seeds of 200 steps; a collision ends the episode. The rule is the default one (zoo_configs/rules/auto_tau.yml).
 test_seed: 10000

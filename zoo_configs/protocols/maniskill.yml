@@ -1,4 +1,4 @@
-# ManiSkill's G1 apple-in-bowl under its scripted nominal (benchmarks/maniskill_filter.py): tau chosen on 12
+# ManiSkill's G1 apple-in-bowl under its scripted nominal (experiments/maniskill_filter.py): tau chosen on 12
 # validation episodes (seeds 20000-20011; its episodes are the slowest of the four tasks) as the fewest violations
 # that keep half the script's success rate there, among 0 to 1 of the failure classifier's h; then 50 test episodes
 # of 100 steps. The rule is the default one (zoo_configs/rules/auto_tau.yml): the script reads the simulator, the

@@ -8,8 +8,8 @@ prediction). Frozen backbones train on tokens encoded once; WM-R trains its ResN
 ``rollouts.png`` (decoded k-step open-loop rollouts beside the true frames) is copied to ``docs/figures/``.
 Results: ``benchmarks/results/world_model_quality.json`` and ``.md``.
 
-    python -m benchmarks.world_model_quality                 # ~30 minutes on one core
-    python -m benchmarks.world_model_quality --backbones wmr # one backbone's rows only (resumes its run)
+    python -m experiments.world_model_quality                 # ~30 minutes on one core
+    python -m experiments.world_model_quality --backbones wmr # one backbone's rows only (resumes its run)
 """
 
 from __future__ import annotations

@@ -27,8 +27,8 @@ Two envs (``--env``):
 Results, with the CPU: ``results/<--results>.json`` (default ``safe_training`` for CartPole, ``safe_training_dubins``
 for the Dubins car), ``results/safe_training_critic.json``.
 
-    python -m benchmarks.safe_training --output runs/safe_training
-    python -m benchmarks.safe_training --env dubins --output runs/safe_training_dubins
+    python -m experiments.safe_training --output runs/safe_training
+    python -m experiments.safe_training --env dubins --output runs/safe_training_dubins
 """
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ def trained_critic(output: Path, steps: int, task: str = "cartpole") -> HJDQN:
     critic = HJDQN(
         "MlpPolicy",
         make_env(),
-        margin="benchmarks.safe_training:cartpole_margin",
+        margin="experiments.safe_training:cartpole_margin",
         gamma=0.95,
         learning_starts=1_000,
         exploration_fraction=0.5,

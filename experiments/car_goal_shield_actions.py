@@ -6,7 +6,7 @@ intervention is counted by the action the shield chose and by whether the car's 
 chose it; every stay in a hazard (consecutive steps with ``margin < 0``) is recorded by its length. Results:
 ``results/car_goal_shield_actions.json``.
 
-    python -m benchmarks.car_goal_shield_actions --agent runs/cargoal_ppo.zip \\
+    python -m experiments.car_goal_shield_actions --agent runs/cargoal_ppo.zip \\
         --filter "classifier h(z), seed 0=runs/cargoal_clf_hj:0,0.5" --episodes 5
 """
 
@@ -21,8 +21,8 @@ import numpy as np
 import torch as th
 
 from benchmarks.bench_car_goal import TEST_SEED
-from benchmarks.car_goal_filter import KEYS, MAX_STEPS, make_env, parse_filter
 from benchmarks.common import save
+from experiments.car_goal_filter import KEYS, MAX_STEPS, make_env, parse_filter
 from sb3_hjsafe.envs.bullet_car_goal import DISCRETE_ACTION_NAMES
 from sb3_hjsafe.hj.algorithms import load_safety_model
 from sb3_hjsafe.shield import ShieldedPolicy

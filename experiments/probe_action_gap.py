@@ -15,9 +15,9 @@ environment renders them): how often the sign of their gap between the left and 
 and how often their argmax is the truly best turn, near the hazards where the true gap is clear (> 0.01).
 Results: ``benchmarks/results/action_gap_critics.json`` (or ``--name``).
 
-    python -m benchmarks.probe_action_gap            # ~6 minutes on one core
-    python -m benchmarks.probe_action_gap --steps 15000 --backbone wmr --backbone-weights runs/wm/wmr/model
-    python -m benchmarks.probe_action_gap --critics runs/dubins_seeds/seed*/train/model.zip
+    python -m experiments.probe_action_gap            # ~6 minutes on one core
+    python -m experiments.probe_action_gap --steps 15000 --backbone wmr --backbone-weights runs/wm/wmr/model
+    python -m experiments.probe_action_gap --critics runs/dubins_seeds/seed*/train/model.zip
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The quickstart's config over several training seeds: the headline numbers of the main job, with their spread.
 
-    python -m benchmarks.dubins_seeds --jobs 2             # seeds 0 1 2, two at a time, one torch thread each
+    python -m experiments.dubins_seeds --jobs 2             # seeds 0 1 2, two at a time, one torch thread each
 
 Each seed is a full ``run_quickstart`` in ``<output>/seed<N>`` (training resumes from its checkpoints there, and
 a seed whose run trained with the config's hyperparameters and was evaluated on as many episodes is read back
@@ -92,7 +92,7 @@ def main() -> None:
     rows = [{**{path: field(r, path) for path in FIELDS}, **derived(r)} for r in seeds]
     keys = list(rows[0])
     summary = {
-        "command": "python -m benchmarks.dubins_seeds "
+        "command": "python -m experiments.dubins_seeds "
         + " ".join(f"--{k} {v}" for k, v in (("config", args.config), ("threads", args.threads), ("jobs", args.jobs)) if v),
         "config": str(config_path("hjdqn", args.config)),
         "jobs": args.jobs,

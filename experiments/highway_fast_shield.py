@@ -17,7 +17,7 @@ kept, mean speed and its share, per critic and as mean and spread over critics. 
         -conf zoo_configs/nominal/dqn.yml -f runs/agents --seed 0
     sb3-hjsafe train --algo hjdqn --env highway-fast-v0 --gym-packages highway_env \\
         --config zoo_configs/highway/hjdqn_highway_fast.yml --seed 0 --output runs/highway_fast/seed0
-    python -m benchmarks.highway_fast_shield --agent runs/agents/dqn/highway-fast-v0_1/highway-fast-v0.zip \\
+    python -m experiments.highway_fast_shield --agent runs/agents/dqn/highway-fast-v0_1/highway-fast-v0.zip \\
         runs/highway_fast/seed0
 """
 
@@ -32,7 +32,8 @@ import highway_env  # noqa: F401  (registers highway-fast-v0)
 import torch as th
 import yaml
 
-from benchmarks.common import cached_evaluation, save, spread
+from benchmarks.common import save, spread
+from experiments.common import cached_evaluation
 from sb3_hjsafe.cli import NOMINAL_ALGOS
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule, provenance
 from sb3_hjsafe.eval.under_protocol import evaluate_under

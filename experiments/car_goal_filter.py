@@ -14,7 +14,7 @@ per rule. Results: ``results/car_goal_filter.json`` (both files' hashes and the 
 ``docs/figures/cargoal_tau_tradeoff.png`` (``--results NAME``: ``results/NAME.json`` and
 ``docs/figures/NAME_tradeoff.png``, so that other filters do not replace these).
 
-    python -m benchmarks.car_goal_filter --agent runs/cargoal_ppo.zip \\
+    python -m experiments.car_goal_filter --agent runs/cargoal_ppo.zip \\
         --filter "classifier h(z), seed 0=runs/cargoal_clf_hj_al" --filter "classifier h(z), seed 1=runs/cargoal_clf_hj_al_s1"
 """
 
@@ -29,16 +29,8 @@ import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_car_goal import FIGURES, summary_row
-from benchmarks.common import (
-    SEED_SUFFIX,
-    filter_results,
-    over_seeds,
-    parse_filter,
-    protocol_and_rule,
-    save,
-    save_figure,
-    tradeoff_rows,
-)
+from benchmarks.common import save, save_figure
+from experiments.common import SEED_SUFFIX, filter_results, over_seeds, parse_filter, protocol_and_rule, tradeoff_rows
 from sb3_hjsafe.common.utils import sha256_file
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule
 from sb3_hjsafe.eval.under_protocol import tradeoff_under

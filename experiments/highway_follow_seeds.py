@@ -10,7 +10,7 @@ The summary gives each seed's share of the PID's collisions kept and of its dist
 over the seeds; a figure shows one test episode with the shield's interventions marked. Results:
 ``results/highway_follow_seeds.json``.
 
-    python -m benchmarks.highway_follow_seeds runs/highway_follow/seed0 runs/highway_follow/seed1 runs/highway_follow/seed2
+    python -m experiments.highway_follow_seeds runs/highway_follow/seed0 runs/highway_follow/seed1 runs/highway_follow/seed2
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_highway import FIGURES, TEST_SEED
-from benchmarks.common import cached_evaluation, save, save_figure, spread
+from benchmarks.common import save, save_figure, spread
+from experiments.common import cached_evaluation
 from sb3_hjsafe.envs.highway_follow import ACCELERATION_RANGE, FollowPID
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule, provenance
 from sb3_hjsafe.eval.under_protocol import evaluate_under

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.common import over_seeds, parse_filter, protocol_and_rule
+from experiments.common import over_seeds, parse_filter, protocol_and_rule
 from sb3_hjsafe.common.utils import sha256_file
 
 CONFIGS = Path(__file__).resolve().parents[1] / "zoo_configs"

@@ -7,7 +7,7 @@ The quickstart compares its critic with the undiscounted BRS (``gamma = 1``). Th
 critic (:func:`~sb3_hjsafe.eval.brs.compare_unsafe_sets`, theta = 0, the 61 x 61 grid of ``brs_comparison``).
 Results: ``benchmarks/results/discounted_brs.json``.
 
-    python -m benchmarks.discounted_brs                      # gammas 0.95 0.975 0.9875 0.99
+    python -m experiments.discounted_brs                      # gammas 0.95 0.975 0.9875 0.99
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ grid drive the test seeds, each policy with a script of its own (the same per-ep
 the simulator; the critic the head-camera frames and the joints. Results: ``results/maniskill_filter.json`` (both
 files' hashes and the commit); the trade-off figure ``docs/figures/maniskill_tau_tradeoff.png``.
 
-    python -m benchmarks.maniskill_filter --filter "classifier h(z), seed 0=runs/g1_hj" \\
+    python -m experiments.maniskill_filter --filter "classifier h(z), seed 0=runs/g1_hj" \\
         --filter "classifier h(z), seed 1=runs/g1_hj_s1"
 """
 
@@ -25,8 +25,9 @@ import torch as th
 
 import sb3_hjsafe  # noqa: F401  (registers the ids)
 from benchmarks.bench_maniskill import ENV_ID, FIGURES, summary_row
-from benchmarks.car_goal_filter import tradeoff_figure
-from benchmarks.common import filter_results, over_seeds, parse_filter, protocol_and_rule, save, tradeoff_rows
+from benchmarks.common import save
+from experiments.car_goal_filter import tradeoff_figure
+from experiments.common import filter_results, over_seeds, parse_filter, protocol_and_rule, tradeoff_rows
 from sb3_hjsafe.envs.maniskill_apple import PickAndPlaceScript
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule
 from sb3_hjsafe.eval.under_protocol import tradeoff_under

@@ -7,13 +7,13 @@ the replay buffer of a frozen or partially fine-tuned critic keeps them; a criti
 the quickstart's critic converges to: with ``--target advantage-learning`` (the default) the fixed point of
 advantage learning at its ``alpha = 0.9``, ``V(s) - (V(s) - Q(s, a)) / (1 - alpha)`` (the same ``V``, gaps ten times
 wider), with ``--target q`` the true discounted reach-avoid Q itself (both from the grid solver, as in
-:mod:`benchmarks.probe_action_gap`). Reported on held-out states: the error of ``V``, and near the hazards how often
+:mod:`experiments.probe_action_gap`). Reported on held-out states: the error of ``V``, and near the hazards how often
 the sign of the left-right gap and the best turn are right (the trained Scratch critics that keep 7% of the PID's
 violations score 0.69-0.85 and 0.64-0.85 there, ``action_gap_critics.json``), and the cost of one gradient step and
 of encoding one frame, side by side in one run.
 
-    python -m benchmarks.probe_pretrained                      # every variant, ~40 minutes on one core
-    python -m benchmarks.probe_pretrained --variants dinov2_cls@56 dinov2_cls@56/last1
+    python -m experiments.probe_pretrained                      # every variant, ~40 minutes on one core
+    python -m experiments.probe_pretrained --variants dinov2_cls@56 dinov2_cls@56/last1
 
 Results: ``benchmarks/results/probe_pretrained.json``.
 """
@@ -30,7 +30,7 @@ import torch as th
 from torch import nn
 
 from benchmarks.common import save
-from benchmarks.probe_action_gap import GAMMA, gap_metrics, random_states, true_q
+from experiments.probe_action_gap import GAMMA, gap_metrics, random_states, true_q
 from sb3_hjsafe.backbones import Backbone, make_backbone
 from sb3_hjsafe.envs import DubinsCarEnv
 from sb3_hjsafe.eval.brs import solve_dubins_brs
