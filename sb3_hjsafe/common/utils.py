@@ -109,11 +109,21 @@ def to_jsonable(value: Any) -> Any:
     raise TypeError(f"cannot write {type(value).__name__} to JSON")
 
 
+def is_number(value: Any) -> bool:
+    """Whether ``value`` is a real number (a Python or NumPy int or float; ``bool`` is not)."""
+    return not isinstance(value, bool) and isinstance(value, int | float | np.integer | np.floating)
+
+
+def is_finite_number(value: Any) -> bool:
+    """Whether ``value`` is a real number (:func:`is_number`) and finite."""
+    return is_number(value) and math.isfinite(float(value))
+
+
 def check_finite_number(name: str, value: Any) -> float:
     """``value`` as a float, or a ``TypeError``/``ValueError`` naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+    if not is_number(value):
         raise TypeError(f"{name} must be a finite number, got {type(value).__name__} {value!r}")
-    if not math.isfinite(float(value)):
+    if not is_finite_number(value):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
     return float(value)
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import math
 import subprocess
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -26,7 +25,7 @@ from typing import Any
 
 import yaml
 
-from sb3_hjsafe.common.utils import check_finite_number, write_text_atomic
+from sb3_hjsafe.common.utils import check_finite_number, is_finite_number, write_text_atomic
 from sb3_hjsafe.eval.nominal_mode import parse_nominal_mode
 
 #: the first test seed, the first validation seed and their counts: the defaults of every evaluation
@@ -103,7 +102,7 @@ class EvaluationProtocol:
             raise ValueError(f"unknown starts {self.starts!r}; valid: {list(STARTS)}")
         if self.tau_criterion not in CRITERION_NAMES:
             raise ValueError(f"unknown tau criterion {self.tau_criterion!r}; valid: {list(CRITERION_NAMES)}")
-        if not _finite(self.tau_tolerance) or self.tau_tolerance < 0:
+        if not is_finite_number(self.tau_tolerance) or self.tau_tolerance < 0:
             raise ValueError(f"protocol field tau_tolerance must be a finite number >= 0, got {self.tau_tolerance!r}")
         candidates = tuple(check_finite_number("a tau candidate", tau) for tau in self.tau_candidates)
         if not candidates:
@@ -152,7 +151,7 @@ class ShieldRule:
         from sb3_hjsafe.shield.critic import FALLBACKS
         from sb3_hjsafe.shield.filter import MODES
 
-        if self.tau != "auto" and not _finite(self.tau):
+        if self.tau != "auto" and not is_finite_number(self.tau):
             raise ValueError(f"rule field tau must be a finite number or 'auto', got {self.tau!r}")
         if self.mode not in MODES:
             raise ValueError(f"unknown shield mode {self.mode!r}; valid: {list(MODES)}")
@@ -232,10 +231,6 @@ def _commit() -> str | None:
     except (OSError, subprocess.TimeoutExpired):
         return None
     return (result.stdout.strip() or None) if result.returncode == 0 else None
-
-
-def _finite(value: Any) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _span(seeds: range) -> str:

@@ -3,13 +3,13 @@ Hugging Face hub shows, with the metadata it indexes, and the evaluation's numbe
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import yaml
 
+from sb3_hjsafe.common.utils import is_finite_number
 from sb3_hjsafe.shield.bundle_format import MANIFEST_FILE
 
 #: the model card's tags besides the environment id (the hub lists the model under each)
@@ -33,9 +33,8 @@ def _summaries(evaluation: Mapping[str, Any] | None) -> dict[str, Mapping[str, A
 
 
 def finite_or_none(value: Any) -> float | None:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        return None
-    return float(value)
+    """``value`` as a float where it is a finite number, else ``None`` (what the card leaves out)."""
+    return float(value) if is_finite_number(value) else None
 
 
 def _returns(evaluation: Mapping[str, Any] | None) -> tuple[float, float] | None:
