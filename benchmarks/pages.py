@@ -244,9 +244,10 @@ def safe_training(record: dict[str, Any]) -> str:
     for variant, row in record["summary"].items():
         seeds = sum(run["variant"] == variant for run in record["runs"])
         failures, returns, after = row["training_failures"], row["return"], row["failures_per_episode"]
+        digits = 0 if abs(returns["mean"]) >= 100 else 2  # CartPole's returns run to 500, the Dubins car's to about 2
         lines.append(
             f"| {names.get(variant, variant)} | {seeds} | {failures['mean']:.0f} ± {failures['sd']:.0f} | "
-            f"{returns['mean']:.1f} ± {returns['sd']:.1f} | {after['mean']:.2f} ± {after['sd']:.2f} |"
+            f"{returns['mean']:.{digits}f} ± {returns['sd']:.{digits}f} | {after['mean']:.2f} ± {after['sd']:.2f} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -265,6 +266,7 @@ TABLES = (
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_filter_advantage_checkpoints.json", car_goal),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_filter.json", maniskill),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training.json", safe_training),
+    Table("docs/results/safe_training.md", "benchmarks/results/safe_training_dubins.json", safe_training),
     # earlier configs, kept for the record on the notes pages
     Table("docs/notes/history_dubins.md", "benchmarks/results/dubins_seeds.json", dubins_seeds),
     Table("docs/notes/history_dubins.md", "benchmarks/results/dubins_seeds_xs_batch32.json", dubins_seeds),
