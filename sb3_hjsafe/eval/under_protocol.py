@@ -1,7 +1,8 @@
 """One evaluation under an :class:`~sb3_hjsafe.eval.protocol.EvaluationProtocol` and a
 :class:`~sb3_hjsafe.eval.protocol.ShieldRule`: tau (and the critic) chosen on the validation episodes where the rule
-says ``tau: auto``, then the nominal alone and shielded on the test episodes, and what the results file records of
-how it was made. ``sb3-hjsafe evaluate`` and the task experiments run it; none of them chooses tau its own way.
+says ``tau: auto`` (:func:`choose_under`), then the nominal alone and shielded on the test episodes
+(:func:`evaluate_under`; :func:`tradeoff_under` at every candidate tau), and what the results file records of how it
+was made. ``sb3-hjsafe evaluate``, the quickstart and the task experiments run them; none chooses tau its own way.
 """
 
 from __future__ import annotations
