@@ -36,8 +36,6 @@ from sb3_hjsafe.zoo.run import trained_observation_options
 
 ENV_ID = "sb3_hjsafe/HighwayFollow-v0"
 CONFIGS = Path(__file__).resolve().parents[1] / "zoo_configs"
-#: the steps of the figure's episode (the protocol's episode length)
-MAX_STEPS = 200
 #: each run's evaluation, kept in its folder per rule (``highway_follow_<output name of the rule>.json``): a benchmark
 #: run again (more seeds trained) evaluates only new runs
 CACHE = "highway_follow"
@@ -71,7 +69,7 @@ def evaluate_run(run: Path, protocol: EvaluationProtocol, rule: ShieldRule, file
     }
 
 
-def episode_trace(run: Path, tau: float, seed: int) -> dict[str, list[Any]]:
+def episode_trace(run: Path, tau: float, seed: int, max_steps: int) -> dict[str, list[Any]]:
     """One test episode driven by the PID alone and shielded: gap, value, interventions, frames."""
     model = load_safety_model(run / "model.zip", device="cpu")
     traces: dict[str, Any] = {}
@@ -82,7 +80,7 @@ def episode_trace(run: Path, tau: float, seed: int) -> dict[str, list[Any]]:
         obs, info = env.reset(seed=seed)
         rows: dict[str, list[Any]] = {"gap": [], "value": [], "intervened": [], "acceleration": [], "frames": []}
         start = np.ones(1, dtype=bool)
-        for _ in range(MAX_STEPS):
+        for _ in range(max_steps):
             if policy is None:
                 action, _ = pid.predict(obs, episode_start=start)
                 value, intervened = float(model.value(obs)[0]), False
@@ -104,7 +102,7 @@ def episode_trace(run: Path, tau: float, seed: int) -> dict[str, list[Any]]:
     return traces
 
 
-def figure_episode(run: Path, tau: float, seeds: list[int], tries: int = 20) -> tuple[int, dict[str, Any]]:
+def figure_episode(run: Path, tau: float, seeds: list[int], max_steps: int, tries: int = 20) -> tuple[int, dict[str, Any]]:
     """The first of ``seeds`` (episodes the PID crashed in) whose fresh draw crashes alone and not shielded.
 
     The PID's noise runs on across the evaluation's episodes, so a fresh draw of a seed (the PID's noise seeded
@@ -113,7 +111,7 @@ def figure_episode(run: Path, tau: float, seeds: list[int], tries: int = 20) -> 
     """
     seed, traces = TEST_SEED, {}
     for seed in (seeds or [TEST_SEED])[:tries]:
-        traces = episode_trace(run, tau, seed)
+        traces = episode_trace(run, tau, seed, max_steps)
         if traces["pid"].get("crashed") and not traces["shielded"].get("crashed"):
             break
     return seed, traces
@@ -189,7 +187,8 @@ def main(
     if not figure:
         return summary
     first = results[0]
-    seed, traces = figure_episode(runs[0], first["tau"], [e["seed"] for e in first["episodes"]["pid"] if e["violations"]])
+    crashed = [e["seed"] for e in first["episodes"]["pid"] if e["violations"]]
+    seed, traces = figure_episode(runs[0], first["tau"], crashed, protocol.max_steps)
     episode_figure(FIGURES / "highway_follow_episode.png", traces, first["tau"], seed)
     return summary
 
