@@ -1,4 +1,4 @@
-# highway-env's highway-fast-v0 under its own DQN (experiments/highway_fast_shield.py): tau chosen on 20 validation
+# highway-env's highway-fast-v0 under its own DQN (benchmarks/highway_fast_shield.py): tau chosen on 20 validation
 # seeds as the fewest crashes that keep 90% of the agent's mean speed there (info["speed"] over every step), from
 # the advantage-learning critics' grid in metres of margin; 50 test seeds; a crash ends the episode.
 test_seed: 10000
