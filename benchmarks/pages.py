@@ -121,6 +121,8 @@ def highway_fast(record: dict[str, Any]) -> str:
             f"{run['crashes_kept']:.0%} | {run['mean_speed']['shielded']:.1f} | {run['speed_kept']:.1%} | "
             f"{shielded['interventions_per_episode']:.1f} |"
         )
+    if len(runs) == 1:  # one draw: its row is all there is
+        return "\n".join(lines) + "\n"
     crashes, kept, speed = summary["crashes_shielded"], summary["crashes_kept"], summary["speed_kept"]
     interventions = summary["interventions_per_episode"]
     lines.append(
@@ -262,6 +264,7 @@ TABLES = (
     Table("docs/results/dubins.md", "benchmarks/results/dubins_seeds_advantage_polyak.json", dubins_seeds),
     Table("docs/results/highway.md", "benchmarks/results/highway_follow_advantage.json", highway_follow),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_preferred.json", highway_fast),
+    Table("docs/results/highway.md", "benchmarks/results/highway_fast_confirm.json", highway_fast),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_advantage.json", highway_fast),
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_filter_advantage_checkpoints.json", car_goal),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_filter.json", maniskill),
