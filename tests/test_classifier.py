@@ -4,6 +4,7 @@ Tiny random-init backbones and small synthetic datasets (the layout of Trajector
 downloaded and every training run takes well under a second.
 """
 
+import copy
 import json
 
 import numpy as np
@@ -529,12 +530,10 @@ def make_hj(classifier_or_margin, backbone=None, backbone_kwargs=None, image_siz
         margin=classifier_or_margin,
         backbone=backbone,
         backbone_kwargs=backbone_kwargs,
-        buffer_size=200,
-        learning_starts=1000,
         policy_kwargs=policy_kwargs,
         seed=0,
         device="cpu",
-        **kwargs,
+        **{"buffer_size": 200, "learning_starts": 1000, **kwargs},
     )
 
 
@@ -608,6 +607,50 @@ def test_a_fine_tuned_classifier_needs_raw_images():
     assert not model.margin_source.latents_only
     with pytest.raises(ValueError, match="would fine-tune the classifier's own backbone"):
         make_hj(classifier, backbone=classifier.backbone, finetune=True)
+
+
+def trainable_copy(backbone):
+    """A copy of a classifier's (frozen) backbone for an HJ model to fine-tune."""
+    return copy.deepcopy(backbone).requires_grad_(True)
+
+
+@pytest.mark.filterwarnings("ignore:backbone=.* with random weights:UserWarning")
+def test_a_partially_fine_tuned_hjdqn_gets_h_of_its_trunk_outputs(tmp_path):
+    classifier = tiny_classifier()
+    model = make_hj(
+        classifier, backbone=trainable_copy(classifier.backbone), finetune=True, finetune_blocks=1, learning_starts=20
+    )
+    source = model.margin_source
+    assert isinstance(source, ClassifierMargin) and source.trunk_blocks == 1 and not source.latents_only
+    model.learn(60)  # 40 gradient steps train the HJ model's last block; the classifier's own stays as it was
+    assert not th.equal(model.backbone.blocks()[-1][0].weight, classifier.backbone.blocks()[-1][0].weight)
+    obs = make_vec_env("sb3_hjsafe/DubinsCar-v0", n_envs=2, seed=3, env_kwargs=ENV).reset()
+    trunk = model.encode_observation(obs)  # what the replay buffer stores: the frozen trunk's outputs
+    assert trunk.shape[1:] == model.backbone.trunk_output_shape(1)
+    expected = classifier.predict_margin(obs)
+    np.testing.assert_allclose(source.step_margins(trunk, np.zeros(2), [{}, {}]), expected, rtol=1e-4, atol=1e-4)
+    buffer, n = model.replay_buffer, model.replay_buffer.pos
+    stored = buffer.observations[:n].reshape(-1, *buffer.observations.shape[2:])
+    np.testing.assert_allclose(
+        buffer.margins[:n].ravel(), source.step_margins(stored, np.zeros(len(stored)), [{}] * len(stored)), atol=1e-5
+    )
+    model.save(tmp_path / "model")
+    loaded = HJDQN.load(tmp_path / "model", env=make_vec_env("sb3_hjsafe/DubinsCar-v0", n_envs=2, env_kwargs=ENV))
+    assert loaded.margin_source.trunk_blocks == 1
+    np.testing.assert_allclose(loaded.margin_source.step_margins(trunk, np.zeros(2), [{}, {}]), expected, rtol=1e-4, atol=1e-4)
+    loaded.learn(10)
+
+
+@pytest.mark.filterwarnings("ignore:backbone=.* with random weights:UserWarning")
+def test_a_classifier_whose_trunk_differs_is_refused_by_a_partially_fine_tuned_model():
+    partial = {"finetune": True, "finetune_blocks": 1}
+    with pytest.raises(ValueError, match=r"compute different trunk outputs \(largest difference"):
+        make_hj(tiny_classifier(seed=0), backbone=trainable_copy(tiny_classifier(seed=1).backbone), **partial)
+    whole = tiny_classifier(finetune=True)
+    with pytest.raises(ValueError, match="fine-tuned its whole backbone, but this HJ model hands it the outputs"):
+        make_hj(whole, backbone=trainable_copy(whole.backbone), **partial)
+    top = tiny_classifier(finetune=True, finetune_blocks=1)  # its trunk is the frozen one: accepted
+    assert make_hj(top, backbone=trainable_copy(top.backbone), **partial).margin_source.trunk_blocks == 1
 
 
 def test_only_a_failure_classifier_module_is_a_margin():

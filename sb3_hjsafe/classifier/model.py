@@ -21,6 +21,10 @@ every state the HJ model stores (the terminal one at the end of an episode), as 
   model's :class:`~sb3_hjsafe.backbones.encoding.LatentEncoder`), and only the classifier's head runs on them. The
   classifier must then have been trained on exactly that backbone (same name, size, image size and weights):
   another one is refused, naming both.
+* **partially fine-tuned HJ backbone** (``finetune_blocks=k``): the observations are the outputs of the HJ
+  backbone's frozen trunk (every block but the last ``k``). The classifier runs its own last ``k`` blocks on them,
+  then its head; its trunk must compute what the HJ model's does (checked on a probe image), which holds for a
+  classifier on the same frozen backbone, or one that fine-tuned at most its own last ``k`` blocks.
 * **fine-tuned HJ backbone** (of the same name, size and image size) **or SB3's own extractors**: the
   observations are raw images, and the classifier encodes them with its own backbone.
 """
@@ -47,6 +51,8 @@ from sb3_hjsafe.hj.margins import CallableMargin
 #: what a classifier file says it is, in its safetensors metadata
 FILE_FORMAT = "sb3_hjsafe.failure_classifier"
 FORMAT_VERSION = 1
+#: largest difference between two trunks' outputs on a probe image that still counts as the same trunk
+TRUNK_TOLERANCE = 1e-4
 #: constructor options saved with a classifier (everything but the backbone module)
 OPTION_NAMES = (
     "image_shape",
@@ -393,15 +399,25 @@ class ClassifierMargin(CallableMargin):
         self.head: ClassifierHead = classifier.head
         self.batch_size = batch_size
         self.latents_only = False
+        #: ``k`` when bound to an HJ model that fine-tunes its last ``k`` blocks (it then hands over trunk outputs)
+        self.trunk_blocks: int | None = None
         self._set_name()
 
     def _set_name(self) -> None:
         self.name = f"failure classifier h(z) on a {self.spec.describe()}"
 
+    @property
+    def reads_trunk_outputs(self) -> bool:
+        return self.trunk_blocks is not None
+
     def _apply(self, observations: Any, infos: Sequence[dict[str, Any]]) -> np.ndarray:
         inputs = select_inputs(observations, self.options)
         if self.latents_only:  # bound to a frozen-backbone HJ model: it hands over latents
             margins = self.head.predict_margin(inputs, self.batch_size)
+        elif self.trunk_blocks is not None:  # bound to a partially fine-tuned HJ model: it hands over trunk outputs
+            assert self.classifier is not None  # bind refuses a head alone
+            top = _TopAndHead(self.classifier, self.trunk_blocks)
+            margins = batched_forward(top, inputs, True, self.batch_size, self.options["image_key"])
         elif self.classifier is not None:
             margins = self.classifier.predict_margin(inputs, self.batch_size)
         else:
@@ -440,10 +456,48 @@ class ClassifierMargin(CallableMargin):
         self._check_observation_space(model.observation_space)
         if not frozen and self.classifier is None:
             raise ValueError(
-                f"this {self.name} holds only its head, but this HJ model passes raw images (its backbone is "
-                "fine-tuned or absent): build the margin from the classifier's own file (FailureClassifier.load)"
+                f"this {self.name} holds only its head, but this HJ model passes raw images or trunk outputs (its "
+                "backbone is fine-tuned or absent): build the margin from the classifier's own file "
+                "(FailureClassifier.load)"
             )
         self.latents_only = frozen
+        blocks = getattr(model, "finetune_blocks", None) if model_spec is not None and not frozen else None
+        if blocks:
+            assert self.classifier is not None
+            self._check_trunk(self.classifier, blocks, getattr(model, "backbone", None))
+        self.trunk_blocks = blocks or None
+
+    @staticmethod
+    def _check_trunk(classifier: FailureClassifier, blocks: int, hj_backbone: Any) -> None:
+        """Refuse a classifier whose trunk computes other outputs than a partially fine-tuned HJ backbone's.
+
+        :param classifier: the classifier.
+        :param blocks: ``k``, the HJ model's trained last blocks.
+        :param hj_backbone: the HJ model's backbone module (``None`` while a saved model loads: it was checked when
+            the model was built, and its trunk never trains).
+        """
+        own = classifier.finetune_blocks
+        if classifier.finetune and (own is None or own > blocks):
+            trained = "its whole backbone" if own is None else f"its last {own} blocks"
+            raise ValueError(
+                f"the failure classifier fine-tuned {trained}, but this HJ model hands it the outputs of a trunk "
+                f"frozen up to its last {blocks} blocks, which the classifier's own trunk no longer computes: use a "
+                f"classifier on the frozen backbone (or one that fine-tuned at most its last {blocks} blocks)"
+            )
+        if hj_backbone is None:
+            return
+        side = hj_backbone.image_size
+        probe = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (2, 3, side, side), np.uint8))
+        with torch.no_grad(), hj_backbone.evaluating(), classifier.backbone.evaluating():
+            ours = classifier.backbone.forward_trunk(probe.to(classifier.backbone.pixel_mean.device), blocks).float()
+            theirs = hj_backbone.forward_trunk(probe.to(hj_backbone.pixel_mean.device), blocks).float()
+        gap = (ours.cpu() - theirs.cpu()).abs().max().item()
+        if gap > TRUNK_TOLERANCE:
+            raise ValueError(
+                f"the failure classifier's backbone and this HJ model's compute different trunk outputs (largest "
+                f"difference {gap:.3g} on a probe image): they hold different weights. Train the classifier on the "
+                "HJ model's pre-trained backbone"
+            )
 
     def _check_observation_space(self, space: spaces.Space) -> None:
         image_key, proprio_key = self.options["image_key"], self.options["proprio_key"]
@@ -467,7 +521,7 @@ class ClassifierMargin(CallableMargin):
     def __getstate__(self) -> dict[str, Any]:
         from safetensors.torch import save
 
-        state = {key: getattr(self, key) for key in ("options", "batch_size", "latents_only")}
+        state = {key: getattr(self, key) for key in ("options", "batch_size", "latents_only", "trunk_blocks")}
         state["spec"] = self.spec.to_dict()
         if self.latents_only or self.classifier is None:
             state["head"] = save({k: v.detach().cpu().contiguous() for k, v in self.head.state_dict().items()})
@@ -483,6 +537,7 @@ class ClassifierMargin(CallableMargin):
 
         for key in ("options", "batch_size", "latents_only"):
             setattr(self, key, state[key])
+        self.trunk_blocks = state.get("trunk_blocks")  # absent from models saved before partial fine-tuning read it
         self.spec = BackboneSpec.from_dict(state["spec"])
         if "classifier" in state:
             self.classifier = FailureClassifier.from_state(load(state["classifier"]), state["classifier_metadata"])
@@ -498,3 +553,17 @@ class ClassifierMargin(CallableMargin):
             self.head.load_state_dict(load(state["head"]), strict=True)
             self.head.eval()
         self._set_name()
+
+
+class _TopAndHead(nn.Module):
+    """``h`` of trunk outputs: the classifier's last ``k`` backbone blocks (with what follows them), then its head."""
+
+    def __init__(self, classifier: FailureClassifier, blocks: int) -> None:
+        super().__init__()
+        self.classifier, self.blocks = classifier, blocks
+
+    def forward(self, inputs: torch.Tensor | dict[str, torch.Tensor]) -> torch.Tensor:
+        hidden = inputs[self.classifier.image_key] if isinstance(inputs, dict) else inputs
+        tokens = self.classifier.backbone.forward_top(hidden.float(), self.blocks).float()
+        proprio = inputs.get(self.classifier.proprio_key) if isinstance(inputs, dict) else None
+        return self.classifier.head(self.classifier.latents(tokens, proprio))

@@ -13,7 +13,8 @@ Layout under the grid's output folder::
 A hyperparameter string ``"{world_model}"`` stands for the backbone's trained world model (WM-R's encoder
 weights: ``backbone_kwargs: {weights: "{world_model}"}``), ``"{classifier}"`` for the failure classifier trained
 on the backbone's own options (``margin: {classifier: "{classifier}"}``: a critic reads the margin of a classifier
-of its own backbone, name, size, image size and, frozen, weights); that cell's training then waits for it.
+of its own backbone, name, size, image size and, frozen, weights; a partially fine-tuned critic hands it its frozen
+trunk's outputs, on which the classifier runs its own last blocks); that cell's training then waits for it.
 """
 
 from __future__ import annotations
@@ -84,9 +85,6 @@ def _cell_steps(
     hyperparams.update(_training_options(training, spec.partial_blocks))
     uses_world_model = contains(hyperparams, WORLD_MODEL_PLACEHOLDER)
     uses_classifier = contains(hyperparams, CLASSIFIER_PLACEHOLDER)
-    if uses_classifier and training == "partial":
-        skipped.append(f"{name}: a partially fine-tuned critic cannot read a classifier's margin (its trunk outputs)")
-        return []
     hyperparams = _substitute(hyperparams, WORLD_MODEL_PLACEHOLDER, str(world_model))
     classifier = root / "classifiers" / entry.name / "classifier.safetensors"
     hyperparams = _substitute(hyperparams, CLASSIFIER_PLACEHOLDER, str(classifier))

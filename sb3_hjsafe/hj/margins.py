@@ -175,6 +175,12 @@ class CallableMargin(MarginSource):
     #: whether ``fn`` takes the env index as a third argument
     takes_index = False
 
+    @property
+    def reads_trunk_outputs(self) -> bool:
+        """Whether it reads the frozen trunk's outputs of a partially fine-tuned backbone (a failure classifier on
+        that backbone can); an ordinary function reads images or latents, and is refused there."""
+        return False
+
     def __init__(self, fn: MarginFn) -> None:
         self.fn = fn
         self.name = f"margin function {getattr(fn, '__name__', type(fn).__name__)}"

@@ -125,14 +125,20 @@ class HJMixin:
             self.gamma = self.gamma_schedule(0)
         if not isinstance(self.margin_source, MarginSource):  # load(custom_objects={"margin_source": None})
             self.margin_source = UnsavedMargin(self.margin_description)
-        if getattr(self, "finetune_blocks", None) and isinstance(self.margin_source, CallableMargin):
+        # a failure classifier checks it was trained on this model's backbone, and learns what it will be handed
+        self.margin_source.bind(self)
+        if (
+            getattr(self, "finetune_blocks", None)
+            and isinstance(self.margin_source, CallableMargin)
+            and not self.margin_source.reads_trunk_outputs
+        ):
             raise ValueError(
                 f"margin={self.margin_source.name} would receive the outputs of the frozen trunk of a partially "
                 "fine-tuned backbone (finetune_blocks), which are neither the images nor the latents it reads. Give "
-                "the margin through info (margin='info', e.g. a wrapper that writes h into info['margin']), or use a "
-                "frozen or fully fine-tuned backbone"
+                "the margin through info (margin='info', e.g. a wrapper that writes h into info['margin']), use a "
+                "failure classifier on the same pre-trained backbone (it runs its own last blocks on the trunk's "
+                "outputs), or use a frozen or fully fine-tuned backbone"
             )
-        self.margin_source.bind(self)  # a failure classifier checks it was trained on this model's backbone
         self._shift_keys = image_keys(self.observation_space) if self.random_shift else []
         if self.random_shift and (self._caches_latents() or not self._shift_keys):
             held = "latents of a frozen backbone" if self._caches_latents() else f"no image ({self.observation_space})"

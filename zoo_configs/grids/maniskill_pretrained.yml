@@ -8,10 +8,10 @@ env: sb3_hjsafe/G1PlaceAppleInBowl-v0
 algo: hjddpg
 seeds: [0, 1, 2]
 n_timesteps: 15000
-# frozen only: a critic with its last block trained keeps trunk tokens, not frames, in its replay buffer, so it
-# cannot read a classifier's margin (the grid leaves such cells out); the last-block row needs a classifier margin
-# computed from the frames as they come (not built yet)
-training: [frozen]
+# With its last block trained, a critic keeps its frozen trunk's tokens in its replay buffer; the classifier (on the
+# frozen backbone) runs its own last block on them for the margin.
+training: [partial, frozen]
+partial_blocks: 1
 modes: [critic]
 checkpoint_freq: 5000
 dataset:
