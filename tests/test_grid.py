@@ -431,8 +431,13 @@ def test_closed_loop_rows_over_seeds(tmp_path):
         folder.mkdir()
         report = {
             "tau": 0.1 * seed,
-            "shielded": {"violations_per_episode": shielded, "success_rate": success, "interventions_per_episode": 2.0},
-            "unshielded": {"violations_per_episode": nominal, "success_rate": 1.0},
+            "shielded": {
+                "violations_per_episode": shielded,
+                "success_rate": success,
+                "interventions_per_episode": 2.0,
+                "mean_return": 40.0 + 5.0 * seed,
+            },
+            "unshielded": {"violations_per_episode": nominal, "success_rate": 1.0, "mean_return": 50.0},
         }
         (folder / "evaluation.json").write_text(json.dumps(report))
         cells.append({"backbone": "b", "training": "frozen", "seed": seed, "folder": folder})
@@ -440,13 +445,15 @@ def test_closed_loop_rows_over_seeds(tmp_path):
     # violations 1, 2, 3: mean 2, sd 1; shares 0.25, 0.5, 0.6: mean 0.45, sd 0.18; success 0.7 +- 0.2
     assert (row["seeds"], row["violations"], row["nominal"]) == (3, "2.00 ± 1.00", "4.33 ± 0.58")
     assert (row["share"], row["success"], row["tau"]) == ("45% ± 18%", "0.70 ± 0.20", "0, 0.1, 0.2")
+    assert row["return_kept"] == "90% ± 10%"  # returns 40, 45, 50 of the nominal's 50
     assert closed_loop_rows(cells[:1])[0]["violations"] == "1.00"  # one draw: no spread to show
     # a critic chosen among the run's checkpoints (evaluate --checkpoints) is the cell's evaluation where there is one
     chosen = {**report, "shielded": {**report["shielded"], "violations_per_episode": 0.5}}
     (tmp_path / "c0" / "evaluation_checkpoints.json").write_text(json.dumps(chosen))
     assert closed_loop_rows(cells[:1])[0]["violations"] == "0.50"
     expected = (
-        "| b | frozen | 3 | 2.00 ± 1.00 | 45% ± 18% | 0.70 ± 0.20 | 2.00 ± 0.00 | | | | | 4.33 ± 0.58 | 1.00 |  |  |  |  |"
+        "| b | frozen | 3 | 2.00 ± 1.00 | 45% ± 18% | 0.70 ± 0.20 | 90% ± 10% | 2.00 ± 0.00 | | | | | | 4.33 ± 0.58 | 1.00 "
+        "|  |  |  |  |"
     )
     assert expected in closed_loop_markdown([row])
     # the BRS IoU of each cell (brs.json), the decision time and the saved size, over the seeds

@@ -65,6 +65,13 @@ def _share(values: list[float]) -> str:
     return f"{statistics.mean(values):.0%} ± {statistics.stdev(values):.0%}"
 
 
+def _return_kept(report: dict[str, Any]) -> float | None:
+    """The shielded nominal's mean return as a share of the nominal's own (``None`` without a positive one): the
+    bar of tasks whose nominal has no success (HighwayFollow's distance)."""
+    shielded, nominal = report["shielded"].get("mean_return"), report["unshielded"].get("mean_return")
+    return shielded / nominal if shielded is not None and nominal is not None and nominal > 0 else None
+
+
 def cell_record(cell: dict[str, Any]) -> dict[str, Any]:
     """What a grid's results file keeps of one trained cell (``cell`` as :func:`grid_cells` lists it): its
     ``cell.json``, its evaluations by switching rule, its ``brs.json``, its training's parts and its saved size."""
@@ -125,6 +132,7 @@ def closed_loop_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
         nominal = [r["unshielded"]["violations_per_episode"] for r in reports]
         shares = [s / n for s, n in zip(shielded, nominal, strict=True) if n > 0]
         success = [r["shielded"]["success_rate"] for r in reports if r["shielded"].get("success_rate") is not None]
+        returns = [_return_kept(r) for r in reports]
         rows.append(
             {
                 "backbone": backbone,
@@ -136,6 +144,7 @@ def closed_loop_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "share": _share(shares) if shares else "n/a",
                 "success": _mean_std(success) if success else "n/a",
                 "nominal_success": format_rate(reports[0]["unshielded"].get("success_rate")),
+                "return_kept": _share(returns) if None not in returns else "n/a",  # type: ignore[arg-type]
                 "interventions": _mean_std([r["shielded"]["interventions_per_episode"] for r in reports]),
                 "tau": ", ".join(f"{r['tau']:g}" for r in reports),
                 "brs_iou_discounted": _mean_std([b["discounted"]["iou"] for b in brs]) if brs else "",
@@ -154,14 +163,14 @@ def closed_loop_markdown(rows: list[dict[str, Any]]) -> str:
         by_cell.setdefault((row["backbone"], row["training"]), {})[row["mode"]] = row
     lines = [
         "Mean ± standard deviation over the seeds (a single seed shows one number: one draw). Violations per episode "
-        "of the shielded nominal, their share of the nominal's own, its success rate and the interventions per "
-        "episode; the critic's learned BRS against the ground truth discounted at its training gamma and undiscounted "
-        "(IoU, Dubins cars), its decision time and saved size.",
+        "of the shielded nominal, their share of the nominal's own, its success rate, its return as a share of the "
+        "nominal's and the interventions per episode; the critic's learned BRS against the ground truth discounted "
+        "at its training gamma and undiscounted (IoU, Dubins cars), its decision time and saved size.",
         "",
-        "| backbone | training | seeds | critic-only: violations | share | success | interventions | lookahead: "
-        "violations | share | success | interventions | nominal: violations | success | BRS IoU (training gamma) | "
-        "BRS IoU (gamma 1) | decision (ms) | size (MB) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| backbone | training | seeds | critic-only: violations | share | success | return kept | interventions "
+        "| lookahead: violations | share | success | return kept | interventions | nominal: violations | success "
+        "| BRS IoU (training gamma) | BRS IoU (gamma 1) | decision (ms) | size (MB) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for (backbone, training), modes in by_cell.items():
         critic, lookahead = modes.get("critic"), modes.get("lookahead")
@@ -171,8 +180,8 @@ def closed_loop_markdown(rows: list[dict[str, Any]]) -> str:
 
         def cells(row: dict[str, Any] | None) -> str:
             if row is None:
-                return "| | | |"
-            return f"{row['violations']} | {row['share']} | {row['success']} | {row['interventions']} |"
+                return "| | | | |"
+            return f"{row['violations']} | {row['share']} | {row['success']} | {row['return_kept']} | {row['interventions']} |"
 
         lines.append(
             f"| {backbone} | {training} | {seeds} | {cells(critic)} {cells(lookahead)} {first['nominal']} | "
