@@ -77,3 +77,31 @@ def test_car_goals_pretrained_config_trains_saves_loads_and_shields(variant, tmp
 @pytest.mark.parametrize("variant", list(VARIANTS))
 def test_maniskills_pretrained_config_trains_saves_loads_and_shields(variant, tmp_path):
     run_case("maniskill", variant, tmp_path / "run")
+
+
+@pytest.mark.parametrize("variant", VARIANT_PARAMS)
+def test_highway_fasts_pretrained_config_trains_saves_loads_and_shields_an_sb3_agent(variant, tmp_path):
+    """highway-fast-v0 is highway-env's env, and its nominal an SB3 DQN on the kinematics (untrained here): the
+    critic reads the frames of the same Dict observation, as experiments.highway_fast_shield runs it."""
+    import highway_env  # noqa: F401  (registers highway-fast-v0)
+    from stable_baselines3 import DQN
+
+    from experiments.highway_fast_shield import env_factory
+    from sb3_hjsafe.eval.protocol import ShieldRule
+
+    folder = tmp_path / "run"
+    config = CONFIGS / "highway" / "hjdqn_highway_fast_pretrained.yml"
+    result = train("hjdqn", "highway-fast-v0", folder, config, n_timesteps=STEPS, overrides={**SMALL, **VARIANTS[variant]},
+                   progress_bar=False)  # fmt: skip
+    critic = load_safety_model(result.model_path, device="cpu")
+    assert critic.num_timesteps == STEPS and critic.backbone_spec.name == VARIANTS[variant].get("backbone", "dinov2_cls")
+    env = env_factory(folder)()
+    agent = DQN("MlpPolicy", gym.make("highway-fast-v0"), device="cpu", seed=0)
+    policy = ShieldedPolicy.from_rule(agent, critic, ShieldRule.load(CONFIGS / "rules" / "highway_fast.yml"), tau=0.0)
+    obs, _ = env.reset(seed=0)
+    for step in range(3):
+        action, _ = policy.predict(obs, episode_start=np.array([step == 0]))
+        assert env.action_space.contains(int(np.asarray(action).reshape(())))
+        assert np.isfinite(policy.last_info["value"]).all()
+        obs, *_ = env.step(int(np.asarray(action).reshape(())))
+    env.close()
