@@ -235,6 +235,49 @@ def maniskill(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def filter_spread(record: dict[str, Any]) -> str:
+    """``experiments.filter_spread``'s results: each seed's shares at every tau with their 95% intervals over the test
+    episodes, and the spread over seeds at the chosen taus, at each common tau and from the test episodes alone."""
+    per_seed, summary = record["per_seed"], record["summary"]
+    taus = sorted({tau for seed in per_seed.values() for tau in seed["taus"]}, key=float)
+
+    def share(row: dict[str, float]) -> str:
+        return f"{row['share']:.0%} ({row['low']:.0%}-{row['high']:.0%})"
+
+    def mean_sd(row: dict[str, float]) -> str:
+        return f"{row['mean']:.0%} ± {row['sd']:.0%}"
+
+    lines = [
+        "| seed | chosen tau | "
+        + " | ".join(f"violations kept at tau {float(tau):g}" for tau in taus)
+        + " | episodes with a violation kept (chosen tau) | worst tenth's share of its violations (chosen tau) |",
+        "|---|---:|" + "---:|" * (len(taus) + 2),
+    ]
+    for name, seed in per_seed.items():
+        chosen = seed["taus"][str(seed["chosen_tau"])]
+        cells = [share(seed["taus"][tau]["violations"]) if tau in seed["taus"] else "" for tau in taus]
+        lines.append(
+            f"| {name} | {seed['chosen_tau']:g} | " + " | ".join(cells)
+            + f" | {share(chosen['any_violation'])} | {chosen['tail_share']:.0%} |"
+        )  # fmt: skip
+    for measure, label in (("violations", "violations kept"), ("any_violation", "episodes with a violation kept")):
+        row = summary[measure]
+        at_each = " | ".join(
+            mean_sd(row["over_seeds_at_each_tau"][tau]) if tau in row["over_seeds_at_each_tau"] else "" for tau in taus
+        )
+        lines.append(
+            f"| **{label}: over seeds at their chosen taus {mean_sd(row['over_seeds_at_chosen_taus'])}; "
+            f"from the test episodes alone ± {row['test_episode_sd_at_chosen_taus']:.0%}** | | {at_each} | | |"
+        )
+    nominal = record["nominal"]
+    lines.append(
+        f"\nThe nominal alone: {nominal['violations_per_episode']:.2f} violations per episode (sd "
+        f"{nominal['violations_sd']:.2f} over {nominal['episodes']} episodes); its worst tenth of episodes holds "
+        f"{nominal['tail_share']:.0%} of them."
+    )
+    return "\n".join(lines) + "\n"
+
+
 def safe_training(record: dict[str, Any]) -> str:
     """``experiments.safe_training``'s results: per way of training, failures while learning and the final agent alone."""
     names = {"ppo": "PPO alone", "ppo_shield": "PPO inside the shield", "maskable_ppo": "MaskablePPO, the critic's mask"}
@@ -268,6 +311,7 @@ TABLES = (
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_advantage.json", highway_fast),
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_filter_advantage_checkpoints.json", car_goal),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_filter.json", maniskill),
+    Table("docs/results/maniskill.md", "benchmarks/results/maniskill_spread.json", filter_spread),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training.json", safe_training),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training_dubins.json", safe_training),
     # earlier configs, kept for the record on the notes pages
