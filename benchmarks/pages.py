@@ -310,6 +310,7 @@ TABLES = (
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_confirm.json", highway_fast),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_advantage.json", highway_fast),
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_filter_advantage_checkpoints.json", car_goal),
+    Table("docs/results/cargoal.md", "benchmarks/results/car_goal_spread.json", filter_spread),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_filter.json", maniskill),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_spread.json", filter_spread),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training.json", safe_training),
