@@ -21,6 +21,7 @@ per rule. Results: ``results/car_goal_filter.json`` (both files' hashes and the 
 from __future__ import annotations
 
 import argparse
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -48,8 +49,10 @@ KEYS = {name: keys for name, keys in ShieldRule.load(RULE_FILE).filter_options()
 CACHE = "car_goal"
 
 
-def make_env() -> gym.Env:
-    return gym.make(ENV_ID, obs_keys=("image", "proprio", "state"))
+def make_env(**env_kwargs: Any) -> gym.Env:
+    """The evaluation env: the agent's goal state beside the critic's frame and proprioception (and ``env_kwargs``,
+    a protocol's options)."""
+    return gym.make(ENV_ID, **{"obs_keys": ("image", "proprio", "state"), **env_kwargs})
 
 
 def evaluate_filter(run: Path, agent_path: str, protocol: EvaluationProtocol, rule: ShieldRule) -> dict[str, Any]:
@@ -58,7 +61,8 @@ def evaluate_filter(run: Path, agent_path: str, protocol: EvaluationProtocol, ru
     agent = PPO.load(agent_path, device="cpu")
     model = run / "model.zip"
     critics = run_critics(model) if protocol.checkpoints else {"final": load_safety_model(model, device="cpu")}
-    return tradeoff_rows(tradeoff_under(protocol, rule, make_env, lambda env: agent, critics), summary_row)
+    envs = partial(make_env, **protocol.env_kwargs)
+    return tradeoff_rows(tradeoff_under(protocol, rule, envs, lambda env: agent, critics), summary_row)
 
 
 def tradeoff_figure(

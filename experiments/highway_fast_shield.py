@@ -56,10 +56,12 @@ def history_stride(spec: Any) -> int:
     raise ValueError(f"the run's env_wrapper {spec!r} has no GreyscaleHistory: it is not a highway_fast critic run")
 
 
-def env_factory(run: Path) -> Any:
-    """Evaluation envs with the critic's frames (as it was trained) beside the agent's kinematics."""
+def env_factory(run: Path, protocol_env_kwargs: dict[str, Any] | None = None) -> Any:
+    """Evaluation envs with the critic's frames (as it was trained) beside the agent's kinematics, and a protocol's
+    options on top of the run's."""
     config = yaml.safe_load((run / "config.yml").read_text())
-    env_kwargs, stride = config.get("env_kwargs") or {}, history_stride(config.get("env_wrapper"))
+    env_kwargs = {**(config.get("env_kwargs") or {}), **(protocol_env_kwargs or {})}
+    stride = history_stride(config.get("env_wrapper"))
 
     def make_env() -> gym.Env:
         env = HighwayMargin(gym.make(ENV_ID, **env_kwargs))
@@ -73,7 +75,8 @@ def evaluate_critic(
     run: Path, agent: Any, protocol: EvaluationProtocol, rule: ShieldRule, files: dict[str, Path]
 ) -> dict[str, Any]:
     critic = load_safety_model(run / "model.zip", device="cpu")
-    report = evaluate_under(protocol, rule, env_factory(run), lambda env: agent, {"final": critic}, files=files)
+    envs = env_factory(run, protocol.env_kwargs)
+    report = evaluate_under(protocol, rule, envs, lambda env: agent, {"final": critic}, files=files)
     alone, shielded = report["unshielded"], report["shielded"]
     speeds = {"alone": alone["info_means"]["speed"], "shielded": shielded["info_means"]["speed"]}
     return {

@@ -52,7 +52,7 @@ def evaluate_run(run: Path, protocol: EvaluationProtocol, rule: ShieldRule, file
     options = observation_options(run)
 
     def make_env() -> gym.Env:
-        return gym.make(ENV_ID, **options)
+        return gym.make(ENV_ID, **{**options, **protocol.env_kwargs})
 
     report = evaluate_under(protocol, rule, make_env, FollowPID, {"final": model}, files=files)
     pid, shielded = report["unshielded"], report["shielded"]

@@ -17,6 +17,7 @@ files' hashes and the commit); the trade-off figure ``docs/figures/maniskill_tau
 from __future__ import annotations
 
 import argparse
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -39,13 +40,15 @@ PROTOCOL_FILE, RULE_FILE = CONFIGS / "protocols" / "maniskill.yml", CONFIGS / "r
 CACHE = "maniskill"
 
 
-def make_env() -> gym.Env:
-    return gym.make(ENV_ID)
+def make_env(**env_kwargs: Any) -> gym.Env:
+    """The evaluation env, with ``env_kwargs`` (a protocol's options)."""
+    return gym.make(ENV_ID, **env_kwargs)
 
 
 def evaluate_filter(run: Path, protocol: EvaluationProtocol, rule: ShieldRule) -> dict[str, Any]:
     critic = load_safety_model(run / "model.zip", device="cpu")
-    return tradeoff_rows(tradeoff_under(protocol, rule, make_env, PickAndPlaceScript, {"final": critic}), summary_row)
+    envs = partial(make_env, **protocol.env_kwargs)
+    return tradeoff_rows(tradeoff_under(protocol, rule, envs, PickAndPlaceScript, {"final": critic}), summary_row)
 
 
 def main(

@@ -128,6 +128,36 @@ def test_evaluate_runs_under_protocol_and_rule_files_and_records_them(tmp_path, 
     assert "--checkpoints needs --tau auto (got --tau 0.0)" in capsys.readouterr().err
 
 
+def test_a_protocols_env_options_make_the_evaluation_env(tmp_path):
+    env = gym.make("sb3_hjsafe/DubinsCar-v0", image_size=SMALL_IMAGE)
+    HJDQN("CnnPolicy", env, policy_kwargs=TINY_CNN, buffer_size=100, device="cpu").save(tmp_path / "model.zip")
+    ShieldRule(tau=0.0).save(tmp_path / "rule.yml")
+    base = ["evaluate", "--model", str(tmp_path / "model.zip"), "--env", "sb3_hjsafe/DubinsCar-v0", "--rule"]
+    base += [str(tmp_path / "rule.yml"), "--env-kwargs", f"image_size={SMALL_IMAGE}", "start_in_failure=true"]
+    for ends, name in ((True, "ends"), (False, "runs_through")):
+        fields = {"test_episodes": 6, "max_steps": 100, "starts": "all"}
+        protocol = EvaluationProtocol(**fields, env_kwargs={"terminate_on_failure": True} if ends else {})
+        protocol.save(tmp_path / f"{name}.yml")
+        assert main([*base, "--protocol", str(tmp_path / f"{name}.yml"), "--output", str(tmp_path / name)]) == 0
+        report = json.loads((tmp_path / name / "evaluation.json").read_text())
+        # the package's envs run through failures unless the protocol says a failure ends the episode
+        assert report["env_kwargs"]["terminate_on_failure"] is ends
+        violations = [episode["violations"] for episode in report["unshielded_episodes"]]
+        # ended: at most the start's and the first step's; run through: the car stays in the hazard for many steps
+        assert max(violations) <= 2 if ends else max(violations) > 2
+
+
+def test_env_options_are_recorded_only_where_a_protocol_sets_them(tmp_path):
+    assert "env_kwargs" not in EvaluationProtocol().to_dict()  # records made before the field still match
+    protocol = EvaluationProtocol(env_kwargs={"terminate_on_failure": True})
+    protocol.save(tmp_path / "p.yml")
+    assert EvaluationProtocol.load(tmp_path / "p.yml") == protocol and protocol.to_dict()["env_kwargs"] == {
+        "terminate_on_failure": True
+    }
+    with pytest.raises(ValueError, match=r"env_kwargs must be a mapping of gym.make options, got \['x'\]"):
+        EvaluationProtocol(env_kwargs=["x"])
+
+
 def test_a_rule_makes_its_filter():
     from test_action_mask import PushCritic
 

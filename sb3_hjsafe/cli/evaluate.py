@@ -160,12 +160,13 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         world_model = LatentWorldModel.load(rule.world_model).eval()
 
-    # The package's environments run through failures for evaluation; another package's env keeps its own options.
+    # The package's environments run through failures for evaluation unless the protocol says otherwise; another
+    # package's env keeps its own options.
     defaults = {"terminate_on_failure": False} if is_package_env(args.env) else {}
     trained = trained_observation_options(args.model, args.env)
     if trained:
         print(f"observation options the model was trained with (its run's config.yml): {trained}")
-    env_kwargs = {**defaults, **trained, **dict(args.env_kwargs)}
+    env_kwargs = {**defaults, **trained, **protocol.env_kwargs, **dict(args.env_kwargs)}
 
     def make_env() -> gym.Env:
         return gym.make(args.env, **env_kwargs)
@@ -190,6 +191,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     for warning in _low_nominal_warnings(report["tau_validation"], protocol.tau_tolerance):
         print(f"warning: {warning}", file=sys.stderr)
     report["starts"] = starts
+    report["env_kwargs"] = env_kwargs
     output = Path(args.output) if args.output else Path(args.model).parent
     name = rule.output_name(protocol)
     write_json_atomic(output / f"{name}.json", report)

@@ -2,7 +2,8 @@
 
 :class:`EvaluationProtocol` is what an evaluation runs: the test and validation seeds and counts, the starts, the
 episode length, the tau criterion (one of :data:`CRITERIA`) and its tolerance, the candidate taus, whether the
-critic is chosen among a run's checkpoints, how the nominal acts and the ``info`` keys of failure and success.
+critic is chosen among a run's checkpoints, how the nominal acts, the ``info`` keys of failure and success, and
+the options the evaluation environment is made with (``env_kwargs``: whether a failure ends the episode, say).
 :class:`ShieldRule` is the filter it evaluates: tau (a number, or ``"auto"``: chosen by the protocol), the switching
 mode, the fallback, gap rescaling, the world model and the observation keys. Both are read from and written to YAML
 (``zoo_configs/protocols/``, ``zoo_configs/rules/``); a results file records each one's content and SHA-256
@@ -84,8 +85,15 @@ class EvaluationProtocol:
     nominal_mode: str = "deterministic"
     failure_key: str = "failure"
     success_key: str | None = "success"
+    #: ``gym.make`` options of the evaluation environment that the protocol fixes (``{terminate_on_failure: true}``
+    #: where a failure ends the episode); they override the evaluating code's own defaults and are overridden only
+    #: by options given on the command line (``sb3-hjsafe evaluate`` reports the options it ran with)
+    env_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.env_kwargs, Mapping) or not all(isinstance(key, str) for key in self.env_kwargs):
+            raise ValueError(f"protocol field env_kwargs must be a mapping of gym.make options, got {self.env_kwargs!r}")
+        object.__setattr__(self, "env_kwargs", dict(self.env_kwargs))
         for name in ("test_episodes", "validation_episodes", "max_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -250,11 +258,22 @@ def _from_dict(cls: Any, data: Any, source: str) -> Any:
         raise ValueError(f"{source}: {error}") from error
 
 
+#: fields added after results were first recorded under protocol files: left out of :func:`_to_dict` while at their
+#: default, so that the records (and the evaluations cached under them) of earlier runs still match
+LATER_FIELDS = ("env_kwargs",)
+
+
 def _to_dict(value: Any) -> dict[str, Any]:
+    fields = (f for f in dataclasses.fields(value) if not (f.name in LATER_FIELDS and _at_default(value, f)))
     return {
         name: list(item) if isinstance(item, tuple) else item
-        for name, item in ((f.name, getattr(value, f.name)) for f in dataclasses.fields(value))
+        for name, item in ((f.name, getattr(value, f.name)) for f in fields)
     }
+
+
+def _at_default(value: Any, field: dataclasses.Field[Any]) -> bool:
+    default = field.default_factory() if field.default_factory is not dataclasses.MISSING else field.default
+    return bool(getattr(value, field.name) == default)
 
 
 def _read_yaml(path: str | Path) -> Any:

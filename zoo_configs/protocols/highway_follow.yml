@@ -14,3 +14,5 @@ checkpoints: false
 nominal_mode: deterministic
 failure_key: crashed
 success_key: null
+# the env's own default, said here since sb3-hjsafe evaluate runs the package's envs through failures otherwise
+env_kwargs: {terminate_on_failure: true}
