@@ -60,7 +60,8 @@ class Table:
         return True
 
 
-def dubins_pretrained(record: dict[str, Any]) -> str:
+def grid_closed_loop(record: dict[str, Any]) -> str:
+    """A grid's results file (``sb3-hjsafe report``): the paper's closed-loop table, a row per backbone and training."""
     from sb3_hjsafe.grid.report import closed_loop_markdown, closed_loop_rows
 
     return closed_loop_markdown(closed_loop_rows(record["cells"]))
@@ -301,7 +302,7 @@ TABLES = (
     Table(
         "docs/results/dubins.md",
         "benchmarks/results/dubins_pretrained.json",
-        dubins_pretrained,
+        grid_closed_loop,
         "sb3-hjsafe report benchmarks/results/dubins_pretrained.json",
     ),
     Table("docs/results/dubins.md", "benchmarks/results/dubins_seeds_advantage_polyak.json", dubins_seeds),

@@ -378,13 +378,19 @@ def test_a_grid_with_a_dataset_classifier_world_model_and_lookahead(tmp_path):
         "train/efficientnet_lite0-frozen-seed0",
         "evaluate/efficientnet_lite0-frozen-seed0/critic",
         "evaluate/efficientnet_lite0-frozen-seed0/lookahead",
+        # the last stage trained: the classifier (on the frozen backbone) reads the trunk's outputs the critic stores
+        "train/efficientnet_lite0-partial-seed0",
+        "evaluate/efficientnet_lite0-partial-seed0/critic",
     ]
-    assert any("efficientnet_lite0-partial-seed0: a partially fine-tuned critic cannot read" in m for m in messages)
+    assert plan.skipped == ["efficientnet_lite0-partial-seed0 x lookahead: the lookahead predicts a frozen backbone's latents"]
     out = tmp_path / "out"
     cell = out / "cells" / "efficientnet_lite0-frozen-seed0"
     classifier = out / "classifiers" / "efficientnet_lite0" / "classifier.safetensors"
     config = yaml.safe_load((cell / "config.yml").read_text())
     assert config["margin"] == {"classifier": str(classifier)} and config["finetune"] is False
+    partial = out / "cells" / "efficientnet_lite0-partial-seed0"
+    assert yaml.safe_load((partial / "config.yml").read_text())["margin"] == {"classifier": str(classifier)}
+    assert (partial / "evaluation.json").is_file()
     assert (cell / "evaluation.json").is_file() and (cell / "evaluation_lookahead.json").is_file()
     assert json.loads((cell / "evaluation_lookahead.json").read_text())["mode"] == "lookahead"
     assert (out / "world_models" / "efficientnet_lite0" / "model").is_dir()
