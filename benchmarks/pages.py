@@ -307,6 +307,12 @@ TABLES = (
     ),
     Table("docs/results/dubins.md", "benchmarks/results/dubins_seeds_advantage_polyak.json", dubins_seeds),
     Table("docs/results/highway.md", "benchmarks/results/highway_follow_advantage.json", highway_follow),
+    Table(
+        "docs/results/highway.md",
+        "benchmarks/results/highway_follow_pretrained.json",
+        grid_closed_loop,
+        "sb3-hjsafe report benchmarks/results/highway_follow_pretrained.json",
+    ),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_preferred.json", highway_fast),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_confirm.json", highway_fast),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_advantage.json", highway_fast),
