@@ -51,6 +51,8 @@ def paired_share(
     """
     if measure not in MEASURES:
         raise ValueError(f"unknown measure {measure!r}; valid measures: {sorted(MEASURES)}")
+    if isinstance(n_boot, bool) or not isinstance(n_boot, int) or n_boot < 2:
+        raise ValueError(f"n_boot must be a whole number of resamples, at least 2; got {n_boot!r}")
     by_seed = {episode["seed"]: episode for episode in shielded}
     if sorted(by_seed) != sorted(episode["seed"] for episode in alone):
         raise ValueError("the shielded and the nominal's episodes must be of the same seeds, to be paired")
@@ -79,7 +81,9 @@ def tail_share(episodes: list[dict[str, Any]], fraction: float = TAIL) -> float:
 
 def seed_draws(results: dict[str, Any], name: str) -> dict[str, dict[str, Any]]:
     """The filters of a results file that are training seeds of the filter ``name`` (``"NAME, seed K"``)."""
-    draws = {key: value for key, value in results["filters"].items() if key.partition(SEED_SUFFIX)[0] == name}
+    draws = {
+        key: value for key, value in results["filters"].items() if SEED_SUFFIX in key and key.partition(SEED_SUFFIX)[0] == name
+    }
     if len(draws) < 2:
         groups = sorted({key.partition(SEED_SUFFIX)[0] for key in results["filters"] if SEED_SUFFIX in key})
         raise ValueError(f"no two training seeds of a filter named {name!r} in the results file; filters with seeds: {groups}")

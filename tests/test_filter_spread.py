@@ -33,6 +33,8 @@ def test_tail_share_sums_the_worst_tenth_of_the_episodes():
 def test_bad_input_is_a_clear_error():
     with pytest.raises(ValueError, match=r"unknown measure 'steps'; valid measures: \['any_violation', 'violations'\]"):
         paired_share(episodes([1]), episodes([1]), "steps", 10, 0)
+    with pytest.raises(ValueError, match="n_boot must be a whole number of resamples, at least 2; got 1"):
+        paired_share(episodes([1]), episodes([1]), "violations", 1, 0)
     with pytest.raises(ValueError, match="must be of the same seeds"):
         paired_share(episodes([1, 1]), episodes([1, 1], first_seed=5), "violations", 10, 0)
     with pytest.raises(ValueError, match="the nominal has no violations"):
@@ -65,8 +67,9 @@ def test_spread_sources_separate_the_tau_choice_from_the_critics(tmp_path, monke
     assert record["nominal"] == {"violations_per_episode": 2.0, "violations_sd": pytest.approx(1.632993), "episodes": 4,
                                  "tail_share": 0.5}  # fmt: skip
     assert record["per_seed"]["critic, seed 1"]["taus"]["0.0"]["tail_share"] == 1.0
-    with pytest.raises(ValueError, match=r"no two training seeds of a filter named 'other'.*\['critic'\]"):
-        spread_sources(results_file(), "other")
+    for name in ("other", "another"):  # "another" is a filter, but not one of training seeds
+        with pytest.raises(ValueError, match=rf"no two training seeds of a filter named '{name}'.*\['critic'\]"):
+            spread_sources(results_file(), name)
     source = tmp_path / "tradeoff.json"
     source.write_text(json.dumps(results_file()))
     monkeypatch.setattr("benchmarks.common.RESULTS", tmp_path)
