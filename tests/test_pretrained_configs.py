@@ -44,23 +44,32 @@ VARIANTS = {
 VARIANT_PARAMS = [pytest.param(name, marks=() if not changes else pytest.mark.expensive) for name, changes in VARIANTS.items()]
 
 
-def run_case(task: str, variant: str, folder: Path) -> None:
-    algo, env_id, config, changes = TASKS[task]
-    result = train(
-        algo, env_id, folder, CONFIGS / config, n_timesteps=STEPS, overrides={**SMALL, **changes, **VARIANTS[variant]},
-        progress_bar=False,
-    )  # fmt: skip
+def trained_critic(algo: str, env_id: str, config: str, folder: Path, overrides: dict) -> tuple[Path, object]:
+    """Train ``config`` for :data:`STEPS` steps at the test's size; the saved model's path and the loaded critic."""
+    result = train(algo, env_id, folder, CONFIGS / config, n_timesteps=STEPS, overrides={**SMALL, **overrides},
+                   progress_bar=False)  # fmt: skip
     critic = load_safety_model(result.model_path, device="cpu")
-    assert critic.num_timesteps == STEPS and critic.backbone_spec.name == VARIANTS[variant].get("backbone", "dinov2_cls")
-    env = gym.make(env_id, **trained_observation_options(result.model_path, env_id))
-    policy = ShieldedPolicy(reference_controller(env_id)(env), critic, tau=0.0)
+    assert critic.num_timesteps == STEPS and critic.backbone_spec.name == overrides.get("backbone", "dinov2_cls")
+    return result.model_path, critic
+
+
+def shield_a_few_steps(policy: ShieldedPolicy, env: gym.Env) -> None:
+    """The shielded policy's actions are valid and its values finite for three steps of ``env`` (closed after)."""
     obs, _ = env.reset(seed=0)
     for step in range(3):
         action, _ = policy.predict(obs, episode_start=np.array([step == 0]))
-        assert env.action_space.contains(np.asarray(action, dtype=env.action_space.dtype).reshape(env.action_space.shape))
+        action = np.asarray(action, dtype=env.action_space.dtype).reshape(env.action_space.shape)
+        assert env.action_space.contains(action)
         assert np.isfinite(policy.last_info["value"]).all()
-        obs, *_ = env.step(action)
+        obs, *_ = env.step(action.item() if action.ndim == 0 else action)
     env.close()
+
+
+def run_case(task: str, variant: str, folder: Path) -> None:
+    algo, env_id, config, changes = TASKS[task]
+    model_path, critic = trained_critic(algo, env_id, config, folder, {**changes, **VARIANTS[variant]})
+    env = gym.make(env_id, **trained_observation_options(model_path, env_id))
+    shield_a_few_steps(ShieldedPolicy(reference_controller(env_id)(env), critic, tau=0.0), env)
 
 
 @pytest.mark.parametrize("variant", VARIANT_PARAMS)
@@ -90,18 +99,9 @@ def test_highway_fasts_pretrained_config_trains_saves_loads_and_shields_an_sb3_a
     from sb3_hjsafe.eval.protocol import ShieldRule
 
     folder = tmp_path / "run"
-    config = CONFIGS / "highway" / "hjdqn_highway_fast_pretrained.yml"
-    result = train("hjdqn", "highway-fast-v0", folder, config, n_timesteps=STEPS, overrides={**SMALL, **VARIANTS[variant]},
-                   progress_bar=False)  # fmt: skip
-    critic = load_safety_model(result.model_path, device="cpu")
-    assert critic.num_timesteps == STEPS and critic.backbone_spec.name == VARIANTS[variant].get("backbone", "dinov2_cls")
-    env = env_factory(folder)()
+    _, critic = trained_critic(
+        "hjdqn", "highway-fast-v0", "highway/hjdqn_highway_fast_pretrained.yml", folder, VARIANTS[variant]
+    )
     agent = DQN("MlpPolicy", gym.make("highway-fast-v0"), device="cpu", seed=0)
     policy = ShieldedPolicy.from_rule(agent, critic, ShieldRule.load(CONFIGS / "rules" / "highway_fast.yml"), tau=0.0)
-    obs, _ = env.reset(seed=0)
-    for step in range(3):
-        action, _ = policy.predict(obs, episode_start=np.array([step == 0]))
-        assert env.action_space.contains(int(np.asarray(action).reshape(())))
-        assert np.isfinite(policy.last_info["value"]).all()
-        obs, *_ = env.step(int(np.asarray(action).reshape(())))
-    env.close()
+    shield_a_few_steps(policy, env_factory(folder)())
