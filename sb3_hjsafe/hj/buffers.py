@@ -13,7 +13,7 @@ made-up margin. HJDQN and HJDDPG add the transitions they collect with their mar
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -119,6 +119,32 @@ class MarginStorage:
 
         return as_tensor(margins), as_tensor(next_margins)
 
+    def _margin_samples(
+        self,
+        batch_inds: np.ndarray,
+        env_indices: np.ndarray,
+        observations: th.Tensor | TensorDict,
+        next_observations: th.Tensor | TensorDict,
+        env: VecNormalize | None,
+    ) -> MarginReplayBufferSamples:
+        """The samples at ``(batch_inds, env_indices)``: the given observations, SB3's other fields and the margins.
+
+        Every buffer here draws ``env_indices`` first, as SB3 does, and reads its observations its own way.
+        """
+        where = batch_inds, env_indices
+        buffer = cast(ReplayBuffer, self)
+        margins, next_margins = self._margin_tensors(batch_inds, env_indices)
+        return MarginReplayBufferSamples(
+            observations=observations,
+            actions=buffer.to_torch(buffer.actions[where]),
+            next_observations=next_observations,
+            # Time-limit truncations are not terminal: the target bootstraps through them.
+            dones=buffer.to_torch(buffer.dones[where] * (1 - buffer.timeouts[where])).reshape(-1, 1),
+            rewards=buffer.to_torch(buffer._normalize_reward(buffer.rewards[where].reshape(-1, 1), env)),
+            margins=margins,
+            next_margins=next_margins,
+        )
+
     def add(
         self,
         obs: Any,
@@ -160,19 +186,9 @@ class MarginReplayBuffer(MarginStorage, ReplayBuffer):
             next_obs = self.observations[(batch_inds + 1) % self.buffer_size, env_indices, :]
         else:
             next_obs = self.next_observations[batch_inds, env_indices, :]
-        margins, next_margins = self._margin_tensors(batch_inds, env_indices)
-        return MarginReplayBufferSamples(
-            observations=self.to_torch(self._normalize_obs(self.observations[batch_inds, env_indices, :], env)),  # type: ignore[arg-type]
-            actions=self.to_torch(self.actions[batch_inds, env_indices, :]),
-            next_observations=self.to_torch(self._normalize_obs(next_obs, env)),  # type: ignore[arg-type]
-            # Time-limit truncations are not terminal: the target bootstraps through them.
-            dones=self.to_torch(self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(
-                -1, 1
-            ),
-            rewards=self.to_torch(self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env)),
-            margins=margins,
-            next_margins=next_margins,
-        )
+        observations = self.to_torch(self._normalize_obs(self.observations[batch_inds, env_indices, :], env))  # type: ignore[arg-type]
+        next_observations = self.to_torch(self._normalize_obs(next_obs, env))  # type: ignore[arg-type]
+        return self._margin_samples(batch_inds, env_indices, observations, next_observations, env)
 
 
 class MarginDictReplayBuffer(MarginStorage, DictReplayBuffer):
@@ -189,15 +205,4 @@ class MarginDictReplayBuffer(MarginStorage, DictReplayBuffer):
             normalized = self._normalize_obs({key: obs[batch_inds, env_indices, :] for key, obs in observations.items()}, env)
             return {key: self.to_torch(obs) for key, obs in normalized.items()}  # type: ignore[union-attr]
 
-        margins, next_margins = self._margin_tensors(batch_inds, env_indices)
-        return MarginReplayBufferSamples(
-            observations=pick(self.observations),
-            actions=self.to_torch(self.actions[batch_inds, env_indices]),
-            next_observations=pick(self.next_observations),
-            dones=self.to_torch(self.dones[batch_inds, env_indices] * (1 - self.timeouts[batch_inds, env_indices])).reshape(
-                -1, 1
-            ),
-            rewards=self.to_torch(self._normalize_reward(self.rewards[batch_inds, env_indices].reshape(-1, 1), env)),
-            margins=margins,
-            next_margins=next_margins,
-        )
+        return self._margin_samples(batch_inds, env_indices, pick(self.observations), pick(self.next_observations), env)

@@ -403,19 +403,10 @@ class CompactMarginReplayBuffer(CompactStorage, MarginReplayBuffer):
     ) -> MarginReplayBufferSamples:
         # Drawn first, as SB3 does, so that a sample equals that of a MarginReplayBuffer for the same random state
         env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
-        where = batch_inds, env_indices
         next_obs = self._next_fields(batch_inds, env_indices)[_ARRAY]
-        margins, next_margins = self._margin_tensors(batch_inds, env_indices)
-        return MarginReplayBufferSamples(
-            observations=self.to_torch(self._normalize_obs(self.observations[where], env)),  # type: ignore[arg-type]
-            actions=self.to_torch(self.actions[where]),
-            next_observations=self.to_torch(self._normalize_obs(next_obs, env)),  # type: ignore[arg-type]
-            # Time-limit truncations are not terminal: the target bootstraps through them.
-            dones=self.to_torch(self.dones[where] * (1 - self.timeouts[where])).reshape(-1, 1),
-            rewards=self.to_torch(self._normalize_reward(self.rewards[where].reshape(-1, 1), env)),
-            margins=margins,
-            next_margins=next_margins,
-        )
+        observations = self.to_torch(self._normalize_obs(self.observations[batch_inds, env_indices], env))  # type: ignore[arg-type]
+        next_observations = self.to_torch(self._normalize_obs(next_obs, env))  # type: ignore[arg-type]
+        return self._margin_samples(batch_inds, env_indices, observations, next_observations, env)
 
 
 class CompactMarginDictReplayBuffer(CompactStorage, MarginDictReplayBuffer):
@@ -477,15 +468,6 @@ class CompactMarginDictReplayBuffer(CompactStorage, MarginDictReplayBuffer):
             normalized = self._normalize_obs(observations, env)
             return {key: self.to_torch(obs) for key, obs in normalized.items()}  # type: ignore[union-attr]
 
-        where = batch_inds, env_indices
-        margins, next_margins = self._margin_tensors(batch_inds, env_indices)
-        return MarginReplayBufferSamples(
-            observations=to_tensors({key: obs[where] for key, obs in self.observations.items()}),
-            actions=self.to_torch(self.actions[where]),
-            next_observations=to_tensors(self._next_fields(batch_inds, env_indices)),
-            # Time-limit truncations are not terminal: the target bootstraps through them.
-            dones=self.to_torch(self.dones[where] * (1 - self.timeouts[where])).reshape(-1, 1),
-            rewards=self.to_torch(self._normalize_reward(self.rewards[where].reshape(-1, 1), env)),
-            margins=margins,
-            next_margins=next_margins,
-        )
+        observations = to_tensors({key: obs[batch_inds, env_indices] for key, obs in self.observations.items()})
+        next_observations = to_tensors(self._next_fields(batch_inds, env_indices))
+        return self._margin_samples(batch_inds, env_indices, observations, next_observations, env)
