@@ -9,6 +9,7 @@ refuses float images whose maximum is at most 1.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -193,7 +194,17 @@ class LatentExtractor(BaseFeaturesExtractor):
     :param proprio_dim: size of the proprioception embedding.
     :param proprio_hidden: hidden width of the proprioception MLP.
     :param proprio_fusion: ``"concat"`` or ``"tokens"``.
+    :param standardize_tokens: frozen backbones only: centre each token value on its mean over the observations
+        the statistics are fitted on and divide them all by one spread (:meth:`fit_token_statistics`; HJDQN and
+        HJDDPG fit them on their replay buffer before their first gradient step). A pre-trained ViT's CLS token is
+        mostly a constant vector with small changes from frame to frame; the head then learns from those changes
+        instead of from the constant. The statistics are buffers, saved and loaded with the policy.
     """
+
+    #: the statistics of ``standardize_tokens`` (registered only with it)
+    token_mean: torch.Tensor
+    token_scale: torch.Tensor
+    token_statistics_fitted: torch.Tensor
 
     def __init__(
         self,
@@ -207,8 +218,17 @@ class LatentExtractor(BaseFeaturesExtractor):
         proprio_dim: int = 16,
         proprio_hidden: int = 64,
         proprio_fusion: str = "concat",
+        standardize_tokens: bool = False,
     ) -> None:
         _check_head_options(pool, proprio_fusion)
+        if not isinstance(standardize_tokens, bool):
+            raise TypeError(f"standardize_tokens must be True or False, got {standardize_tokens!r}")
+        if standardize_tokens and backbone is not None:
+            raise ValueError(
+                "standardize_tokens applies to a frozen backbone's tokens, which never change; with partial "
+                "fine-tuning (finetune_blocks) the tokens are the trained blocks' outputs: drop standardize_tokens "
+                "or train with finetune=False"
+            )
         if (backbone is None) != (trainable_blocks == 0):
             raise ValueError(
                 "partial fine-tuning needs both backbone= (the shared module) and trainable_blocks >= 1; "
@@ -248,6 +268,40 @@ class LatentExtractor(BaseFeaturesExtractor):
         self.pool, self.image_key, self.proprio_key, self.proprio_fusion = pool, image_key, proprio_key, proprio_fusion
         self.backbone, self.trainable_blocks = backbone, trainable_blocks
         self.proprio_encoder = _proprio_encoder(proprio_space, proprio_hidden, proprio_dim)
+        self.standardize_tokens = standardize_tokens
+        if standardize_tokens:  # identity until fitted
+            self.register_buffer("token_mean", torch.zeros(n_tokens, embed_dim))
+            self.register_buffer("token_scale", torch.ones(()))
+            self.register_buffer("token_statistics_fitted", torch.zeros((), dtype=torch.bool))
+
+    @property
+    def needs_token_statistics(self) -> bool:
+        """Whether :meth:`fit_token_statistics` is still to be called (``standardize_tokens`` and not fitted yet)."""
+        return self.standardize_tokens and not bool(self.token_statistics_fitted)
+
+    def fit_token_statistics(self, tokens: torch.Tensor | np.ndarray) -> None:
+        """Fix the standardisation from frozen tokens ``(N, T, D)``: their mean per value, and one spread.
+
+        The spread is the standard deviation of all centred values together, so that a value that barely varies
+        on these observations is not blown up where it varies more.
+
+        :param tokens: latents of observations the model will see (the replay buffer's, at least two).
+        """
+        if not self.standardize_tokens:
+            raise ValueError("fit_token_statistics needs standardize_tokens=True")
+        tokens = torch.as_tensor(np.asarray(tokens, dtype=np.float32) if isinstance(tokens, np.ndarray) else tokens)
+        tokens = tokens.to(self.token_mean.device, torch.float32)
+        if tokens.ndim != 3 or tuple(tokens.shape[1:]) != tuple(self.token_mean.shape) or len(tokens) < 2:
+            raise ValueError(
+                f"token statistics are fitted on at least two latents of shape {tuple(self.token_mean.shape)}, "
+                f"got a batch of shape {tuple(tokens.shape)}"
+            )
+        if not torch.isfinite(tokens).all():
+            raise ValueError("token statistics cannot be fitted on non-finite latents")
+        mean = tokens.mean(0)
+        self.token_mean.copy_(mean)
+        self.token_scale.copy_((tokens - mean).std().clamp_min(1e-6))
+        self.token_statistics_fitted.fill_(True)
 
     def train(self, mode: bool = True) -> LatentExtractor:
         """Set training mode; the frozen trunk of a partially fine-tuned backbone stays in eval mode.
@@ -267,6 +321,8 @@ class LatentExtractor(BaseFeaturesExtractor):
         tokens = observations[self.image_key] if isinstance(observations, dict) else observations
         if self.backbone is not None:
             tokens = self.backbone.forward_top(tokens.float(), self.trainable_blocks)
+        if self.standardize_tokens:
+            tokens = (tokens.float() - self.token_mean) / self.token_scale
         return tokens
 
     def shares_tokens_with(self, other: BaseFeaturesExtractor) -> bool:

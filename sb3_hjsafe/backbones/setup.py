@@ -65,7 +65,11 @@ if TYPE_CHECKING:
 # backbone=None models (and ``import sb3_hjsafe``) never need.
 
 #: the features_extractor_kwargs a backbone model accepts: options of the head around the backbone
-EXTRACTOR_OPTIONS = ("pool", "image_key", "proprio_key", "proprio_dim", "proprio_hidden", "proprio_fusion")
+EXTRACTOR_OPTIONS = (
+    "pool", "image_key", "proprio_key", "proprio_dim", "proprio_hidden", "proprio_fusion", "standardize_tokens"
+)  # fmt: skip
+#: the most stored latents the token statistics of ``standardize_tokens`` are fitted on
+TOKEN_STATISTICS_SAMPLES = 10_000
 
 
 class BackboneMixin(BackboneSaving):
@@ -208,6 +212,28 @@ class BackboneMixin(BackboneSaving):
         self.backbone.compile(dynamic=False)
         self._backbone_compiled = True
 
+    def _fit_token_statistics_once(self) -> None:
+        """Before the first gradient step, fit ``standardize_tokens``' statistics on the stored latents.
+
+        Every network's extractor (online and target) gets the same statistics, from the first
+        :data:`TOKEN_STATISTICS_SAMPLES` transitions of the replay buffer (those collected before learning starts);
+        they are fixed afterwards, so the targets never move under the critic. A loaded model keeps its own.
+        """
+        from sb3_hjsafe.backbones import LatentExtractor
+
+        waiting = [m for m in self.policy.modules() if isinstance(m, LatentExtractor) and m.needs_token_statistics]
+        if not waiting:
+            return
+        buffer = self.replay_buffer  # type: ignore[attr-defined]  # the off-policy algorithm's
+        stored = buffer.observations
+        if isinstance(stored, dict):
+            stored = stored[self._extractor_options().get("image_key", "image")]
+        filled = buffer.buffer_size if buffer.full else buffer.pos
+        tokens = np.asarray(stored[:filled]).reshape(-1, *stored.shape[2:])[:TOKEN_STATISTICS_SAMPLES]
+        for extractor in waiting:
+            extractor.fit_token_statistics(tokens)
+        self.logger.record("train/token_scale", float(waiting[0].token_scale))
+
     def _caches_latents(self) -> bool:
         """Whether the replay buffer stores latents (a frozen backbone's, or a partially fine-tuned one's trunk's)."""
         return self.backbone_spec is not None and (not self.finetune or bool(self.finetune_blocks))
@@ -275,6 +301,11 @@ class BackboneMixin(BackboneSaving):
         image_space = image_space_of(raw_space, image_key)
         self._probe_backbone(image_space)
         policy_kwargs = self.policy_kwargs
+        if options.get("standardize_tokens") and self.finetune:
+            raise ValueError(
+                "standardize_tokens applies to a frozen backbone's tokens (finetune=False): a fine-tuned backbone's "
+                "tokens change as it trains. Drop it from features_extractor_kwargs, or train with finetune=False"
+            )
         if self.finetune and not blocks:
             # The buffer keeps uint8 images; SB3 only casts sampled batches to float, which the backbone reads as
             # pixels in [0, 255] (normalize_images=False spares dividing by 255 and multiplying back).

@@ -122,6 +122,7 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
 
     def train(self, gradient_steps: int, batch_size: int = 100) -> None:
         self._compile_backbone_for_training()
+        self._fit_token_statistics_once()
         self.policy.set_training_mode(True)
         self._update_learning_rate([self.actor.optimizer, self.critic.optimizer])
         self._update_gamma()
