@@ -298,6 +298,36 @@ def safe_training(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def probe_frame_history(record: dict[str, Any]) -> str:
+    """``experiments.probe_frame_history``'s results: per input, the head's R^2 on held-out episodes, its error where
+    the margin is small, how much the frozen tokens move between observations next to their size, and the encoding
+    cost."""
+    near = record["observations"]["near_boundary"]
+    lines = [
+        "| input | margin R² | gap R² | closing speed R² | margin RMSE, margin < "
+        f"{near:g} m (m) | closing speed RMSE there (m/s) | token variation | encoding (ms / observation) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, row in record["results"].items():
+        ms, variation = row["ms_per_observation"], row.get("token_variation")
+        lines.append(
+            f"| {name} | {row['margin']['r2']:.3f} | {row['gap']['r2']:.3f} | {row['closing speed']['r2']:.3f} | "
+            f"{row['margin']['rmse_near_boundary']:.2f} | {row['closing speed']['rmse_near_boundary']:.2f} | "
+            + ("" if variation is None else f"{variation:.3f}")
+            + " | "
+            + ("" if ms is None else f"{ms:.1f}")
+            + " |"
+        )
+    observations = record["observations"]
+    lines.append(
+        f"\n{observations['train']:,} observations from {int(record['episodes'] * 0.75)} episodes train each head, "
+        f"{observations['test']:,} from the other {record['episodes'] - int(record['episodes'] * 0.75)} test it "
+        f"({record['head']['steps']:,} steps of batch {record['head']['batch_size']}); {record['machine']['cpu']}, "
+        "one thread, beside other processes."
+    )
+    return "\n".join(lines) + "\n"
+
+
 TABLES = (
     Table(
         "docs/results/dubins.md",
@@ -321,6 +351,8 @@ TABLES = (
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_filter.json", maniskill),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_spread.json", filter_spread),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training.json", safe_training),
+    Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_frame_history.json", probe_frame_history),
+    Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training_dubins.json", safe_training),
     # earlier configs, kept for the record on the notes pages
     Table("docs/notes/history_dubins.md", "benchmarks/results/dubins_seeds.json", dubins_seeds),
