@@ -298,6 +298,27 @@ def safe_training(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def probe_pretrained(record: dict[str, Any]) -> str:
+    """``experiments.probe_pretrained``'s results: per variant, the critic head's value error and, near the hazards,
+    how often the sign of the left-right gap and the best turn are right."""
+    lines = [
+        "| variant | V RMSE | gap sign | best turn | gap corr. | predicted / true gap near hazards |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, row in record["results"].items():
+        ratio = row["mean_abs_predicted_gap_near_hazards"] / row["mean_abs_true_gap_near_hazards"]
+        lines.append(
+            f"| {name} | {row['v_rmse']:.3f} | {row['gap_sign_agreement']:.2f} | {row['argmax_is_best_turn']:.2f} | "
+            f"{row['gap_correlation']:.2f} | {ratio:.2f} |"
+        )
+    lines.append(
+        f"\nTarget: {record['target']} (alpha {record['alpha']}), {record['steps']:,} steps of batch "
+        f"{record['batch_size']} on {record['train_states']:,} states, {record['test_states']:,} held out; "
+        f"{record['machine']['cpu']}, one thread."
+    )
+    return "\n".join(lines) + "\n"
+
+
 def probe_frame_history(record: dict[str, Any]) -> str:
     """``experiments.probe_frame_history``'s results: per input, the head's R^2 on held-out episodes, its error where
     the margin is small, how much the frozen tokens move between observations next to their size, and the encoding
@@ -351,6 +372,7 @@ TABLES = (
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_filter.json", maniskill),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_spread.json", filter_spread),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training.json", safe_training),
+    Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized.json", probe_pretrained),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_frame_history.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training_dubins.json", safe_training),

@@ -14,6 +14,8 @@ of encoding one frame, side by side in one run.
 
     python -m experiments.probe_pretrained                      # every variant, ~40 minutes on one core
     python -m experiments.probe_pretrained --variants dinov2_cls@56 dinov2_cls@56/last1
+    python -m experiments.probe_pretrained --variants dinov2_cls@56 dinov2_cls@56/standardized \
+        --results probe_pretrained_standardized     # frozen tokens raw and as standardize_tokens makes them
 
 Results: ``benchmarks/results/probe_pretrained.json``.
 """
@@ -43,6 +45,7 @@ class Variant:
     image_size: int
     weights: str
     trained_blocks: int = 0  # 0: frozen
+    standardized: bool = False  # frozen tokens centred per value and scaled by one spread (standardize_tokens)
 
     def build(self) -> Backbone:
         return make_backbone(self.backbone, size=self.size, image_size=self.image_size, weights=self.weights)
@@ -59,6 +62,8 @@ VARIANTS = {
     "dinov2_patch@56/last1": Variant("dinov2_patch", "S", 56, DINO, 1),
     "dinov2_cls@112/last1": Variant("dinov2_cls", "S", 112, DINO, 1),
     "efficientnet_lite0@64/last1": Variant("efficientnet_lite0", "lite0", 64, EFFICIENTNET, 1),
+    "dinov2_cls@56/standardized": Variant("dinov2_cls", "S", 56, DINO, standardized=True),
+    "efficientnet_lite0@64/standardized": Variant("efficientnet_lite0", "lite0", 64, EFFICIENTNET, standardized=True),
 }
 
 
@@ -98,6 +103,10 @@ def probe(
     train_inputs = stored_outputs(backbone, frames["train"], variant.trained_blocks)
     encode_ms = 1000 * (time.perf_counter() - started) / len(frames["train"])
     test_inputs = stored_outputs(backbone, frames["test"], variant.trained_blocks)
+    if variant.standardized:  # as standardize_tokens does, with the statistics of the training states
+        mean = train_inputs.mean(0)
+        spread = (train_inputs - mean).std().clamp_min(1e-6)
+        train_inputs, test_inputs = (train_inputs - mean) / spread, (test_inputs - mean) / spread
     with th.no_grad():
         width = backbone.forward_top(train_inputs[:1], variant.trained_blocks) if variant.trained_blocks else train_inputs[:1]
     critic = Critic(backbone, variant.trained_blocks, width[0].numel())
@@ -144,7 +153,9 @@ def targets_of(q: np.ndarray, target: str) -> np.ndarray:
     return value - (value - q) / (1 - ALPHA)
 
 
-def main(names: list[str], steps: int, n_train: int, target: str = "advantage-learning", seed: int = 0) -> dict:
+def main(
+    names: list[str], steps: int, n_train: int, target: str = "advantage-learning", seed: int = 0, results: str | None = None
+) -> dict:
     th.set_num_threads(1)
     env = DubinsCarEnv()
     truth = solve_dubins_brs(env, gamma=GAMMA)
@@ -167,7 +178,7 @@ def main(names: list[str], steps: int, n_train: int, target: str = "advantage-le
         "test_states": 2000,
     }
     save(
-        "probe_pretrained" + ("_q" if target == "q" else ""),
+        results or "probe_pretrained" + ("_q" if target == "q" else ""),
         {**protocol, "variants": {n: VARIANTS[n].__dict__ for n in names}, "results": rows},
     )
     return rows
@@ -179,5 +190,6 @@ if __name__ == "__main__":
     parser.add_argument("--steps", type=int, default=3000, help="gradient steps per variant (default: 3000)")
     parser.add_argument("--train-states", type=int, default=8000, help="random states the head trains on (default: 8000)")
     parser.add_argument("--target", choices=("advantage-learning", "q"), default="advantage-learning")
+    parser.add_argument("--results", help="results file stem (default: probe_pretrained, or probe_pretrained_q)")
     args = parser.parse_args()
-    main(args.variants, args.steps, args.train_states, args.target)
+    main(args.variants, args.steps, args.train_states, args.target, results=args.results)
