@@ -298,6 +298,11 @@ def safe_training(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _number(value: float | None, digits: int) -> str:
+    """A table cell: the value to ``digits`` decimals, empty where there is none."""
+    return "" if value is None else f"{value:.{digits}f}"
+
+
 def probe_pretrained(record: dict[str, Any]) -> str:
     """``experiments.probe_pretrained``'s results: per variant, the critic head's value error and, near the hazards,
     how often the sign of the left-right gap and the best turn are right."""
@@ -333,11 +338,9 @@ def probe_frame_history(record: dict[str, Any]) -> str:
         ms, variation = row["ms_per_observation"], row.get("token_variation")
         lines.append(
             f"| {name} | {row['margin']['r2']:.3f} | {row['gap']['r2']:.3f} | {row['closing speed']['r2']:.3f} | "
-            f"{row['margin']['rmse_near_boundary']:.2f} | {row['closing speed']['rmse_near_boundary']:.2f} | "
-            + ("" if variation is None else f"{variation:.3f}")
+            + " | ".join(_number(row[target]["rmse_near_boundary"], 2) for target in ("margin", "closing speed"))
             + " | "
-            + ("" if ms is None else f"{ms:.1f}")
-            + " |"
+            + f"{_number(variation, 3)} | {_number(ms, 1)} |"
         )
     observations = record["observations"]
     lines.append(

@@ -119,7 +119,8 @@ def scores(true: np.ndarray, predicted: np.ndarray) -> dict[str, dict[str, float
         name: {
             "r2": float(1.0 - residual[i] / total[i]),
             "rmse": float(np.sqrt(((true[:, i] - predicted[:, i]) ** 2).mean())),
-            "rmse_near_boundary": float(np.sqrt(((true[near, i] - predicted[near, i]) ** 2).mean())),
+            # None where no held-out margin is that small
+            "rmse_near_boundary": float(np.sqrt(((true[near, i] - predicted[near, i]) ** 2).mean())) if near.any() else None,
         }
         for i, name in enumerate(TARGETS)
     }

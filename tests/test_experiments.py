@@ -103,3 +103,44 @@ def test_safe_training_on_the_dubins_car_reads_the_state_while_the_critic_reads_
     assert agent.observation_space.shape == (3,) and counted.steps == 64  # the agent sees (x, y, theta) alone
     final = safe_training.alone(agent, episodes=1, task="dubins")
     assert final["failures_per_episode"] in (0.0, 1.0)  # an episode ends at its first failure
+
+
+def test_probe_frame_history_splits_each_frame_of_the_history_and_scores_by_hand():
+    import numpy as np
+    import torch as th
+
+    from experiments.probe_frame_history import backbone_inputs, scores, token_variation
+
+    history = np.zeros((2, 4, 4, 3), np.uint8)
+    for b in range(2):
+        for k in range(3):
+            history[b, ..., k] = 10 * b + k  # observation b's frame k
+    per_frame = backbone_inputs(history, "each frame on its own")
+    assert per_frame.shape == (6, 1, 4, 4) and per_frame[:, 0, 0, 0].tolist() == [0, 1, 2, 10, 11, 12]
+    assert backbone_inputs(history, "history as one image").shape == (2, 3, 4, 4)
+    assert backbone_inputs(history, "newest frame only")[:, 0, 0, 0].tolist() == [0, 10]
+    # margins 0, 20 (only the first below 10 m), the other targets predicted exactly
+    true = np.array([[0.0, 1.0, 2.0], [20.0, 3.0, 4.0]])
+    predicted = true + np.array([[2.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    margin = scores(true, predicted)["margin"]
+    assert margin["r2"] == pytest.approx(1 - 4 / 200) and margin["rmse"] == pytest.approx(np.sqrt(2))
+    assert margin["rmse_near_boundary"] == pytest.approx(2.0) and scores(true, predicted)["gap"]["r2"] == 1.0
+    # values 1 and 3 (sd sqrt(2), |mean| 2) and a constant 5 (sd 0): (sqrt(2) + 0) / 2 over (2 + 5) / 2
+    assert token_variation(th.tensor([[1.0, 5.0], [3.0, 5.0]])) == pytest.approx(np.sqrt(2) / 7)
+
+
+def test_probe_frame_history_runs_on_real_weights_and_records_raw_and_centred_rows(results):
+    from experiments import probe_frame_history
+
+    probe_frame_history.main(["efficientnet_lite0"], ["history as one image"], ["raw", "centred"], episodes=4,
+                             steps_per_episode=12, steps=5, scratch=False, results="probe")  # fmt: skip
+    record = json.loads((results / "probe.json").read_text())
+    rows = record["results"]
+    assert list(rows) == [
+        "proprioception alone",
+        "efficientnet_lite0, history as one image, raw tokens",
+        "efficientnet_lite0, history as one image",
+    ]
+    assert rows["efficientnet_lite0, history as one image"]["token_variation"] > 0
+    assert set(rows["proprioception alone"]) == {"margin", "gap", "closing speed", "ms_per_observation"}
+    assert record["observations"]["train"] > 0 and record["observations"]["test"] > 0
