@@ -329,18 +329,21 @@ def probe_frame_history(record: dict[str, Any]) -> str:
     the margin is small, how much the frozen tokens move between observations next to their size, and the encoding
     cost."""
     near = record["observations"]["near_boundary"]
+    variation = any("token_variation" in row for row in record["results"].values())  # a column only where the run recorded it
     lines = [
         "| input | margin R² | gap R² | closing speed R² | margin RMSE, margin < "
-        f"{near:g} m (m) | closing speed RMSE there (m/s) | token variation | encoding (ms / observation) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        f"{near:g} m (m) | closing speed RMSE there (m/s) | "
+        + ("token variation | " if variation else "")
+        + "encoding (ms / observation) |",
+        "|---|---:|---:|---:|---:|---:|" + ("---:|" if variation else "") + "---:|",
     ]
     for name, row in record["results"].items():
-        ms, variation = row["ms_per_observation"], row.get("token_variation")
         lines.append(
             f"| {name} | {row['margin']['r2']:.3f} | {row['gap']['r2']:.3f} | {row['closing speed']['r2']:.3f} | "
             + " | ".join(_number(row[target]["rmse_near_boundary"], 2) for target in ("margin", "closing speed"))
             + " | "
-            + f"{_number(variation, 3)} | {_number(ms, 1)} |"
+            + (f"{_number(row.get('token_variation'), 3)} | " if variation else "")
+            + f"{_number(row['ms_per_observation'], 1)} |"
         )
     observations = record["observations"]
     lines.append(
