@@ -33,12 +33,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from torch import nn
 from tqdm import tqdm
 
 import sb3_hjsafe  # noqa: F401  (registers the environments)
 from benchmarks.common import save
-from sb3_hjsafe.backbones import Backbone, make_backbone
+from sb3_hjsafe.backbones import Backbone, LatentExtractor, make_backbone
 
 #: the critic config's observation and training distribution (zoo_configs/highway/hjdqn_follow_pretrained.yml)
 ENV_KWARGS = {"frame_history": 3, "history_stride": 3, "initial_gap": (3.0, 45.0), "initial_speed": (10.0, 35.0)}
@@ -154,10 +155,11 @@ def fit(
     """
     th.manual_seed(seed)
     if encoder is None and scaling == "centred":
-        # frozen tokens centred per feature and scaled by one number (a feature constant on the training rows must
-        # not blow up elsewhere)
-        mean = inputs[train].mean(0)
-        inputs = (inputs - mean) / (inputs[train] - mean).std().clamp_min(1e-6) if inputs.shape[1] else inputs
+        # the critic's own standardize_tokens (centred per value, one spread), fitted on the training rows
+        if inputs.shape[1]:
+            standardize = LatentExtractor(spaces.Box(-np.inf, np.inf, (1, inputs.shape[1])), standardize_tokens=True)
+            standardize.fit_token_statistics(inputs[train].unsqueeze(1))
+            inputs = standardize.tokens(inputs.unsqueeze(1)).squeeze(1)
     own = (proprio - proprio[train].mean(0)) / proprio[train].std(0).clamp_min(1e-6)  # each value standardised
     y_mean, y_std = targets[train].mean(0), targets[train].std(0)
     y = th.as_tensor((targets - y_mean) / y_std, dtype=th.float32)

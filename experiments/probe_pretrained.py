@@ -29,11 +29,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from torch import nn
 
 from benchmarks.common import save
 from experiments.probe_action_gap import GAMMA, gap_metrics, random_states, true_q
-from sb3_hjsafe.backbones import Backbone, make_backbone
+from sb3_hjsafe.backbones import Backbone, LatentExtractor, make_backbone
 from sb3_hjsafe.envs import DubinsCarEnv
 from sb3_hjsafe.eval.brs import solve_dubins_brs
 
@@ -103,10 +104,10 @@ def probe(
     train_inputs = stored_outputs(backbone, frames["train"], variant.trained_blocks)
     encode_ms = 1000 * (time.perf_counter() - started) / len(frames["train"])
     test_inputs = stored_outputs(backbone, frames["test"], variant.trained_blocks)
-    if variant.standardized:  # as standardize_tokens does, with the statistics of the training states
-        mean = train_inputs.mean(0)
-        spread = (train_inputs - mean).std().clamp_min(1e-6)
-        train_inputs, test_inputs = (train_inputs - mean) / spread, (test_inputs - mean) / spread
+    if variant.standardized:  # the critic's own standardize_tokens, fitted on the training states
+        standardize = LatentExtractor(spaces.Box(-np.inf, np.inf, train_inputs.shape[1:]), standardize_tokens=True)
+        standardize.fit_token_statistics(train_inputs)
+        train_inputs, test_inputs = standardize.tokens(train_inputs), standardize.tokens(test_inputs)
     with th.no_grad():
         width = backbone.forward_top(train_inputs[:1], variant.trained_blocks) if variant.trained_blocks else train_inputs[:1]
     critic = Critic(backbone, variant.trained_blocks, width[0].numel())
