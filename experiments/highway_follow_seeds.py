@@ -32,7 +32,7 @@ from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule, provenance
 from sb3_hjsafe.eval.under_protocol import evaluate_under
 from sb3_hjsafe.hj.algorithms import load_safety_model
 from sb3_hjsafe.shield import ShieldedPolicy
-from sb3_hjsafe.zoo.run import trained_observation_options
+from sb3_hjsafe.zoo.run import evaluation_env_kwargs, trained_observation_options
 
 ENV_ID = "sb3_hjsafe/HighwayFollow-v0"
 CONFIGS = Path(__file__).resolve().parents[1] / "zoo_configs"
@@ -51,8 +51,10 @@ def evaluate_run(run: Path, protocol: EvaluationProtocol, rule: ShieldRule, file
     model = load_safety_model(run / "model.zip", device="cpu")
     options = observation_options(run)
 
+    env_kwargs = evaluation_env_kwargs(run / "model.zip", ENV_ID, protocol.env_kwargs)
+
     def make_env() -> gym.Env:
-        return gym.make(ENV_ID, **{**options, **protocol.env_kwargs})
+        return gym.make(ENV_ID, **env_kwargs)
 
     report = evaluate_under(protocol, rule, make_env, FollowPID, {"final": model}, files=files)
     pid, shielded = report["unshielded"], report["shielded"]

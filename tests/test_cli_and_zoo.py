@@ -279,6 +279,28 @@ def test_evaluation_takes_the_observation_options_a_run_trained_with(tmp_path):
     assert trained_observation_options(tmp_path / "elsewhere" / "model.zip", "sb3_hjsafe/HighwayFollow-v0") == {}
 
 
+def test_evaluation_env_options_layer_defaults_training_protocol_and_overrides(tmp_path):
+    from sb3_hjsafe.zoo.run import evaluation_env_kwargs
+
+    (tmp_path / "config.yml").write_text(yaml.safe_dump({"env_kwargs": {"frame_history": 3, "initial_gap": [3, 9]}}))
+    (tmp_path / "args.yml").write_text(yaml.safe_dump({"env": "sb3_hjsafe/HighwayFollow-v0"}))
+    model = tmp_path / "model.zip"
+    follow = "sb3_hjsafe/HighwayFollow-v0"
+    assert evaluation_env_kwargs(model, follow) == {"terminate_on_failure": False, "frame_history": 3}
+    # the protocol over the package's default and the training, the caller over everything
+    protocol = {"terminate_on_failure": True, "frame_history": 1}
+    assert evaluation_env_kwargs(model, follow, protocol) == {"terminate_on_failure": True, "frame_history": 1}
+    assert evaluation_env_kwargs(model, follow, protocol, {"frame_history": 5}) == {
+        "terminate_on_failure": True,
+        "frame_history": 5,
+    }
+    # another package's env keeps its own options: no package default, no training options of another env
+    assert evaluation_env_kwargs(model, "CartPole-v1") == {}
+    assert evaluation_env_kwargs(model, "CartPole-v1", overrides={"sutton_barto_reward": True}) == {
+        "sutton_barto_reward": True
+    }
+
+
 def test_quickstart_results_hold_recoverable_starts_seed_threads_and_wall_time(tmp_path):
     """A quickstart cut to 100 steps (no gradient step yet): what results.json records, not what a filter learns."""
     from sb3_hjsafe.eval.protocol import TEST_SEED, sha256_of

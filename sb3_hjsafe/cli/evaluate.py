@@ -142,12 +142,12 @@ def _evaluate(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
     from sb3_hjsafe.common.utils import write_json_atomic, write_text_atomic
-    from sb3_hjsafe.envs import check_env_id, is_package_env
+    from sb3_hjsafe.envs import check_env_id
     from sb3_hjsafe.eval.closed_loop import markdown_table
     from sb3_hjsafe.eval.from_args import protocol_and_rule
     from sb3_hjsafe.eval.under_protocol import evaluate_under
     from sb3_hjsafe.hj.algorithms import load_safety_model
-    from sb3_hjsafe.zoo.run import run_critics, trained_observation_options
+    from sb3_hjsafe.zoo.run import evaluation_env_kwargs, run_critics
 
     protocol, rule = protocol_and_rule(args)  # both checked before anything is loaded or run
     _check_side_by_side(args, rule.tau)
@@ -160,13 +160,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
         world_model = LatentWorldModel.load(rule.world_model).eval()
 
-    # The package's environments run through failures for evaluation unless the protocol says otherwise; another
-    # package's env keeps its own options.
-    defaults = {"terminate_on_failure": False} if is_package_env(args.env) else {}
-    trained = trained_observation_options(args.model, args.env)
-    if trained:
-        print(f"observation options the model was trained with (its run's config.yml): {trained}")
-    env_kwargs = {**defaults, **trained, **protocol.env_kwargs, **dict(args.env_kwargs)}
+    env_kwargs = evaluation_env_kwargs(args.model, args.env, protocol.env_kwargs, dict(args.env_kwargs), announce=True)
 
     def make_env() -> gym.Env:
         return gym.make(args.env, **env_kwargs)

@@ -174,11 +174,11 @@ def _shield_agent(args: argparse.Namespace, env_id: str) -> Any:
 
 
 def _shield(args: argparse.Namespace) -> int:
-    from sb3_hjsafe.envs import check_env_id, is_package_env
+    from sb3_hjsafe.envs import check_env_id
     from sb3_hjsafe.eval.nominal_mode import acting
     from sb3_hjsafe.eval.video import check_video_path, make_recording_env, record_shielded_episodes
     from sb3_hjsafe.shield import SafetyFilter
-    from sb3_hjsafe.zoo.run import trained_observation_options
+    from sb3_hjsafe.zoo.run import evaluation_env_kwargs
 
     video = check_video_path(args.video)  # before any model is loaded
     source = _shield_critic(args)
@@ -201,12 +201,8 @@ def _shield(args: argparse.Namespace) -> int:
         fallback=source.fallback,
     )
 
-    # as evaluate builds it: the package's environments run through failures, the critic's observation options
-    defaults = {"terminate_on_failure": False} if is_package_env(env_id) else {}
-    trained = trained_observation_options(source.critic_file, env_id)
-    if trained:
-        print(f"observation options the critic was trained with (its run's config.yml): {trained}")
-    env_kwargs = {**defaults, **trained, **dict(args.env_kwargs)}
+    # the env as evaluate makes it
+    env_kwargs = evaluation_env_kwargs(source.critic_file, env_id, overrides=dict(args.env_kwargs), announce=True)
     summary = record_shielded_episodes(
         lambda: make_recording_env(env_id, **env_kwargs),
         nominal,

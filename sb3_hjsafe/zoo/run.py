@@ -22,7 +22,13 @@ from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, Ornst
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic, write_text_atomic
-from sb3_hjsafe.envs import check_env_id, check_observation_space, import_env_packages, observation_options
+from sb3_hjsafe.envs import (
+    check_env_id,
+    check_observation_space,
+    import_env_packages,
+    is_package_env,
+    observation_options,
+)
 from sb3_hjsafe.hj.algorithms import get_algorithm, load_safety_model
 from sb3_hjsafe.zoo.config import config_path, env_wrapper, load_hyperparameters, split_hyperparameters
 from sb3_hjsafe.zoo.resume import (
@@ -208,6 +214,33 @@ def trained_observation_options(model_path: str | Path, env_id: str) -> dict[str
         return {}
     env_kwargs = (yaml.safe_load(config_file.read_text()) or {}).get("env_kwargs") or {}
     return {key: env_kwargs[key] for key in observation_options(env_id) if key in env_kwargs}
+
+
+def evaluation_env_kwargs(
+    model_path: str | Path,
+    env_id: str,
+    protocol_env_kwargs: dict[str, Any] | None = None,
+    overrides: dict[str, Any] | None = None,
+    *,
+    announce: bool = False,
+) -> dict[str, Any]:
+    """The options an evaluation makes ``env_id`` with, each layer over the one before.
+
+    The package's environments run through failures (``terminate_on_failure=False``; another package's env keeps
+    its own options), then the observation options the model was trained with
+    (:func:`trained_observation_options`), then the protocol's ``env_kwargs``, then the user's ``overrides``.
+
+    :param model_path: the model (critic) file being evaluated.
+    :param env_id: the env it runs on.
+    :param protocol_env_kwargs: the evaluation protocol's options (``EvaluationProtocol.env_kwargs``).
+    :param overrides: the caller's own options (a command line's ``--env-kwargs``).
+    :param announce: print the trained observation options when there are any.
+    """
+    defaults = {"terminate_on_failure": False} if is_package_env(env_id) else {}
+    trained = trained_observation_options(model_path, env_id)
+    if trained and announce:
+        print(f"observation options the model was trained with (its run's config.yml): {trained}")
+    return {**defaults, **trained, **(protocol_env_kwargs or {}), **(overrides or {})}
 
 
 def action_noise(kind: str, std: float, action_space: spaces.Space) -> ActionNoise:
