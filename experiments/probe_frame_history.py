@@ -14,11 +14,16 @@ Variants: the history as one RGB image (what the shipped configs feed), each of 
 own as a greyscale image with the tokens stacked, and the newest frame alone (no motion: what the features of one
 frame give); the proprioception alone is the floor, and the shipped Scratch encoder trained with the head on the
 same regression the reference. ``--scalings raw`` also fits the head on the frozen tokens as they come, as the
-critic's head gets them (``centred``: centred per value, scaled by one number).
+critic's head gets them (``centred``: centred per value, scaled by one number). ``--proprio raw`` gives the head the
+proprioception as it comes too, as the critic's proprioception encoder gets it (its ``x`` is the distance driven,
+hundreds of metres); by default each value is standardised.
 
     python -m experiments.probe_frame_history                     # ~50 minutes on one core beside two others
     python -m experiments.probe_frame_history --backbones dinov2_cls efficientnet_lite0 \
         --inputs "history as one image" --scalings raw centred --no-scratch --results probe_feature_scaling
+    python -m experiments.probe_frame_history --backbones dinov2_cls efficientnet_lite0 \
+        --inputs "history as one image" --scalings raw centred --proprio raw standardised --no-scratch \
+        --results probe_proprio_scaling
 
 Results: ``benchmarks/results/<--results>.json`` (default ``probe_frame_history``); tables in
 ``docs/notes/pretrained_backbones.md``.
@@ -55,6 +60,8 @@ TARGETS = ("margin", "gap", "closing speed")
 #: what the head gets of frozen features: centred per feature and scaled by one number, or as they come (as the
 #: critic's head gets them)
 SCALINGS = ("centred", "raw")
+#: what the head gets of the proprioception: each value standardised, or as it comes (as the critic's gets it)
+PROPRIO_SCALINGS = ("standardised", "raw")
 
 
 def collect(episodes: int, steps: int, seed: int) -> dict[str, np.ndarray]:
@@ -146,12 +153,14 @@ def fit(
     seed: int,
     encoder: Backbone | None = None,
     scaling: str = "centred",
+    proprio_scaling: str = "standardised",
 ) -> np.ndarray:
     """Train the head (and ``encoder``, when given) on the training rows; predictions on all rows.
 
     :param inputs: frozen features ``(N, F)``, or with ``encoder`` the history images ``(N, 3, H, W)`` it trains on.
     :param encoder: a backbone trained with the head at the head's rate (the Scratch critic's way).
     :param scaling: what the head gets of frozen features: ``"centred"`` or ``"raw"`` (see :data:`SCALINGS`).
+    :param proprio_scaling: what it gets of the proprioception (see :data:`PROPRIO_SCALINGS`).
     """
     th.manual_seed(seed)
     if encoder is None and scaling == "centred":
@@ -160,7 +169,12 @@ def fit(
             standardize = LatentExtractor(spaces.Box(-np.inf, np.inf, (1, inputs.shape[1])), standardize_tokens=True)
             standardize.fit_token_statistics(inputs[train].unsqueeze(1))
             inputs = standardize.tokens(inputs.unsqueeze(1)).squeeze(1)
-    own = (proprio - proprio[train].mean(0)) / proprio[train].std(0).clamp_min(1e-6)  # each value standardised
+    if proprio_scaling == "standardised":
+        own = (proprio - proprio[train].mean(0)) / proprio[train].std(0).clamp_min(1e-6)
+    elif proprio_scaling == "raw":
+        own = proprio
+    else:
+        raise ValueError(f"unknown proprio_scaling {proprio_scaling!r}; valid: {PROPRIO_SCALINGS}")
     y_mean, y_std = targets[train].mean(0), targets[train].std(0)
     y = th.as_tensor((targets - y_mean) / y_std, dtype=th.float32)
 
@@ -196,6 +210,7 @@ def main(
     scratch: bool = True,
     results: str = "probe_frame_history",
     seed: int = 0,
+    proprio_scalings: tuple[str, ...] = ("standardised",),
 ) -> dict[str, Any]:
     th.set_num_threads(1)
     data = collect(episodes, steps_per_episode, seed)
@@ -206,21 +221,30 @@ def main(
     rows: dict[str, Any] = {}
 
     def record(
-        name: str, inputs: th.Tensor, ms: float | None, encoder: Backbone | None = None, scaling: str = "centred"
-    ) -> None:
-        predicted = fit(inputs, proprio, targets, train, steps, seed, encoder, scaling)
+        name: str,
+        inputs: th.Tensor,
+        ms: float | None,
+        encoder: Backbone | None = None,
+        scaling: str = "centred",
+        proprio_scaling: str = "standardised",
+    ) -> str:
+        name += "" if proprio_scaling == "standardised" else ", raw proprioception"
+        predicted = fit(inputs, proprio, targets, train, steps, seed, encoder, scaling, proprio_scaling)
         rows[name] = {**scores(targets[test], predicted[test]), "ms_per_observation": ms}
         print(f"{name}: " + ", ".join(f"{k} R2 {rows[name][k]['r2']:.3f}" for k in TARGETS), flush=True)
+        return name
 
-    record("proprioception alone", th.zeros((len(proprio), 0)), None)
+    for proprio_scaling in proprio_scalings:
+        record("proprioception alone", th.zeros((len(proprio), 0)), None, proprio_scaling=proprio_scaling)
     for name in backbones:
         backbone = make_backbone(name, **BACKBONES[name]).eval()
         for kind in inputs:
             features, ms = encode(backbone, data["image"], kind)
             for scaling in scalings:
-                label = f"{name}, {kind}" + ("" if scaling == "centred" else ", raw tokens")
-                record(label, features, ms, scaling=scaling)
-                rows[label]["token_variation"] = token_variation(features[train])
+                for proprio_scaling in proprio_scalings:
+                    label = f"{name}, {kind}" + ("" if scaling == "centred" else ", raw tokens")
+                    label = record(label, features, ms, scaling=scaling, proprio_scaling=proprio_scaling)
+                    rows[label]["token_variation"] = token_variation(features[train])
     if scratch:  # the reference: the shipped Scratch encoder, trained with the head on the history image
         record(
             "scratch_cnn trained with the head", backbone_inputs(data["image"], INPUTS[0]), None, make_backbone("scratch_cnn")
@@ -233,6 +257,7 @@ def main(
             "steps_per_episode": steps_per_episode,
             "observations": {"train": int(train.sum()), "test": int(test.sum()), "near_boundary": NEAR_BOUNDARY},
             "head": {"net_arch": [256, 256], "steps": steps, "batch_size": 64, "learning_rate": 5e-4},
+            "proprio_scalings": list(proprio_scalings),
             "backbones": {name: BACKBONES[name] for name in backbones},
             "results": rows,
         },
@@ -247,11 +272,14 @@ if __name__ == "__main__":
     parser.add_argument("--steps-per-episode", type=int, default=100, help="longest episode collected (default: 100)")
     parser.add_argument("--inputs", nargs="+", default=list(INPUTS), choices=INPUTS, help="default: all")
     parser.add_argument("--scalings", nargs="+", default=["centred"], choices=SCALINGS, help="default: centred")
+    parser.add_argument(
+        "--proprio", nargs="+", default=["standardised"], choices=PROPRIO_SCALINGS, help="default: standardised"
+    )
     parser.add_argument("--steps", type=int, default=3000, help="gradient steps of each head (default: 3000)")
     parser.add_argument("--no-scratch", action="store_true", help="leave out the Scratch encoder trained with the head")
     parser.add_argument("--results", default="probe_frame_history", help="results file stem (benchmarks/results/)")
     args = parser.parse_args()
     main(
         args.backbones, args.inputs, args.scalings, args.episodes, args.steps_per_episode, args.steps,
-        not args.no_scratch, args.results,
+        not args.no_scratch, args.results, proprio_scalings=tuple(args.proprio),
     )  # fmt: skip

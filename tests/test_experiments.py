@@ -129,18 +129,33 @@ def test_probe_frame_history_splits_each_frame_of_the_history_and_scores_by_hand
     assert token_variation(th.tensor([[1.0, 5.0], [3.0, 5.0]])) == pytest.approx(np.sqrt(2) / 7)
 
 
+def test_probe_frame_history_refuses_an_unknown_proprioception_scaling():
+    import numpy as np
+    import torch as th
+
+    from experiments.probe_frame_history import fit
+
+    with pytest.raises(ValueError, match=r"'scaled'.*standardised"):
+        fit(th.zeros((4, 2)), th.zeros((4, 2)), np.zeros((4, 3)), np.ones(4, bool), 1, 0, proprio_scaling="scaled")
+
+
 def test_probe_frame_history_runs_on_real_weights_and_records_raw_and_centred_rows(results):
     from experiments import probe_frame_history
 
     probe_frame_history.main(["efficientnet_lite0"], ["history as one image"], ["raw", "centred"], episodes=4,
-                             steps_per_episode=12, steps=5, scratch=False, results="probe")  # fmt: skip
+                             steps_per_episode=12, steps=5, scratch=False, results="probe",
+                             proprio_scalings=("standardised", "raw"))  # fmt: skip
     record = json.loads((results / "probe.json").read_text())
     rows = record["results"]
     assert list(rows) == [
         "proprioception alone",
+        "proprioception alone, raw proprioception",
         "efficientnet_lite0, history as one image, raw tokens",
+        "efficientnet_lite0, history as one image, raw tokens, raw proprioception",
         "efficientnet_lite0, history as one image",
+        "efficientnet_lite0, history as one image, raw proprioception",
     ]
+    assert record["proprio_scalings"] == ["standardised", "raw"]
     assert rows["efficientnet_lite0, history as one image"]["token_variation"] > 0
     assert set(rows["proprioception alone"]) == {"margin", "gap", "closing speed", "ms_per_observation"}
     assert record["observations"]["train"] > 0 and record["observations"]["test"] > 0
