@@ -381,6 +381,7 @@ TABLES = (
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized.json", probe_pretrained),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_frame_history.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
+    Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_proprio_scaling.json", probe_frame_history),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training_dubins.json", safe_training),
     # earlier configs, kept for the record on the notes pages
     Table("docs/notes/history_dubins.md", "benchmarks/results/dubins_seeds.json", dubins_seeds),
