@@ -64,6 +64,9 @@ def test_the_readmes_pre_trained_numbers_are_those_of_the_dubins_grid():
     readme = (ROOT / "README.md").read_text()
     expected = f"DINOv2-S frozen {share['dinov2_cls', 'frozen']}, last block trained {share['dinov2_cls', 'partial']}"
     assert expected in readme
+    standardized = json.loads((ROOT / "benchmarks/results/dubins_standardized.json").read_text())["cells"]
+    share = {(row["backbone"], row["training"]): row["share"] for row in closed_loop_rows(standardized)}
+    assert f"standardised frozen EfficientNet-Lite0 {share['efficientnet_lite0', 'frozen']}" in readme
 
 
 def test_a_tasks_results_page_opens_with_a_generated_table():
