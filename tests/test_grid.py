@@ -271,6 +271,19 @@ def test_a_step_another_process_is_running_is_refused(tmp_path):
     assert not (tmp_path / "done.json").exists()
 
 
+def test_a_step_another_process_finished_after_this_one_planned_is_not_run_again(tmp_path):
+    from sb3_hjsafe.grid.run import run_step
+
+    log, done = tmp_path / "logs" / "evaluate__cell.log", tmp_path / "done.json"
+    log.parent.mkdir()
+    log.write_text("the other process's evaluation\n")
+    done.write_text('{"seconds": 600.0}')
+    # a command that would fail if it ran
+    assert run_step(["no-such-command"], str(log), str(done), None, "") == 0.0
+    assert log.read_text() == "the other process's evaluation\n"
+    assert done.read_text() == '{"seconds": 600.0}'
+
+
 def test_a_failing_step_is_named_and_marks_nothing(tmp_path):
     grid = copy.deepcopy(TINY_GRID)
     grid["seeds"] = [0]

@@ -63,17 +63,24 @@ def run_step(
 ) -> float:
     """Run one ``sb3-hjsafe`` command in a child process; mark it done when it succeeds.
 
+    A step found done once its lock is held (another grid process on the folder finished it) is not run again: 0 s.
+
     A module-level function so that Ray can ship it to a worker. ``cwd``: the folder the grid was started in, where
     the grid file's relative paths (configs) are read, when the worker has it. Returns the seconds it took.
     """
     start = time.time()
     Path(log).parent.mkdir(parents=True, exist_ok=True)
-    with step_lock(Path(log).with_suffix(".lock"), argv), open(log, "w") as handle:
-        handle.write("sb3-hjsafe " + " ".join(argv) + "\n")
-        handle.flush()
-        where = cwd if cwd is not None and Path(cwd).is_dir() else None
-        command = [sys.executable, "-m", "sb3_hjsafe", *argv]
-        result = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, cwd=where)
+    with step_lock(Path(log).with_suffix(".lock"), argv):
+        # Another grid process on this folder may have finished the step since this one listed what to run: its
+        # results and log stay as they are.
+        if Path(done).is_file():
+            return 0.0
+        with open(log, "w") as handle:
+            handle.write("sb3-hjsafe " + " ".join(argv) + "\n")
+            handle.flush()
+            where = cwd if cwd is not None and Path(cwd).is_dir() else None
+            command = [sys.executable, "-m", "sb3_hjsafe", *argv]
+            result = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, cwd=where)
     if result.returncode != 0:
         tail = Path(log).read_text().splitlines()[-5:]
         # 130: a training stopped by SIGTERM / SIGINT at a resume point (sb3-hjsafe train's exit code for it)
