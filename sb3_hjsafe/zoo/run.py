@@ -8,7 +8,7 @@ import re
 import shlex
 import sys
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -219,8 +219,8 @@ def trained_observation_options(model_path: str | Path, env_id: str) -> dict[str
 def evaluation_env_kwargs(
     model_path: str | Path,
     env_id: str,
-    protocol_env_kwargs: dict[str, Any] | None = None,
-    overrides: dict[str, Any] | None = None,
+    protocol_env_kwargs: Mapping[str, Any] | None = None,
+    overrides: Mapping[str, Any] | None = None,
     *,
     announce: bool = False,
 ) -> dict[str, Any]:
