@@ -49,8 +49,7 @@ def observation_options(run: Path) -> dict[str, Any]:
 def evaluate_run(run: Path, protocol: EvaluationProtocol, rule: ShieldRule, files: dict[str, Path]) -> dict[str, Any]:
     """Tau on the validation seeds (where the rule says ``auto``), then the test comparison, for one run folder."""
     model = load_safety_model(run / "model.zip", device="cpu")
-    options = observation_options(run)
-
+    options = observation_options(run)  # recorded with the result
     env_kwargs = evaluation_env_kwargs(run / "model.zip", ENV_ID, protocol.env_kwargs)
 
     def make_env() -> gym.Env:

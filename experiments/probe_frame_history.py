@@ -212,6 +212,9 @@ def main(
     seed: int = 0,
     proprio_scalings: tuple[str, ...] = ("standardised",),
 ) -> dict[str, Any]:
+    unknown = sorted(set(proprio_scalings) - set(PROPRIO_SCALINGS))
+    if unknown:  # before minutes of collecting
+        raise ValueError(f"unknown proprio_scalings {unknown}; valid: {PROPRIO_SCALINGS}")
     th.set_num_threads(1)
     data = collect(episodes, steps_per_episode, seed)
     targets = np.stack([data[name] for name in TARGETS], axis=1).astype(np.float32)

@@ -133,10 +133,14 @@ def test_probe_frame_history_refuses_an_unknown_proprioception_scaling():
     import numpy as np
     import torch as th
 
+    from experiments import probe_frame_history
     from experiments.probe_frame_history import fit
 
     with pytest.raises(ValueError, match=r"'scaled'.*standardised"):
         fit(th.zeros((4, 2)), th.zeros((4, 2)), np.zeros((4, 3)), np.ones(4, bool), 1, 0, proprio_scaling="scaled")
+    with pytest.raises(ValueError, match=r"\['scaled'\].*standardised"):  # before any episode is collected
+        probe_frame_history.main(["efficientnet_lite0"], ["history as one image"], ["raw"], episodes=4,
+                                 steps_per_episode=12, steps=1, proprio_scalings=("raw", "scaled"))  # fmt: skip
 
 
 def test_probe_frame_history_runs_on_real_weights_and_records_raw_and_centred_rows(results):
