@@ -1,6 +1,9 @@
 """``standardize_tokens``: a frozen backbone's tokens centred per value and scaled by one spread, fitted once on the
 replay buffer before the first gradient step, the same in every network, saved and loaded with the policy."""
 
+import copy
+import re
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -73,11 +76,8 @@ def test_bad_options_are_refused():
         LatentExtractor(tokens_space(), standardize_tokens="yes")
     with pytest.raises(ValueError, match="needs standardize_tokens=True"):
         LatentExtractor(tokens_space()).fit_token_statistics(np.zeros((2, 2, 3)))
-    with pytest.raises(ValueError, match=r"standardize_tokens applies to a frozen backbone's tokens.*finetune=False"):
+    with pytest.raises(ValueError, match=r"a fully fine-tuned backbone stores images.*finetune=False or finetune_blocks"):
         make(HJDQN, finetune=True)
-    with pytest.raises(ValueError, match="a fine-tuned backbone's tokens change as it trains"):
-        make(HJDQN, backbone="dinov2_cls", backbone_kwargs={"size": "tiny", "image_size": 28}, finetune=True,
-             finetune_blocks=1)  # fmt: skip
 
 
 def test_hjdqn_fits_every_network_once_on_the_buffer_before_its_first_gradient_step(monkeypatch, tmp_path):
@@ -149,8 +149,45 @@ def test_standardized_tokens_of_a_gymnasium_pixel_env():
     assert np.isfinite(model.value(obs[None])).all()
 
 
-def test_an_extractor_running_trained_blocks_refuses_it():
+def test_with_trained_blocks_the_statistics_are_the_pretrained_tops_in_eval_mode():
     backbone = make_backbone("dinov2_cls", size="tiny", image_size=28).freeze_trunk(1)
-    trunk = tokens_space(backbone.trunk_output_shape(1))
-    with pytest.raises(ValueError, match="with partial fine-tuning"):
-        LatentExtractor(trunk, backbone=backbone, trainable_blocks=1, standardize_tokens=True)
+    trunk = backbone.trunk_output_shape(1)
+    extractor = LatentExtractor(tokens_space(trunk), backbone=backbone, trainable_blocks=1, standardize_tokens=True)
+    extractor.train()
+    trained = [module for module in backbone.modules() if module.training]
+    latents = th.randn(6, *trunk)
+    with backbone.evaluating(), th.no_grad():
+        top = backbone.forward_top(latents, 1)
+    with pytest.raises(ValueError, match=rf"latents of shape {re.escape(str(trunk))}, got a batch of shape \(6, 3\)"):
+        extractor.fit_token_statistics(th.zeros(6, 3))
+    extractor.fit_token_statistics(latents)
+    th.testing.assert_close(extractor.token_mean, top.mean(0))
+    th.testing.assert_close(extractor.token_scale, (top - top.mean(0)).std())
+    assert [module for module in backbone.modules() if module.training] == trained  # modes restored
+    with th.no_grad():
+        standardized = extractor.eval().tokens(latents)
+    assert abs(float(standardized.mean())) < 1e-5 and float(standardized.std()) == pytest.approx(1.0, abs=1e-4)
+
+
+def test_hjdqn_with_its_last_block_trained_fits_on_the_trunk_outputs_it_stored(monkeypatch):
+    model = make(HJDQN, backbone="dinov2_cls", backbone_kwargs={"size": "tiny", "image_size": 28}, finetune=True,
+                 finetune_blocks=1, backbone_lr=1e-3)  # fmt: skip
+    pretrained = copy.deepcopy(model.backbone)
+    fitted = []
+    original = LatentExtractor.fit_token_statistics
+
+    def recording(self, tokens):
+        fitted.append(np.array(tokens))
+        original(self, tokens)
+
+    monkeypatch.setattr(LatentExtractor, "fit_token_statistics", recording)
+    model.learn(96)
+    found = extractors(model)
+    assert len(fitted) == len(found) == 2 and not any(extractor.needs_token_statistics for extractor in found)
+    with pretrained.evaluating(), th.no_grad():
+        top = pretrained.forward_top(th.as_tensor(fitted[0], dtype=th.float32), 1)
+    # the top trained on after the fit; the statistics stay those of the pre-trained top
+    moved = [not th.equal(a, b) for a, b in zip(model.backbone.parameters(), pretrained.parameters(), strict=True)]
+    assert any(moved)
+    for extractor in found:
+        th.testing.assert_close(extractor.token_mean, top.mean(0))

@@ -194,11 +194,13 @@ class LatentExtractor(BaseFeaturesExtractor):
     :param proprio_dim: size of the proprioception embedding.
     :param proprio_hidden: hidden width of the proprioception MLP.
     :param proprio_fusion: ``"concat"`` or ``"tokens"``.
-    :param standardize_tokens: frozen backbones only: centre each token value on its mean over the observations
-        the statistics are fitted on and divide them all by one spread (:meth:`fit_token_statistics`; HJDQN and
-        HJDDPG fit them on their replay buffer before their first gradient step). A pre-trained ViT's CLS token is
-        mostly a constant vector with small changes from frame to frame; the head then learns from those changes
-        instead of from the constant. The statistics are buffers, saved and loaded with the policy.
+    :param standardize_tokens: centre each token value on its mean over the observations the statistics are
+        fitted on and divide them all by one spread (:meth:`fit_token_statistics`; HJDQN and HJDDPG fit them on
+        their replay buffer before their first gradient step). A pre-trained ViT's CLS token is mostly a constant
+        vector with small changes from frame to frame; the head then learns from those changes instead of from the
+        constant. With ``backbone`` the statistics are those of the pre-trained top's outputs before it trains, and
+        stay fixed while it trains (an affine map in front of the head, not a normalisation that follows the
+        blocks). The statistics are buffers, saved and loaded with the policy.
     """
 
     #: the statistics of ``standardize_tokens`` (registered only with it)
@@ -223,12 +225,6 @@ class LatentExtractor(BaseFeaturesExtractor):
         _check_head_options(pool, proprio_fusion)
         if not isinstance(standardize_tokens, bool):
             raise TypeError(f"standardize_tokens must be True or False, got {standardize_tokens!r}")
-        if standardize_tokens and backbone is not None:
-            raise ValueError(
-                "standardize_tokens applies to a frozen backbone's tokens, which never change; with partial "
-                "fine-tuning (finetune_blocks) the tokens are the trained blocks' outputs: drop standardize_tokens "
-                "or train with finetune=False"
-            )
         if (backbone is None) != (trainable_blocks == 0):
             raise ValueError(
                 "partial fine-tuning needs both backbone= (the shared module) and trainable_blocks >= 1; "
@@ -269,6 +265,7 @@ class LatentExtractor(BaseFeaturesExtractor):
         self.backbone, self.trainable_blocks = backbone, trainable_blocks
         self.proprio_encoder = _proprio_encoder(proprio_space, proprio_hidden, proprio_dim)
         self.standardize_tokens = standardize_tokens
+        self._latent_shape = tuple(tokens_space.shape)
         if standardize_tokens:  # identity until fitted
             self.register_buffer("token_mean", torch.zeros(n_tokens, embed_dim))
             self.register_buffer("token_scale", torch.ones(()))
@@ -280,28 +277,40 @@ class LatentExtractor(BaseFeaturesExtractor):
         return self.standardize_tokens and not bool(self.token_statistics_fitted)
 
     def fit_token_statistics(self, tokens: torch.Tensor | np.ndarray) -> None:
-        """Fix the standardisation from frozen tokens ``(N, T, D)``: their mean per value, and one spread.
+        """Fix the standardisation from stored latents: the tokens' mean per value, and one spread.
 
         The spread is the standard deviation of all centred values together, so that a value that barely varies
-        on these observations is not blown up where it varies more.
+        on these observations is not blown up where it varies more. With a partially fine-tuned backbone the
+        latents are its frozen trunk's outputs and the statistics are those of its top's tokens on them, run in
+        eval mode (as the critic runs when it decides), before the top has trained.
 
-        :param tokens: latents of observations the model will see (the replay buffer's, at least two).
+        :param tokens: latents of observations the model will see (the replay buffer's, at least two): frozen tokens
+            ``(N, T, D)``, or with ``backbone`` the trunk's outputs.
         """
         if not self.standardize_tokens:
             raise ValueError("fit_token_statistics needs standardize_tokens=True")
-        tokens = torch.as_tensor(np.asarray(tokens, dtype=np.float32) if isinstance(tokens, np.ndarray) else tokens)
-        tokens = tokens.to(self.token_mean.device, torch.float32)
-        if tokens.ndim != 3 or tuple(tokens.shape[1:]) != tuple(self.token_mean.shape) or len(tokens) < 2:
+        latents = torch.as_tensor(np.asarray(tokens, dtype=np.float32) if isinstance(tokens, np.ndarray) else tokens)
+        latents = latents.to(self.token_mean.device, torch.float32)
+        if tuple(latents.shape[1:]) != self._latent_shape or len(latents) < 2:
             raise ValueError(
-                f"token statistics are fitted on at least two latents of shape {tuple(self.token_mean.shape)}, "
-                f"got a batch of shape {tuple(tokens.shape)}"
+                f"token statistics are fitted on at least two latents of shape {self._latent_shape}, "
+                f"got a batch of shape {tuple(latents.shape)}"
             )
-        if not torch.isfinite(tokens).all():
+        if not torch.isfinite(latents).all():
             raise ValueError("token statistics cannot be fitted on non-finite latents")
+        tokens = latents if self.backbone is None else self._top_tokens(latents)
         mean = tokens.mean(0)
         self.token_mean.copy_(mean)
         self.token_scale.copy_((tokens - mean).std().clamp_min(1e-6))
         self.token_statistics_fitted.fill_(True)
+
+    def _top_tokens(self, trunk_outputs: torch.Tensor, chunk: int = 256) -> torch.Tensor:
+        """The partially fine-tuned backbone's top on stored trunk outputs, in eval mode and without gradients."""
+        assert self.backbone is not None
+        with self.backbone.evaluating(), torch.no_grad():
+            return torch.cat(
+                [self.backbone.forward_top(part, self.trainable_blocks).float() for part in trunk_outputs.split(chunk)]
+            )
 
     def train(self, mode: bool = True) -> LatentExtractor:
         """Set training mode; the frozen trunk of a partially fine-tuned backbone stays in eval mode.

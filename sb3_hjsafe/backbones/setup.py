@@ -301,10 +301,11 @@ class BackboneMixin(BackboneSaving):
         image_space = image_space_of(raw_space, image_key)
         self._probe_backbone(image_space)
         policy_kwargs = self.policy_kwargs
-        if options.get("standardize_tokens") and self.finetune:
+        if options.get("standardize_tokens") and self.finetune and not blocks:
             raise ValueError(
-                "standardize_tokens applies to a frozen backbone's tokens (finetune=False): a fine-tuned backbone's "
-                "tokens change as it trains. Drop it from features_extractor_kwargs, or train with finetune=False"
+                "standardize_tokens is fitted on stored latents: a frozen backbone's tokens (finetune=False) or a "
+                "partially fine-tuned one's trunk outputs (finetune_blocks); a fully fine-tuned backbone stores "
+                "images. Drop it from features_extractor_kwargs, or train with finetune=False or finetune_blocks"
             )
         if self.finetune and not blocks:
             # The buffer keeps uint8 images; SB3 only casts sampled batches to float, which the backbone reads as
