@@ -16,6 +16,8 @@ of encoding one frame, side by side in one run.
     python -m experiments.probe_pretrained --variants dinov2_cls@56 dinov2_cls@56/last1
     python -m experiments.probe_pretrained --variants dinov2_cls@56 dinov2_cls@56/standardized \
         --results probe_pretrained_standardized     # frozen tokens raw and as standardize_tokens makes them
+    python -m experiments.probe_pretrained --variants dinov2_patch@56/standardized \
+        efficientnet_lite0@64/last1/standardized --results probe_pretrained_standardized_more
 
 Results: ``benchmarks/results/probe_pretrained.json``.
 """
@@ -46,7 +48,8 @@ class Variant:
     image_size: int
     weights: str
     trained_blocks: int = 0  # 0: frozen
-    standardized: bool = False  # frozen tokens centred per value and scaled by one spread (standardize_tokens)
+    # standardize_tokens: the tokens (with trained blocks: the pre-trained top's) centred per value, one spread
+    standardized: bool = False
 
     def build(self) -> Backbone:
         return make_backbone(self.backbone, size=self.size, image_size=self.image_size, weights=self.weights)
@@ -65,22 +68,28 @@ VARIANTS = {
     "efficientnet_lite0@64/last1": Variant("efficientnet_lite0", "lite0", 64, EFFICIENTNET, 1),
     "dinov2_cls@56/standardized": Variant("dinov2_cls", "S", 56, DINO, standardized=True),
     "efficientnet_lite0@64/standardized": Variant("efficientnet_lite0", "lite0", 64, EFFICIENTNET, standardized=True),
+    "dinov2_patch@56/standardized": Variant("dinov2_patch", "S", 56, DINO, standardized=True),
+    "efficientnet_lite0@64/last1/standardized": Variant("efficientnet_lite0", "lite0", 64, EFFICIENTNET, 1, standardized=True),
 }
 
 
 class Critic(nn.Module):
     """The trained part of a variant: its last blocks (none when frozen) and the critic head on the flat tokens."""
 
-    def __init__(self, backbone: Backbone, trained_blocks: int, width: int) -> None:
+    def __init__(self, backbone: Backbone, trained_blocks: int, width: int, statistics: tuple | None) -> None:
         super().__init__()
         self.trained_blocks = trained_blocks
         self.top = copy.deepcopy(backbone) if trained_blocks else None
+        self.statistics = statistics  # standardize_tokens' (mean, spread), fitted and fixed
         self.head = nn.Sequential(
             nn.Linear(width, 256), nn.LeakyReLU(), nn.Linear(256, 256), nn.LeakyReLU(), nn.Linear(256, 3)
         )
 
     def forward(self, stored: th.Tensor) -> th.Tensor:
         tokens = stored if self.top is None else self.top.forward_top(stored, self.trained_blocks)
+        if self.statistics is not None:
+            mean, spread = self.statistics
+            tokens = (tokens.float() - mean) / spread
         return self.head(tokens.flatten(1))
 
 
@@ -104,13 +113,16 @@ def probe(
     train_inputs = stored_outputs(backbone, frames["train"], variant.trained_blocks)
     encode_ms = 1000 * (time.perf_counter() - started) / len(frames["train"])
     test_inputs = stored_outputs(backbone, frames["test"], variant.trained_blocks)
+    statistics = None
     if variant.standardized:  # the critic's own standardize_tokens, fitted on the training states
-        standardize = LatentExtractor(spaces.Box(-np.inf, np.inf, train_inputs.shape[1:]), standardize_tokens=True)
+        space = spaces.Box(-np.inf, np.inf, tuple(train_inputs.shape[1:]))
+        top = {"backbone": backbone, "trainable_blocks": variant.trained_blocks} if variant.trained_blocks else {}
+        standardize = LatentExtractor(space, standardize_tokens=True, **top)
         standardize.fit_token_statistics(train_inputs)
-        train_inputs, test_inputs = standardize.tokens(train_inputs), standardize.tokens(test_inputs)
+        statistics = (standardize.token_mean, standardize.token_scale)
     with th.no_grad():
         width = backbone.forward_top(train_inputs[:1], variant.trained_blocks) if variant.trained_blocks else train_inputs[:1]
-    critic = Critic(backbone, variant.trained_blocks, width[0].numel())
+    critic = Critic(backbone, variant.trained_blocks, width[0].numel(), statistics)
     groups = [{"params": critic.head.parameters(), "lr": 5e-4}]
     if critic.top is not None:
         critic.top.requires_grad_(False)
