@@ -93,6 +93,23 @@ def test_partially_fine_tuned_backbone():
     assert_same_decisions(model, frames("sb3_hjsafe/DubinsCar-v0"), nominal_actions(model.action_space))
 
 
+@pytest.mark.parametrize("partial", [{}, {"finetune": True, "finetune_blocks": 1}], ids=["frozen", "last block"])
+def test_standardized_tokens_travel_into_the_graph(partial):
+    """``standardize_tokens``' fitted statistics (frozen tokens, or a trained top's) are part of the exported decision.
+
+    float32 latents: the standardisation divides by the tokens' spread, which would magnify the odd float16 rounding
+    that flips between the two backends' last bits (that rounding is checked above, without the division).
+    """
+    torch.manual_seed(0)
+    model = HJDQN("CnnPolicy", dubins(), backbone="scratch_vit", backbone_kwargs=TINY, latent_dtype="float32",
+                  buffer_size=100, learning_starts=32, batch_size=8, seed=0,
+                  policy_kwargs={"features_extractor_kwargs": {"standardize_tokens": True}}, **partial)  # fmt: skip
+    model.learn(40)
+    extractor = model.policy.q_net.features_extractor
+    assert not extractor.needs_token_statistics and float(extractor.token_scale) != 1.0
+    assert_same_decisions(model, frames("sb3_hjsafe/DubinsCar-v0"), nominal_actions(model.action_space))
+
+
 @pytest.mark.parametrize("cls, env_id", [(HJDQN, "CartPole-v1"), (HJDDPG, "Pendulum-v1")])
 def test_critics_on_gymnasium_envs(cls, env_id):
     """Environments this package did not write: state observations, Discrete and Box actions (Pendulum's in [-2, 2])."""
