@@ -2,7 +2,7 @@
 
 ``select_tau`` runs every (critic, tau) pair on the same validation episodes; with a vision critic most of an
 episode's time is the backbone's forward pass on one frame. Run side by side
-(:func:`sb3_hjsafe.eval.closed_loop.run_episodes_side_by_side`), the episodes are the same but the critic
+(:func:`sb3_hjsafe.eval.closed_loop.run_episodes` on several envs), the episodes are the same but the critic
 decides for all of them in one batch. This times the Dubins car's shielded PID under a trained critic (a run's
 ``model.zip``) on the same validation seeds, one at a time and N at a time, in interleaved rounds, and checks that
 every variant ran the same episodes. Results, with the CPU's model and flags: ``results/side_by_side.json``.
@@ -22,7 +22,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from benchmarks.common import interleaved, save, timed
 from sb3_hjsafe import DubinsPID
-from sb3_hjsafe.eval.closed_loop import run_episodes, run_episodes_side_by_side
+from sb3_hjsafe.eval.closed_loop import run_episodes
 from sb3_hjsafe.hj.algorithms import load_safety_model
 from sb3_hjsafe.shield import ShieldedPolicy
 
@@ -53,7 +53,7 @@ def main() -> None:
         def run() -> None:
             vec = DummyVecEnv([make_env] * n)
             policy = ShieldedPolicy(DubinsPID(vec), critic, args.tau)
-            result = run_episodes_side_by_side(vec, policy, args.episodes, 20_000, progress_bar=False)
+            result = run_episodes(vec, policy, args.episodes, 20_000, progress_bar=False)
             episodes[str(n)] = [(e.steps, e.violations, e.success) for e in result]
 
         return run

@@ -42,7 +42,7 @@ def test_episodes_side_by_side_are_the_episodes_run_one_at_a_time():
     env = eval_env()
     alone = run_episodes(env, DubinsPID(env), n_episodes=7, seed=3, progress_bar=False)
     envs = DummyVecEnv([eval_env] * 3)  # batches of 3, 3 and 1; the PID reads each car and keeps its integral
-    together = run_episodes_side_by_side(envs, DubinsPID(envs), n_episodes=7, seed=3, progress_bar=False)
+    together = run_episodes(envs, DubinsPID(envs), n_episodes=7, seed=3, progress_bar=False)
 
     def untimed(episodes):
         return [(e.seed, e.steps, e.violations, e.success, e.episode_return) for e in episodes]
@@ -51,10 +51,11 @@ def test_episodes_side_by_side_are_the_episodes_run_one_at_a_time():
     assert len({e.steps for e in alone}) > 1  # episodes of different lengths: finished ones wait for the others
     alone = run_episodes(env, ShieldedPolicy(DubinsPID(env), LineCritic(), tau=0.0), n_episodes=4, progress_bar=False)
     shielded = ShieldedPolicy(DubinsPID(envs), LineCritic(), tau=0.0)
-    together = run_episodes_side_by_side(envs, shielded, n_episodes=4, progress_bar=False)
+    together = run_episodes(list(envs.envs), shielded, n_episodes=4, progress_bar=False)  # a list of envs as well
     assert [e.interventions for e in together] == [e.interventions for e in alone] and sum(e.interventions for e in alone) > 0
     with pytest.raises(ValueError, match="envs must hold at least one environment"):
-        run_episodes_side_by_side([], DubinsPID(env))
+        run_episodes([], DubinsPID(env))
+    assert run_episodes_side_by_side is run_episodes  # the older name, kept for one release
 
 
 def test_episodes_stop_at_max_steps():

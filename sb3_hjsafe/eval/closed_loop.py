@@ -14,7 +14,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -87,7 +87,7 @@ class EvaluationSummary:
 
 
 def run_episodes(
-    env: gym.Env,
+    env: gym.Env | DummyVecEnv | Sequence[gym.Env],
     policy: NominalPolicy,
     n_episodes: int = 50,
     seed: int = 0,
@@ -98,10 +98,26 @@ def run_episodes(
     success_key: str | None = "success",
     info_means: Sequence[str] = (),
 ) -> list[EpisodeResult]:
-    """Roll ``policy`` out in ``env`` for ``n_episodes`` episodes from seeds ``seed, seed + 1, ...``.
+    """Roll ``policy`` out for ``n_episodes`` episodes from seeds ``seed, seed + 1, ...``.
 
-    :param env: a single (not vectorized) environment that reports ``info[failure_key]`` with every state.
-    :param policy: anything with SB3's ``predict``; a :class:`ShieldedPolicy` also reports interventions.
+    One environment runs the episodes one after the other, the policy deciding on one observation at a time.
+    Several (SB3's ``DummyVecEnv``, whose environments are stepped one by one without its auto-reset, or a list)
+    run ``len(envs)`` episodes side by side, the policy deciding for all of them in one batch. Episode ``i`` still
+    starts from seed ``seed + i`` and runs in an environment of its own, so each is the episode one environment
+    runs; what changes is the speed of a policy whose cost is a network's forward pass (a vision backbone runs a
+    batch of frames in a fraction of the time of as many single ones) and the order of floating-point sums inside
+    it. As in SB3's vectorized envs, an environment whose episode ends starts the next one (``episode_start`` marks
+    its row), so stateful policies (a PID's integral, a lookahead filter's history) keep one row per environment;
+    once no episode is left to start, a finished environment stops stepping and its last observation fills its
+    row. Side by side, ``decision_seconds`` is each episode's share of the batched calls, not a single-frame
+    latency: time decisions with one environment.
+
+    :param env: a single (not vectorized) environment that reports ``info[failure_key]`` with every state, or
+        several of one kind.
+    :param policy: anything with SB3's ``predict``; a :class:`ShieldedPolicy` also reports interventions. With
+        several environments it takes a batch of observations (SB3 models and policies, :class:`ShieldedPolicy`),
+        and a controller that reads the state of the environment it is bound to must be bound to them as a
+        ``DummyVecEnv`` (the package's ``DubinsPID(vec_env)``).
     :param n_episodes: how many episodes.
     :param seed: seed of the first episode.
     :param max_steps: cut episodes after this many steps.
@@ -113,67 +129,24 @@ def run_episodes(
     :param info_means: ``info`` keys whose values are summed over each episode's steps (``info_sums``; the
         summary's ``info_means`` are their per-step means): highway-env's ``"speed"``.
     """
-    return _episodes([env], policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key, info_means)
-
-
-def run_episodes_side_by_side(
-    envs: DummyVecEnv | Sequence[gym.Env],
-    policy: NominalPolicy,
-    n_episodes: int = 50,
-    seed: int = 0,
-    max_steps: int = 500,
-    failure_key: str = "failure",
-    desc: str = "evaluating",
-    progress_bar: bool = True,
-    success_key: str | None = "success",
-    info_means: Sequence[str] = (),
-) -> list[EpisodeResult]:
-    """:func:`run_episodes` with ``len(envs)`` episodes at a time, the policy deciding for all of them in one batch.
-
-    Episode ``i`` still starts from seed ``seed + i`` and runs in an environment of its own, so each episode is the
-    one :func:`run_episodes` runs; what changes is the speed of a policy whose cost is a network's forward pass (a
-    vision backbone runs a batch of frames in a fraction of the time of as many single ones) and the order of
-    floating-point sums inside it. As in SB3's vectorized envs, an environment whose episode ends starts the next
-    one (``episode_start`` marks its row), so stateful policies (a PID's integral, a lookahead filter's history)
-    keep one row per environment; once no episode is left to start, a finished environment stops stepping and its
-    last observation fills its row. ``decision_seconds`` is each episode's share of the batched calls, not a
-    single-frame latency: time decisions with :func:`run_episodes`.
-
-    :param envs: environments of one kind, one per episode run at a time: SB3's ``DummyVecEnv`` (whose
-        environments are stepped one by one, without its auto-reset) or a list of single environments.
-    :param policy: anything with SB3's ``predict`` that takes a batch of observations (SB3 models and policies,
-        :class:`ShieldedPolicy`); a controller that reads the state of the environment it is bound to must be bound
-        to ``envs`` as a ``DummyVecEnv`` (the package's ``DubinsPID(vec_env)``).
-
-    The other parameters are :func:`run_episodes`'s.
-    """
-    envs = list(envs.envs if isinstance(envs, DummyVecEnv) else envs)
+    envs: list[gym.Env]
+    if isinstance(env, DummyVecEnv):
+        envs, batched = list(env.envs), True
+    elif isinstance(env, (list, tuple)):
+        envs, batched = list(env), True
+    else:
+        envs, batched = [cast(gym.Env, env)], False
     if not envs:
         raise ValueError("envs must hold at least one environment")
-    return _episodes(
-        envs, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key, info_means, batched=True
-    )
-
-
-def _episodes(
-    envs: Sequence[gym.Env],
-    policy: NominalPolicy,
-    n_episodes: int,
-    seed: int,
-    max_steps: int,
-    failure_key: str,
-    desc: str,
-    progress_bar: bool,
-    success_key: str | None,
-    info_means: Sequence[str],
-    batched: bool = False,
-) -> list[EpisodeResult]:
-    """What both runners do: the episodes of seeds ``seed ...`` in ``envs`` (:func:`_run_slots`), with a progress bar."""
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be at least 1, got {n_episodes}")
     seeds = [seed + index for index in range(n_episodes)]
     with tqdm(total=n_episodes, desc=desc, disable=not progress_bar, leave=False) as bar:
         return _run_slots(envs, policy, seeds, max_steps, failure_key, success_key, batched, info_means, bar)
+
+
+#: the name of :func:`run_episodes` given several environments, kept for one release
+run_episodes_side_by_side = run_episodes
 
 
 @dataclass
@@ -404,7 +377,7 @@ def select_tau(
     ``nominal_keys`` / ``critic_keys`` are the parts of Dict observations each reads (:class:`ShieldedPolicy`);
     ``rescale_gaps`` and ``fallback`` are the filter's (:class:`~sb3_hjsafe.shield.SafetyFilter`);
     ``side_by_side`` runs that many validation episodes at a time, in environments of their own, with one batched
-    decision for all (:func:`run_episodes_side_by_side`: the same episodes, faster for a vision critic); the
+    decision for all (:func:`run_episodes` on several envs: the same episodes, faster for a vision critic); the
     nominal is then built on a ``DummyVecEnv`` of those environments.
     :func:`select_critic` picks among several critics (a run's checkpoints) too.
 
@@ -492,9 +465,9 @@ def select_critic(
     env: Any = make_env() if side_by_side == 1 else DummyVecEnv([make_env] * min(side_by_side, n_episodes))
 
     def summary(policy: NominalPolicy, desc: str) -> EvaluationSummary:
-        run = run_episodes if side_by_side == 1 else run_episodes_side_by_side
-        episodes = run(env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key, info_keys)
-        return EvaluationSummary.of(episodes)
+        return EvaluationSummary.of(
+            run_episodes(env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key, info_keys)
+        )
 
     nominal = summary(KeyedPolicy(make_nominal(env), nominal_keys), "validation: nominal")
     rows = []
