@@ -305,16 +305,17 @@ def _number(value: float | None, digits: int) -> str:
 
 def probe_pretrained(record: dict[str, Any]) -> str:
     """``experiments.probe_pretrained``'s results: per variant, the critic head's value error and, near the hazards,
-    how often the sign of the left-right gap and the best turn are right."""
+    how often the sign of the left-right gap and the best turn are right; the cost of a gradient step, side by side
+    in the run."""
     lines = [
-        "| variant | V RMSE | gap sign | best turn | gap corr. | predicted / true gap near hazards |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| variant | V RMSE | gap sign | best turn | gap corr. | predicted / true gap near hazards | gradient step (ms) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for name, row in record["results"].items():
         ratio = row["mean_abs_predicted_gap_near_hazards"] / row["mean_abs_true_gap_near_hazards"]
         lines.append(
             f"| {name} | {row['v_rmse']:.3f} | {row['gap_sign_agreement']:.2f} | {row['argmax_is_best_turn']:.2f} | "
-            f"{row['gap_correlation']:.2f} | {ratio:.2f} |"
+            f"{row['gap_correlation']:.2f} | {ratio:.2f} | {row['ms_per_gradient_step']:.1f} |"
         )
     lines.append(
         f"\nTarget: {record['target']} (alpha {record['alpha']}), {record['steps']:,} steps of batch "
@@ -391,6 +392,12 @@ TABLES = (
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_spread.json", filter_spread),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training.json", safe_training),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized.json", probe_pretrained),
+    Table(
+        "docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized_more.json", probe_pretrained
+    ),
+    Table(
+        "docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized_12000.json", probe_pretrained
+    ),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_frame_history.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_proprio_scaling.json", probe_frame_history),
