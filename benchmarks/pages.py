@@ -369,6 +369,12 @@ TABLES = (
         grid_closed_loop,
         "sb3-hjsafe report benchmarks/results/dubins_standardized.json",
     ),
+    Table(
+        "docs/results/dubins.md",
+        "benchmarks/results/dubins_standardized_replay.json",
+        grid_closed_loop,
+        "sb3-hjsafe report benchmarks/results/dubins_standardized_replay.json",
+    ),
     Table("docs/results/dubins.md", "benchmarks/results/dubins_seeds_advantage_polyak.json", dubins_seeds),
     Table("docs/results/highway.md", "benchmarks/results/highway_follow_advantage.json", highway_follow),
     Table(
