@@ -303,13 +303,6 @@ def _number(value: float | None, digits: int) -> str:
     return "" if value is None else f"{value:.{digits}f}"
 
 
-def exported_decision(record: dict[str, Any]) -> str:
-    """``benchmarks.bench_export``'s results: each backend's decision time and its agreement with torch float32."""
-    from benchmarks.bench_export import markdown  # torch and the package: only where this table is written
-
-    return markdown(record)
-
-
 def probe_pretrained(record: dict[str, Any]) -> str:
     """``experiments.probe_pretrained``'s results: per variant, the critic head's value error and, near the hazards,
     how often the sign of the left-right gap and the best turn are right; the cost of a gradient step, side by side
@@ -382,6 +375,12 @@ TABLES = (
         grid_closed_loop,
         "sb3-hjsafe report benchmarks/results/dubins_standardized_replay.json",
     ),
+    Table(
+        "docs/results/dubins.md",
+        "benchmarks/results/dubins_standardized_last_stage.json",
+        grid_closed_loop,
+        "sb3-hjsafe report benchmarks/results/dubins_standardized_last_stage.json",
+    ),
     Table("docs/results/dubins.md", "benchmarks/results/dubins_seeds_advantage_polyak.json", dubins_seeds),
     Table("docs/results/highway.md", "benchmarks/results/highway_follow_advantage.json", highway_follow),
     Table(
@@ -404,7 +403,6 @@ TABLES = (
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_filter.json", maniskill),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_spread.json", filter_spread),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training.json", safe_training),
-    Table("docs/results/speed.md", "benchmarks/results/export_efficientnet_standardized.json", exported_decision),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized.json", probe_pretrained),
     Table(
         "docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized_more.json", probe_pretrained
