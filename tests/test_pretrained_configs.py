@@ -105,3 +105,15 @@ def test_highway_fasts_pretrained_config_trains_saves_loads_and_shields_an_sb3_a
     agent = DQN("MlpPolicy", gym.make("highway-fast-v0"), device="cpu", seed=0)
     policy = ShieldedPolicy.from_rule(agent, critic, ShieldRule.load(CONFIGS / "rules" / "highway_fast.yml"), tau=0.0)
     shield_a_few_steps(policy, env_factory(folder)())
+
+
+def test_continuous_dubins_pretrained_config_trains_saves_loads_and_shields(tmp_path):
+    """HJDDPG on the frozen, standardised DINOv2-S CLS of zoo_configs/dubins/hjddpg_pretrained.yml: its token
+    statistics are fitted before the first gradient step, kept through save and load, and the loaded critic
+    shields the continuous PID."""
+    env_id = "sb3_hjsafe/DubinsCarContinuous-v0"
+    _, critic = trained_critic("hjddpg", env_id, "dubins/hjddpg_pretrained.yml", tmp_path / "run", {})
+    extractor = critic.critic.features_extractor
+    assert bool(extractor.token_statistics_fitted) and float(extractor.token_scale) != 1.0
+    env = gym.make(env_id)
+    shield_a_few_steps(ShieldedPolicy(reference_controller(env_id)(env), critic, tau=0.0), env)

@@ -1,21 +1,33 @@
 # HJDDPG hyperparameters, rl-baselines3-zoo format (keyed by env id). Mappings, never strings to evaluate.
 sb3_hjsafe/DubinsCarContinuous-v0:
-  n_timesteps: 80000
+  n_timesteps: 60000
   policy: CnnPolicy
+  # The HJDQN quickstart's encoder and head (zoo_configs/hjdqn.yml): the registry's scratch_cnn XS trained end to end
+  # through the critic loss (the actor reads its features without moving it), a LeakyReLU head of 256 x 256 units.
+  backbone: scratch_cnn
+  backbone_kwargs:
+    size: XS
+  finetune: true
+  backbone_lr: 0.0005
+  policy_kwargs:
+    net_arch: [256, 256]
+    activation_fn: LeakyReLU
   n_envs: 4
+  # Training episodes start anywhere (also inside hazards) and go on through failures, as the quickstart's.
   env_kwargs:
     start_box: 3.0
     start_in_failure: true
     terminate_on_failure: false
     max_episode_steps: 100
   gamma: 0.95
-  learning_rate: 0.0003
+  learning_rate: 0.0005
   buffer_size: 100000
   learning_starts: 2000
   batch_size: 64
   train_freq: 1
   gradient_steps: 1
-  tau: 0.005
+  # Polyak-averaged targets, 1% of the way after every gradient step (the quickstart's rate)
+  tau: 0.01
   noise_type: normal
   noise_std: 0.3
 
