@@ -3,6 +3,7 @@
 import json
 
 import gymnasium as gym
+import numpy as np
 import pytest
 import yaml
 
@@ -163,3 +164,56 @@ def test_probe_frame_history_runs_on_real_weights_and_records_raw_and_centred_ro
     assert rows["efficientnet_lite0, history as one image"]["token_variation"] > 0
     assert set(rows["proprioception alone"]) == {"margin", "gap", "closing speed", "ms_per_observation"}
     assert record["observations"]["train"] > 0 and record["observations"]["test"] > 0
+
+
+def test_probe_lookahead_draws_histories_that_end_near_a_hazard_under_their_turns():
+    from experiments.probe_lookahead import states_near_hazards
+    from sb3_hjsafe.envs import DubinsCarEnv
+    from sb3_hjsafe.envs.dubins import DISCRETE_TURNS
+
+    env = DubinsCarEnv()
+    histories, turns = states_near_hazards(env, 50, np.random.default_rng(0))
+    assert histories.shape == (50, 3, 3) and turns.shape == (50, 2)
+    margin = env.margin(histories[:, 2, 0], histories[:, 2, 1])
+    assert ((margin > 0) & (margin < 0.8)).all()
+    for k in range(2):
+        np.testing.assert_allclose(histories[:, k + 1], env.dynamics(histories[:, k], DISCRETE_TURNS[turns[:, k]]))
+
+
+def test_probe_lookahead_turn_effect_by_hand():
+    from experiments.probe_lookahead import turn_effect
+
+    true = [np.array([[0.0, 0.0], [0.0, 0.0]]), np.zeros((2, 2)), np.array([[2.0, 0.0], [0.0, 1.0]])]
+    # state 0: half the true difference, the same way; state 1: a tenth of it, at right angles
+    predicted = [np.zeros((2, 2)), np.zeros((2, 2)), np.array([[1.0, 0.0], [0.1, 0.0]])]
+    effect = turn_effect(predicted, true)
+    assert effect["size"] == pytest.approx(np.median([0.5, 0.1]))
+    assert effect["cosine"] == pytest.approx(np.median([1.0, 0.0]))
+
+
+def test_probe_lookahead_runs_on_a_saved_critic_and_world_model(tmp_path):
+    import torch
+
+    from experiments.probe_lookahead import probe
+    from sb3_hjsafe.backbones import make_backbone
+    from sb3_hjsafe.envs import DubinsCarEnv
+    from sb3_hjsafe.world_model import LatentWorldModel, WorldModelConfig
+
+    torch.manual_seed(0)
+    env = DubinsCarEnv(image_size=32)
+    model = HJDQN("CnnPolicy", env, backbone=make_backbone("scratch_cnn", size="tiny", image_size=32), buffer_size=100)
+    model.save(tmp_path / "critic.zip")
+    config = WorldModelConfig(depth=1, heads=2, dim_head=8, mlp_dim=16, decoder_width=8)
+    world = LatentWorldModel(
+        model.backbone, config, image_shape=(32, 32), proprio_size=0, action_size=3, backbone_spec=model.backbone_spec
+    )
+    with torch.no_grad():  # a predictor whose output depends on the action (a fresh one starts near the last frame)
+        for name, parameter in world.named_parameters():
+            if not name.startswith("backbone"):
+                parameter.normal_(0.0, 0.2)
+    world.save(tmp_path / "world_model")
+    rows = probe(str(tmp_path / "critic.zip"), str(tmp_path / "world_model"), n=40, env=env)
+    for name in ("critic Q(z, a)", "lookahead max_b Q(z_hat'(a), b)", "critic on the true next frame"):
+        assert 0.0 <= rows[name]["gap_sign_agreement"] <= 1.0 and rows[name]["states_near_hazards"] == 40
+    effect = rows["turn's effect on the tokens"]
+    assert effect["size"] > 0 and -1.0 <= effect["cosine"] <= 1.0
