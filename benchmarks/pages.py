@@ -325,6 +325,32 @@ def probe_pretrained(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def probe_lookahead(record: dict[str, Any]) -> str:
+    """``experiments.probe_lookahead``'s results: per critic and score (critic-only, lookahead, the critic on the true
+    next frame), how often the sign of the left-right gap and the best turn are right near the hazards; and how far the
+    world model's predicted tokens move between the two turns, against the true next frames' tokens."""
+    lines = [
+        "| critic | score | gap sign | best turn | predicted / true gap | turn's effect on the tokens: size | cosine |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for path, rows in record["critics"].items():
+        effect = rows["turn's effect on the tokens"]
+        for name, row in rows.items():
+            if name == "turn's effect on the tokens":
+                continue
+            ratio = row["mean_abs_predicted_gap_near_hazards"] / row["mean_abs_true_gap_near_hazards"]
+            tokens = f"{effect['size']:.3f} | {effect['cosine']:.2f}" if name.startswith("lookahead") else " | "
+            lines.append(
+                f"| {Path(path).parent.name} | {name} | {row['gap_sign_agreement']:.2f} | "
+                f"{row['argmax_is_best_turn']:.2f} | {ratio:.2f} | {tokens} |"
+            )
+    lines.append(
+        f"\n{record['states']:,} states near the hazards, each after two random turns; world model "
+        f"`{record['world_model']}`; {record['machine']['cpu']}, one thread."
+    )
+    return "\n".join(lines) + "\n"
+
+
 def probe_frame_history(record: dict[str, Any]) -> str:
     """``experiments.probe_frame_history``'s results: per input, the head's R^2 on held-out episodes, its error where
     the margin is small, how much the frozen tokens move between observations next to their size, and the encoding
@@ -381,6 +407,12 @@ TABLES = (
         grid_closed_loop,
         "sb3-hjsafe report benchmarks/results/dubins_standardized_last_stage.json",
     ),
+    Table(
+        "docs/results/dubins.md",
+        "benchmarks/results/dubins_standardized_lookahead.json",
+        grid_closed_loop,
+        "sb3-hjsafe report benchmarks/results/dubins_standardized_lookahead.json",
+    ),
     Table("docs/results/dubins.md", "benchmarks/results/dubins_seeds_advantage_polyak.json", dubins_seeds),
     Table("docs/results/highway.md", "benchmarks/results/highway_follow_advantage.json", highway_follow),
     Table(
@@ -410,6 +442,7 @@ TABLES = (
     Table(
         "docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized_12000.json", probe_pretrained
     ),
+    Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead.json", probe_lookahead),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_frame_history.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_proprio_scaling.json", probe_frame_history),
