@@ -427,6 +427,12 @@ TABLES = (
         grid_closed_loop,
         "sb3-hjsafe report benchmarks/results/highway_follow_standardized.json",
     ),
+    Table(
+        "docs/results/highway.md",
+        "benchmarks/results/highway_follow_efficientnet_standardized.json",
+        grid_closed_loop,
+        "sb3-hjsafe report benchmarks/results/highway_follow_efficientnet_standardized.json",
+    ),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_preferred.json", highway_fast),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_confirm.json", highway_fast),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_advantage.json", highway_fast),
