@@ -449,6 +449,7 @@ TABLES = (
         "docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized_12000.json", probe_pretrained
     ),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead.json", probe_lookahead),
+    Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead_long.json", probe_lookahead),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_frame_history.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_proprio_scaling.json", probe_frame_history),
