@@ -267,6 +267,41 @@ def test_advantage_learning_is_saved_and_refused_out_of_range(tmp_path):
         make(HJDQN, "sb3_hjsafe/DubinsCar-v0", advantage_learning=1.0)
 
 
+@pytest.mark.parametrize("finetune", [True, False])
+def test_hjddpg_advantage_learning_trains_on_the_target_minus_alpha_times_the_target_actors_gap(monkeypatch, finetune):
+    import sb3_hjsafe.hj_ddpg.hj_ddpg as module
+
+    model = make(HJDDPG, "sb3_hjsafe/DubinsCarContinuous-v0", advantage_learning=0.75, finetune=finetune)
+    model.learn(64)
+    batch = model.replay_buffer.sample(16)
+    monkeypatch.setattr(model.replay_buffer, "sample", lambda *args, **kwargs: batch)
+    model.target_policy_noise = 0.0  # the next actions as the target actor gives them, for the hand computation
+    seen = []
+
+    def loss(current, target):
+        seen.append(target)
+        return ((current - target) ** 2).mean()
+
+    monkeypatch.setattr(module.F, "mse_loss", loss)
+    with th.no_grad():
+        next_actions = model.actor_target(batch.next_observations).clamp(-1, 1)
+        plain = model.hj_target(batch, model.critic_target(batch.next_observations, next_actions)[0])
+        best = model.critic_target(batch.observations, model.actor_target(batch.observations))[0]
+        taken = model.critic_target(batch.observations, batch.actions)[0]
+    model.train(gradient_steps=1, batch_size=16)
+    gaps = (best - taken).clamp_min(0.0)
+    assert (gaps > 0).any() and ((best - taken) < 0).any()  # both cases: a gap, and a taken action valued above
+    assert th.allclose(seen[0], plain - 0.75 * gaps, atol=1e-6)
+
+
+def test_hjddpg_advantage_learning_is_saved_and_refused_out_of_range(tmp_path):
+    model = make(HJDDPG, "sb3_hjsafe/DubinsCarContinuous-v0", advantage_learning=0.9)
+    model.save(tmp_path / "model")
+    assert HJDDPG.load(tmp_path / "model", device="cpu").advantage_learning == 0.9
+    with pytest.raises(ValueError, match=r"advantage_learning must be a number in \[0, 1\).*got -0.5"):
+        make(HJDDPG, "sb3_hjsafe/DubinsCarContinuous-v0", advantage_learning=-0.5)
+
+
 def test_backbone_none_keeps_sb3_extractors():
     model = make(HJDQN, "sb3_hjsafe/DubinsCar-v0", backbone=None, env_kwargs={"image_size": 40},
                  policy_kwargs={"net_arch": [16], "features_extractor_kwargs": {"features_dim": 16}})  # fmt: skip

@@ -2,7 +2,7 @@ import pytest
 import torch as th
 
 from sb3_hjsafe import GammaSchedule, reach_avoid_target
-from sb3_hjsafe.hj.reach_avoid import advantage_learning_target, check_advantage_learning
+from sb3_hjsafe.hj.reach_avoid import advantage_learning_target, check_advantage_learning, subtract_gap
 
 
 def col(*values: float) -> th.Tensor:
@@ -77,6 +77,15 @@ def test_advantage_learning_subtracts_a_share_of_the_action_gap():
     out = advantage_learning_target(y, q, th.tensor([[0], [1], [1]]), alpha=0.5)
     assert th.allclose(out, col(0.4, 0.5, -0.45))
     assert advantage_learning_target(y, q, th.tensor([[0], [1], [1]]), alpha=0.0) is y
+
+
+def test_subtract_gap_takes_a_share_of_the_best_known_actions_lead_and_none_where_the_taken_one_leads():
+    y = col(0.5, 0.5, -0.2)
+    best, taken = col(0.4, 0.1, -0.1), col(0.2, 0.3, -0.6)
+    # row 1: gap 0.2 -> 0.5 - 0.5 * 0.2 = 0.4; row 2: the taken action is valued above the best known one: 0.5;
+    # row 3: gap 0.5 -> -0.2 - 0.25 = -0.45
+    assert th.allclose(subtract_gap(y, best, taken, alpha=0.5), col(0.4, 0.5, -0.45))
+    assert subtract_gap(y, best, taken, alpha=0.0) is y
 
 
 def test_advantage_learning_fixed_point_widens_gaps_and_keeps_the_value():

@@ -58,10 +58,28 @@ def advantage_learning_target(target: th.Tensor, q_values: th.Tensor, actions: t
     :param alpha: the share of the gap subtracted, in ``[0, 1)``; ``0`` returns ``target`` unchanged.
     :return: the corrected target, shape ``(B, 1)``.
     """
+    return subtract_gap(target, q_values.max(dim=1, keepdim=True).values, th.gather(q_values, 1, actions.long()), alpha)
+
+
+def subtract_gap(target: th.Tensor, best: th.Tensor, taken: th.Tensor, alpha: float) -> th.Tensor:
+    """``y - alpha max(best - taken, 0)``: advantage learning's correction from the value of the best action known and
+    that of the taken one (continuous actions: the target actor's action and the sampled one; see
+    :func:`advantage_learning_target` for discrete ones).
+
+    A taken action valued above the best known one has no gap: its target is left alone, as the best action's is.
+
+    >>> subtract_gap(th.tensor([[0.5], [0.5]]), th.tensor([[0.4], [0.1]]), th.tensor([[0.2], [0.3]]), alpha=0.5)
+    tensor([[0.4000],
+            [0.5000]])
+
+    :param target: the target ``y`` of each sampled transition, shape ``(B, 1)``.
+    :param best: the target network's value of the best action known, shape ``(B, 1)``.
+    :param taken: its value of the sampled action, shape ``(B, 1)``.
+    :param alpha: the share of the gap subtracted, in ``[0, 1)``; ``0`` returns ``target`` unchanged.
+    """
     if alpha == 0.0:
         return target
-    gaps = q_values.max(dim=1, keepdim=True).values - th.gather(q_values, 1, actions.long())
-    return target - alpha * gaps
+    return target - alpha * (best - taken).clamp_min(0.0)
 
 
 def check_advantage_learning(alpha: object) -> float:

@@ -16,7 +16,7 @@ from sb3_hjsafe.common.utils import polyak_update_unshared
 from sb3_hjsafe.hj.buffers import MarginReplayBufferSamples
 from sb3_hjsafe.hj.margins import MarginFn, MarginSource
 from sb3_hjsafe.hj.mixin import HJMixin
-from sb3_hjsafe.hj.reach_avoid import GammaSchedule
+from sb3_hjsafe.hj.reach_avoid import GammaSchedule, check_advantage_learning, subtract_gap
 
 if TYPE_CHECKING:
     from sb3_hjsafe.backbones import Backbone
@@ -71,6 +71,11 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
     :param compile_backbone: compile a fine-tuned backbone with ``torch.compile(dynamic=False)`` before the first
         gradient step (each batch shape compiles once; needs a C++ compiler on the CPU). A saved model keeps the
         option and loads eager: it compiles again only when it trains.
+    :param advantage_learning: advantage learning's ``alpha`` in ``[0, 1)`` (Bellemare et al., 2016), as
+        :class:`~sb3_hjsafe.HJDQN`'s, with the target actor's action as the best one known: the target loses
+        ``alpha`` times ``max(Q_target(s, mu_target(s)) - Q_target(s, a), 0)``, which leaves ``V`` where it was and
+        widens the critic's gaps between actions, so that the actor climbs a slope its error does not hide. ``0``
+        (default): the plain target.
     :param kwargs: the keyword arguments of :class:`~stable_baselines3.DDPG`.
     """
 
@@ -95,8 +100,10 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
         latent_dtype: str = "auto",
         compile_backbone: bool = False,
         adapter_rank: int | None = None,
+        advantage_learning: float = 0.0,
         **kwargs: Any,
     ) -> None:
+        self.advantage_learning = check_advantage_learning(advantage_learning)
         self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale, random_shift)
         self._init_backbone(
             backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype, finetune_blocks, compile_backbone, adapter_rank
@@ -140,10 +147,15 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
                     .clamp(-self.target_noise_clip, self.target_noise_clip)
                 )
                 next_actions = (self.actor_target(data.next_observations) + noise).clamp(-1, 1)
-                next_values = (
-                    th.cat(self.critic_target(data.next_observations, next_actions), dim=1).min(dim=1, keepdim=True).values
-                )
+                next_values = self._target_value(data.next_observations, next_actions)
                 target = self.hj_target(data, next_values)
+                if self.advantage_learning:
+                    target = subtract_gap(
+                        target,
+                        self._target_value(data.observations, self.actor_target(data.observations)),
+                        self._target_value(data.observations, data.actions),
+                        self.advantage_learning,
+                    )
 
             current = self.critic(data.observations, data.actions)
             critic_loss = sum(F.mse_loss(q, target) for q in current)
@@ -171,6 +183,10 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
         if actor_losses:
             self.logger.record("train/actor_loss", np.mean(actor_losses))
         self._record_hj(critic_losses, unsafe_fractions)
+
+    def _target_value(self, observations: Any, actions: th.Tensor) -> th.Tensor:
+        """The target critics' value of ``actions`` (the minimum over critics, as for the next values), ``(B, 1)``."""
+        return th.cat(self.critic_target(observations, actions), dim=1).min(dim=1, keepdim=True).values
 
     # ------------------------------------------------------------------ the safety-critic interface (latents in)
     def latent_q_value(self, latents: Any, actions: np.ndarray) -> np.ndarray:
