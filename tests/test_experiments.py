@@ -217,3 +217,20 @@ def test_probe_lookahead_runs_on_a_saved_critic_and_world_model(tmp_path):
         assert 0.0 <= rows[name]["gap_sign_agreement"] <= 1.0 and rows[name]["states_near_hazards"] == 40
     effect = rows["turn's effect on the tokens"]
     assert effect["size"] > 0 and -1.0 <= effect["cosine"] <= 1.0
+
+
+def test_probe_actor_runs_on_a_saved_hjddpg_critic(tmp_path):
+    from experiments.probe_actor import probe
+    from sb3_hjsafe import HJDDPG
+    from sb3_hjsafe.backbones import make_backbone
+
+    env = gym.make("sb3_hjsafe/DubinsCarContinuous-v0")
+    model = HJDDPG("CnnPolicy", env, backbone=make_backbone("scratch_cnn", size="tiny", image_size=64), finetune=True,
+                   buffer_size=100, learning_starts=20, batch_size=8, seed=0, device="cpu")  # fmt: skip
+    model.learn(40)
+    model.save(tmp_path / "critic.zip")
+    row = probe(str(tmp_path / "critic.zip"), n=30)
+    assert row["states"] == 30 and row["critic_states_near_hazards"] == 30
+    for key in ("critic_gap_sign_agreement", "critic_argmax_is_best_turn", "actor_turns_the_true_way"):
+        assert 0.0 <= row[key] <= 1.0
+    assert 0.0 <= row["actor_mean_abs_action"] <= 1.0 and np.isfinite(row["actor_q_below_best_of_21"])

@@ -1,9 +1,10 @@
 # dubins_hjddpg.yml's rows with advantage learning (advantage_learning: 0.9, the HJDQN quickstart's alpha; HJDDPG's
-# gap is the target actor's action's lead over the sampled one). Screen behind it: on the plain Scratch critic's
-# first seed, the actor finds the critic's best turn (its Q within 0.002 of the best of 21 turns) but the critic's
-# ranking of the turns near the hazards is close to chance (the best turn's sign right in 50-70% of the states), as
-# the discrete critic's was before advantage learning. Same evaluation, seeds and recipe otherwise; fixed before any
-# of its cells ran.
+# gap is the target actor's action's lead over the sampled one). Screen behind it (experiments/probe_actor.py on the
+# plain Scratch critic's first seed; benchmarks/results/probe_actor.json): the actor finds the critic's best turn
+# (its Q within 0.002 of the best of 21 turns), while the critic gets the sign of the turn gap near the hazards
+# right in 50%, 60% and 76% of the states at 20k, 40k steps and the end, and its validation violations grow with tau
+# (the more of the actor's turns, the more violations). Same evaluation, seeds and recipe otherwise; fixed before
+# any of its cells ran.
 #   sb3-hjsafe grid zoo_configs/grids/dubins_hjddpg_advantage.yml
 #   sb3-hjsafe report runs/grid/dubins_hjddpg_advantage
 env: sb3_hjsafe/DubinsCarContinuous-v0
