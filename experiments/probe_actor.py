@@ -81,7 +81,6 @@ if __name__ == "__main__":
     rows = {path: probe(path, args.states) for path in args.critics}
     save(args.name, {"gamma": GAMMA, "turns": len(TURNS), "critics": rows})
     for path, row in rows.items():
-        print(
-            f"{path}: critic sign {row['critic_gap_sign_agreement']:.2f}, best turn {row['critic_argmax_is_best_turn']:.2f}; "
-            f"actor {row['actor_q_below_best_of_21']:.4f} below the critic's best, true way {row['actor_turns_the_true_way']:.2f}"
-        )
+        sign, best = row["critic_gap_sign_agreement"], row["critic_argmax_is_best_turn"]
+        below, true_way = row["actor_q_below_best_of_21"], row["actor_turns_the_true_way"]
+        print(f"{path}: critic sign {sign:.2f}, best turn {best:.2f}; actor {below:.4f} below, true way {true_way:.2f}")
