@@ -351,6 +351,26 @@ def probe_lookahead(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def probe_actor(record: dict[str, Any]) -> str:
+    """``experiments.probe_actor``'s results: per HJDDPG critic, its ranking of the turns near the hazards and how
+    well its actor finds its best turn."""
+    lines = [
+        "| critic | gap sign | best turn | actor's Q below the best of "
+        f"{record['turns']} turns | actor turns the true way | mean abs(action) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for path, row in record["critics"].items():
+        name = "/".join(Path(path).parts[-3:] if "checkpoints" in path else Path(path).parts[-2:])
+        lines.append(
+            f"| {name} | {row['critic_gap_sign_agreement']:.2f} | {row['critic_argmax_is_best_turn']:.2f} | "
+            f"{row['actor_q_below_best_of_21']:.4f} | {row['actor_turns_the_true_way']:.2f} | "
+            f"{row['actor_mean_abs_action']:.2f} |"
+        )
+    states = next(iter(record["critics"].values()))["states"]
+    lines.append(f"\n{states:,} states near the hazards; {record['machine']['cpu']}, one thread.")
+    return "\n".join(lines) + "\n"
+
+
 def probe_frame_history(record: dict[str, Any]) -> str:
     """``experiments.probe_frame_history``'s results: per input, the head's R^2 on held-out episodes, its error where
     the margin is small, how much the frozen tokens move between observations next to their size, and the encoding
@@ -413,6 +433,12 @@ TABLES = (
         grid_closed_loop,
         "sb3-hjsafe report benchmarks/results/dubins_standardized_lookahead.json",
     ),
+    Table(
+        "docs/results/dubins.md",
+        "benchmarks/results/dubins_hjddpg.json",
+        grid_closed_loop,
+        "sb3-hjsafe report benchmarks/results/dubins_hjddpg.json",
+    ),
     Table("docs/results/dubins.md", "benchmarks/results/dubins_seeds_advantage_polyak.json", dubins_seeds),
     Table("docs/results/highway.md", "benchmarks/results/highway_follow_advantage.json", highway_follow),
     Table(
@@ -449,6 +475,7 @@ TABLES = (
         "docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized_12000.json", probe_pretrained
     ),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead.json", probe_lookahead),
+    Table("docs/notes/hjddpg_dubins.md", "benchmarks/results/probe_actor.json", probe_actor),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead_long.json", probe_lookahead),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_frame_history.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
