@@ -47,10 +47,10 @@ PROBES: dict[str, tuple[str, dict[str, float]]] = {
 }
 
 
-def true_q(env: DubinsCarEnv, truth: DubinsBRS, states: np.ndarray) -> np.ndarray:
-    """The discounted reach-avoid Q of every turn, ``(B, 3)``."""
+def true_q(env: DubinsCarEnv, truth: DubinsBRS, states: np.ndarray, turns: np.ndarray = DISCRETE_TURNS) -> np.ndarray:
+    """The discounted reach-avoid Q of each turn command (the three discrete ones by default), ``(B, len(turns))``."""
     margin = env.margin(states[:, 0], states[:, 1])
-    successors = [truth.value_at(env.dynamics(states, turn)) for turn in DISCRETE_TURNS]
+    successors = [truth.value_at(env.dynamics(states, turn)) for turn in turns]
     return np.stack([(1 - GAMMA) * margin + GAMMA * np.minimum(margin, v) for v in successors], axis=1)
 
 

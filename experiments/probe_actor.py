@@ -22,9 +22,9 @@ import numpy as np
 import torch as th
 
 from benchmarks.common import save
-from experiments.probe_action_gap import GAMMA, gap_metrics, random_states
+from experiments.probe_action_gap import GAMMA, gap_metrics, random_states, true_q
 from sb3_hjsafe.envs import DubinsCarEnv
-from sb3_hjsafe.eval.brs import DubinsBRS, solve_dubins_brs
+from sb3_hjsafe.eval.brs import solve_dubins_brs
 
 #: the turns the critic's own best is sought among
 TURNS = np.linspace(-1.0, 1.0, 21)
@@ -38,13 +38,6 @@ def states_near_hazards(env: DubinsCarEnv, n: int, rng: np.random.Generator) -> 
         margin = env.margin(states[:, 0], states[:, 1])
         kept.append(states[(margin > 0) & (margin < 0.8)])
     return np.concatenate(kept)[:n]
-
-
-def true_q(env: DubinsCarEnv, truth: DubinsBRS, states: np.ndarray, turns: np.ndarray) -> np.ndarray:
-    """The discounted reach-avoid Q of each turn command, ``(B, len(turns))``."""
-    margin = env.margin(states[:, 0], states[:, 1])
-    successors = [truth.value_at(env.dynamics(states, u)) for u in turns]
-    return np.stack([(1 - GAMMA) * margin + GAMMA * np.minimum(margin, v) for v in successors], axis=1)
 
 
 def probe(model_path: str, n: int = 1000, seed: int = 0) -> dict[str, float]:
