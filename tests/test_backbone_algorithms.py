@@ -294,6 +294,22 @@ def test_hjddpg_advantage_learning_trains_on_the_target_minus_alpha_times_the_ta
     assert th.allclose(seen[0], plain - 0.75 * gaps, atol=1e-6)
 
 
+def test_hjddpg_target_values_of_several_actions_encode_the_observations_once():
+    model = make(HJDDPG, "sb3_hjsafe/DubinsCarContinuous-v0", finetune=True)
+    model.learn(64)
+    data = model.replay_buffer.sample(16)
+    extractor = model.critic_target.features_extractor
+    calls = []
+    forward = extractor.forward
+    extractor.forward = lambda observations: calls.append(1) or forward(observations)
+    with th.no_grad():
+        mu = model.actor_target(data.observations)
+        best, taken = model._target_values(data.observations, mu, data.actions)
+        assert len(calls) == 1
+        assert th.allclose(best, model.critic_target(data.observations, mu)[0], atol=1e-6)
+        assert th.allclose(taken, model.critic_target(data.observations, data.actions)[0], atol=1e-6)
+
+
 def test_hjddpg_advantage_learning_is_saved_and_refused_out_of_range(tmp_path):
     model = make(HJDDPG, "sb3_hjsafe/DubinsCarContinuous-v0", advantage_learning=0.9)
     model.save(tmp_path / "model")

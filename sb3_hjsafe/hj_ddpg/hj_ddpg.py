@@ -150,12 +150,8 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
                 next_values = self._target_value(data.next_observations, next_actions)
                 target = self.hj_target(data, next_values)
                 if self.advantage_learning:
-                    target = subtract_gap(
-                        target,
-                        self._target_value(data.observations, self.actor_target(data.observations)),
-                        self._target_value(data.observations, data.actions),
-                        self.advantage_learning,
-                    )
+                    best, taken = self._target_values(data.observations, self.actor_target(data.observations), data.actions)
+                    target = subtract_gap(target, best, taken, self.advantage_learning)
 
             current = self.critic(data.observations, data.actions)
             critic_loss = sum(F.mse_loss(q, target) for q in current)
@@ -186,7 +182,19 @@ class HJDDPG(HJMixin, BackboneMixin, DDPG):
 
     def _target_value(self, observations: Any, actions: th.Tensor) -> th.Tensor:
         """The target critics' value of ``actions`` (the minimum over critics, as for the next values), ``(B, 1)``."""
-        return th.cat(self.critic_target(observations, actions), dim=1).min(dim=1, keepdim=True).values
+        (value,) = self._target_values(observations, actions)
+        return value
+
+    def _target_values(self, observations: Any, *actions: th.Tensor) -> list[th.Tensor]:
+        """:meth:`_target_value` of several batches of actions on the same observations, encoded once."""
+        critic = self.critic_target
+        features = critic.extract_features(observations, critic.features_extractor)
+        return [
+            th.cat([q_net(th.cat([features, batch], dim=1)) for q_net in critic.q_networks], dim=1)
+            .min(dim=1, keepdim=True)
+            .values
+            for batch in actions
+        ]
 
     # ------------------------------------------------------------------ the safety-critic interface (latents in)
     def latent_q_value(self, latents: Any, actions: np.ndarray) -> np.ndarray:
