@@ -50,6 +50,8 @@ class Variant:
     trained_blocks: int = 0  # 0: frozen
     # standardize_tokens: the tokens (with trained blocks: the pre-trained top's) centred per value, one spread
     standardized: bool = False
+    # the side of the frames the env draws (the env's image_size); the backbone resizes them to image_size
+    render_size: int = 64
 
     def build(self) -> Backbone:
         return make_backbone(self.backbone, size=self.size, image_size=self.image_size, weights=self.weights)
@@ -70,6 +72,13 @@ VARIANTS = {
     "efficientnet_lite0@64/standardized": Variant("efficientnet_lite0", "lite0", 64, EFFICIENTNET, standardized=True),
     "dinov2_patch@56/standardized": Variant("dinov2_patch", "S", 56, DINO, standardized=True),
     "efficientnet_lite0@64/last1/standardized": Variant("efficientnet_lite0", "lite0", 64, EFFICIENTNET, 1, standardized=True),
+    # the image size with the detail to match: frames drawn at the backbone's input size, against the 64 px frames
+    # resized to it
+    "efficientnet_lite0@128/standardized": Variant("efficientnet_lite0", "lite0", 128, EFFICIENTNET, standardized=True),
+    "efficientnet_lite0@128/render128/standardized": Variant(
+        "efficientnet_lite0", "lite0", 128, EFFICIENTNET, standardized=True, render_size=128
+    ),
+    "dinov2_cls@112/render112/standardized": Variant("dinov2_cls", "S", 112, DINO, standardized=True, render_size=112),
 }
 
 
@@ -102,6 +111,12 @@ def stored_outputs(backbone: Backbone, frames: np.ndarray, trained_blocks: int, 
             out = backbone.forward_trunk(images, trained_blocks) if trained_blocks else backbone(images)
             outputs.append(out.float())
     return th.cat(outputs)
+
+
+def rendered(states: np.ndarray, image_size: int) -> np.ndarray:
+    """The env's frames of ``states`` ``(n, 3)`` drawn at ``image_size`` pixels, ``(n, size, size, 3)``."""
+    env = DubinsCarEnv(image_size=image_size)
+    return np.stack([env.render_state(*state) for state in states])
 
 
 def probe(
@@ -174,12 +189,15 @@ def main(
     truth = solve_dubins_brs(env, gamma=GAMMA)
     states = {"train": random_states(env, n_train, np.random.default_rng(seed + 1))}
     states["test"] = random_states(env, 2000, np.random.default_rng(seed))  # probe_action_gap's test states
-    frames = {split: np.stack([env.render_state(*s) for s in value]) for split, value in states.items()}
+    frames_by_size: dict[int, dict[str, np.ndarray]] = {}
     targets = {split: targets_of(true_q(env, truth, value), target) for split, value in states.items()}
     margin = env.margin(states["test"][:, 0], states["test"][:, 1])
     rows = {}
     for name in names:
-        rows[name] = probe(VARIANTS[name], frames, targets, margin, steps, seed)
+        size = VARIANTS[name].render_size
+        if size not in frames_by_size:
+            frames_by_size[size] = {split: rendered(value, size) for split, value in states.items()}
+        rows[name] = probe(VARIANTS[name], frames_by_size[size], targets, margin, steps, seed)
         print(f"{name}: " + ", ".join(f"{key} {value:.3g}" for key, value in rows[name].items()), flush=True)
     protocol = {
         "gamma": GAMMA,
