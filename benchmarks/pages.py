@@ -305,17 +305,19 @@ def _number(value: float | None, digits: int) -> str:
 
 def probe_pretrained(record: dict[str, Any]) -> str:
     """``experiments.probe_pretrained``'s results: per variant, the critic head's value error and, near the hazards,
-    how often the sign of the left-right gap and the best turn are right; the cost of a gradient step, side by side
-    in the run."""
+    how often the sign of the left-right gap and the best turn are right; the cost of a gradient step and of encoding
+    a frame, side by side in the run."""
     lines = [
-        "| variant | V RMSE | gap sign | best turn | gap corr. | predicted / true gap near hazards | gradient step (ms) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| variant | V RMSE | gap sign | best turn | gap corr. | predicted / true gap near hazards | gradient step (ms) "
+        "| frame encoded (ms) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, row in record["results"].items():
         ratio = row["mean_abs_predicted_gap_near_hazards"] / row["mean_abs_true_gap_near_hazards"]
         lines.append(
             f"| {name} | {row['v_rmse']:.3f} | {row['gap_sign_agreement']:.2f} | {row['argmax_is_best_turn']:.2f} | "
-            f"{row['gap_correlation']:.2f} | {ratio:.2f} | {row['ms_per_gradient_step']:.1f} |"
+            f"{row['gap_correlation']:.2f} | {ratio:.2f} | {row['ms_per_gradient_step']:.1f} | "
+            f"{row['ms_encoding_per_frame']:.1f} |"
         )
     lines.append(
         f"\nTarget: {record['target']} (alpha {record['alpha']}), {record['steps']:,} steps of batch "
@@ -475,6 +477,7 @@ TABLES = (
         "docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized_12000.json", probe_pretrained
     ),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead.json", probe_lookahead),
+    Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_render_size.json", probe_pretrained),
     Table("docs/notes/hjddpg_dubins.md", "benchmarks/results/probe_actor.json", probe_actor),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead_long.json", probe_lookahead),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_frame_history.json", probe_frame_history),

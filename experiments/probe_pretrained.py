@@ -78,6 +78,12 @@ VARIANTS = {
     "efficientnet_lite0@128/render128/standardized": Variant(
         "efficientnet_lite0", "lite0", 128, EFFICIENTNET, standardized=True, render_size=128
     ),
+    "efficientnet_lite0@160/render160/standardized": Variant(
+        "efficientnet_lite0", "lite0", 160, EFFICIENTNET, standardized=True, render_size=160
+    ),
+    "efficientnet_lite0@224/render224/standardized": Variant(
+        "efficientnet_lite0", "lite0", 224, EFFICIENTNET, standardized=True, render_size=224
+    ),
     "dinov2_cls@112/render112/standardized": Variant("dinov2_cls", "S", 112, DINO, standardized=True, render_size=112),
 }
 
