@@ -441,6 +441,12 @@ TABLES = (
         grid_closed_loop,
         "sb3-hjsafe report benchmarks/results/dubins_hjddpg.json",
     ),
+    Table(
+        "docs/results/dubins.md",
+        "benchmarks/results/dubins_hjddpg_advantage.json",
+        grid_closed_loop,
+        "sb3-hjsafe report benchmarks/results/dubins_hjddpg_advantage.json",
+    ),
     Table("docs/results/dubins.md", "benchmarks/results/dubins_seeds_advantage_polyak.json", dubins_seeds),
     Table("docs/results/highway.md", "benchmarks/results/highway_follow_advantage.json", highway_follow),
     Table(
@@ -478,6 +484,9 @@ TABLES = (
     ),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead.json", probe_lookahead),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_render_size.json", probe_pretrained),
+    Table(
+        "docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_render_size_larger.json", probe_pretrained
+    ),
     Table("docs/notes/hjddpg_dubins.md", "benchmarks/results/probe_actor.json", probe_actor),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead_long.json", probe_lookahead),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_frame_history.json", probe_frame_history),
