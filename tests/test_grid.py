@@ -15,7 +15,7 @@ import yaml
 
 from sb3_hjsafe.cli import main
 from sb3_hjsafe.grid import GridError, GridStepError, load_grid, parse_grid, plan_grid, run_grid
-from sb3_hjsafe.grid.report import closed_loop_markdown, closed_loop_rows, saliency_report
+from sb3_hjsafe.grid.report import closed_loop_markdown, closed_loop_rows, merge_results, saliency_report
 from sb3_hjsafe.grid.run import done_file, log_file
 
 TINY_GRID = {
@@ -440,6 +440,42 @@ def test_report_of_a_grid_folder(finished_grid, tmp_path, capsys):
         brs = json.loads((out / "cells" / f"scratch_cnn-finetuned-seed{seed}" / "brs.json").read_text())
         assert brs["gamma"] == 0.95 and 0 <= brs["discounted"]["iou"] <= 1 and 0 <= brs["undiscounted"]["iou"] <= 1
     assert "![saliency](saliency.png)" in (report / "README.md").read_text()
+
+
+def test_results_files_of_one_grid_merge(finished_grid, tmp_path, capsys):
+    """Cells run in two grid folders (two machines, two sessions) make one table, each keeping its machine."""
+    _, out = finished_grid
+    assert main(["report", str(out), "--output", str(tmp_path / "report")]) == 0
+    whole = json.loads((tmp_path / "report" / "results.json").read_text())
+    first, second = tmp_path / "first.json", tmp_path / "second.json"
+    first.write_text(json.dumps({**whole, "cells": whole["cells"][:1]}))
+    other_machine = {**whole["machine"], "cpu": "another CPU"}
+    second.write_text(json.dumps({**whole, "machine": other_machine, "cells": whole["cells"][1:]}))
+    merged_file = tmp_path / "merged.json"
+    capsys.readouterr()
+    assert main(["report", str(first), str(second), "--output", str(merged_file)]) == 0
+    merged_table = capsys.readouterr().out
+    merged = json.loads(merged_file.read_text())
+    assert merged["cells"] == whole["cells"] and merged["grid"] == whole["grid"]
+    assert merged["parts"] == [
+        {"machine": whole["machine"], "versions": whole["versions"], "cells": ["scratch_cnn-finetuned-seed0"]},
+        {"machine": other_machine, "versions": whole["versions"], "cells": ["scratch_cnn-finetuned-seed1"]},
+    ]
+    assert main(["report", str(tmp_path / "report" / "results.json")]) == 0
+    assert capsys.readouterr().out == merged_table  # the two seeds' row, as from the one folder
+    # a merged file merges again, its parts kept
+    assert merge_results([merged_file])["parts"] == merged["parts"]
+    # bad input: a cell in two files, another grid's file, no results file, files mixed with folders
+    assert main(["report", str(first), str(tmp_path / "report" / "results.json")]) == 2
+    assert "cell 'scratch_cnn-finetuned-seed0' is in both" in capsys.readouterr().err
+    (tmp_path / "other_grid.json").write_text(json.dumps({**whole, "grid": {**whole["grid"], "seeds": [5]}, "cells": []}))
+    assert main(["report", str(first), str(tmp_path / "other_grid.json")]) == 2
+    assert "results file of another grid" in capsys.readouterr().err
+    (tmp_path / "cells_only.json").write_text(json.dumps({"cells": []}))
+    assert main(["report", str(first), str(tmp_path / "cells_only.json")]) == 2
+    assert "is not a grid's results file" in capsys.readouterr().err
+    assert main(["report", str(first), str(out / "cells" / "scratch_cnn-finetuned-seed0")]) == 2
+    assert "not both" in capsys.readouterr().err
 
 
 def test_closed_loop_rows_over_seeds(tmp_path):

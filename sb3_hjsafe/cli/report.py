@@ -18,12 +18,14 @@ def add_parsers(commands: Any) -> None:
     rep.add_argument(
         "runs",
         nargs="+",
-        help="a grid folder (sb3-hjsafe grid), a grid's results.json, or training folders holding evaluation.json",
+        help="a grid folder (sb3-hjsafe grid), one or more results.json files of one grid (merged), or training "
+        "folders holding evaluation.json",
     )
     rep.add_argument(
         "--output",
         default=None,
-        help="grid: the report folder (default: <grid>/report); runs: a markdown file (default: print)",
+        help="grid: the report folder (default: <grid>/report); results files: the merged results file (*.json) or "
+        "a markdown file; runs: a markdown file (default: print)",
     )
     pr = commands.add_parser(
         "probe-report", help="the paper's correlation table and accuracy figure of several failure-classifier runs"
@@ -45,13 +47,18 @@ def _report(args: argparse.Namespace) -> int:
 
         grid_report(args.runs[0], args.output)
         return 0
-    if len(args.runs) == 1 and args.runs[0].endswith(".json"):  # a grid's results file (report's results.json)
-        from sb3_hjsafe.grid.report import closed_loop_markdown, closed_loop_rows
+    if all(run.endswith(".json") for run in args.runs):  # results files of one grid (report's results.json)
+        from sb3_hjsafe.common.utils import write_json_atomic
+        from sb3_hjsafe.grid.report import closed_loop_markdown, closed_loop_rows, merge_results
 
-        cells = json.loads(Path(args.runs[0]).read_text()).get("cells")
-        if not isinstance(cells, list):
-            raise ValueError(f"{args.runs[0]} is not a grid's results file (no 'cells' list; written by report <grid>)")
-        table = closed_loop_markdown(closed_loop_rows(cells))
+        results = merge_results(args.runs)
+        table = closed_loop_markdown(closed_loop_rows(results["cells"]))
+        if args.output and args.output.endswith(".json"):  # the merged results file
+            write_json_atomic(args.output, results)
+            print(table)
+            return 0
+    elif any(run.endswith(".json") for run in args.runs):
+        raise ValueError(f"give results files or training folders, not both: {args.runs}")
     else:
         table = closed_loop_table(args.runs)
     if args.output:

@@ -11,7 +11,8 @@
 * ``world_model_<backbone>.png``: the world models' decoded rollouts (written by ``train-wm``).
 * ``models.md``: parameters, saved size and the evaluation's decision time of each first-seed critic.
 * ``results.json``: the grid and every trained cell's results in one file (:func:`grid_results`), from which
-  ``sb3-hjsafe report results.json`` prints the closed-loop table again, models and folders aside.
+  ``sb3-hjsafe report results.json`` prints the closed-loop table again, models and folders aside; several results
+  files of one grid (cells run in other grid folders, on other machines) merge into one (:func:`merge_results`).
 
 The report's ``README.md`` links them all.
 """
@@ -109,6 +110,38 @@ def grid_results(folder: str | Path) -> dict[str, Any]:
         "versions": package_versions(),
         "cells": [cell_record(cell) for cell in grid_cells(folder)],
     }
+
+
+def merge_results(files: list[str | Path]) -> dict[str, Any]:
+    """Several results files of one grid (:func:`grid_results`, each from its own grid folder: cells trained on other
+    machines or at other times) as one: the grid, every file's cells, and each file's machine and package versions
+    beside the names of the cells it holds (``parts``), so that each cell's timings keep the CPU they ran on.
+
+    :raises ValueError: a file that is no results file, files of different grids, or a cell in two files.
+    """
+    records = []
+    for file in files:
+        record = json.loads(Path(file).read_text())
+        if not isinstance(record, dict) or not isinstance(record.get("cells"), list) or "grid" not in record:
+            raise ValueError(f"{file} is not a grid's results file (no 'grid' and 'cells'; written by report <grid>)")
+        records.append((str(file), record))
+    first_file, first = records[0]
+    cells: list[dict[str, Any]] = []
+    owner: dict[str, str] = {}
+    for file, record in records:
+        if record["grid"] != first["grid"]:
+            raise ValueError(f"{file} is the results file of another grid than {first_file}: only one grid's files merge")
+        for cell in record["cells"]:
+            if cell["cell"] in owner:
+                raise ValueError(f"cell {cell['cell']!r} is in both {owner[cell['cell']]} and {file}: keep one of them")
+            owner[cell["cell"]] = file
+            cells.append(cell)
+    parts = []
+    for _, record in records:
+        for part in record.get("parts") or [{k: record.get(k) for k in ("machine", "versions")}]:
+            names = part.get("cells") or [cell["cell"] for cell in record["cells"]]
+            parts.append({"machine": part["machine"], "versions": part["versions"], "cells": names})
+    return {"grid": first["grid"], "machine": first["machine"], "versions": first["versions"], "cells": cells, "parts": parts}
 
 
 def closed_loop_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
