@@ -66,15 +66,17 @@ def probe(
 ) -> dict[str, Any]:
     """Every score's metrics on ``n`` histories near the hazards, and the turn's effect on the predicted tokens.
 
-    :param env: the Dubins car the critic was trained on (its frames); the default one when ``None``.
+    :param env: the Dubins car the critic was trained on (its frames); when ``None``, the default one with the
+        observation options (the image size) the critic's run trained it with.
     """
     from sb3_hjsafe.hj.algorithms import load_safety_model
     from sb3_hjsafe.world_model import LatentWorldModel
+    from sb3_hjsafe.zoo.run import trained_observation_options
 
     critic = load_safety_model(critic_path, device="cpu")
     world_model = LatentWorldModel.load(world_model_path, backbone=critic.backbone_spec)
     encoder = critic.latent_encoder
-    env = env or DubinsCarEnv()
+    env = env or DubinsCarEnv(**trained_observation_options(critic_path, "sb3_hjsafe/DubinsCar-v0"))
     truth = solve_dubins_brs(env, gamma=GAMMA)
     histories, past_turns = states_near_hazards(env, n, np.random.default_rng(seed))
     now = histories[:, 2]

@@ -234,3 +234,17 @@ def test_probe_actor_runs_on_a_saved_hjddpg_critic(tmp_path):
     for key in ("critic_gap_sign_agreement", "critic_argmax_is_best_turn", "actor_turns_the_true_way"):
         assert 0.0 <= row[key] <= 1.0
     assert 0.0 <= row["actor_mean_abs_action"] <= 1.0 and np.isfinite(row["actor_q_below_best_of_21"])
+
+
+def test_probe_pretrained_draws_the_frames_at_the_variants_size():
+    """Frames drawn at 128 px are the same scene as the 64 px ones, with more detail: averaged over 2 x 2 pixels they
+    match the 64 px frames but at the edges of the discs, where each is anti-aliased at its own resolution."""
+    from experiments.probe_pretrained import VARIANTS, rendered
+
+    assert VARIANTS["efficientnet_lite0@128/render128/standardized"].render_size == 128
+    assert VARIANTS["efficientnet_lite0@128/standardized"].render_size == 64  # the 64 px frames, resized by the backbone
+    states = np.array([[0.5, -0.3, 1.0], [-1.0, 2.0, -2.5]])
+    small, large = rendered(states, 64).astype(float), rendered(states, 128).astype(float)
+    assert small.shape == (2, 64, 64, 3) and large.shape == (2, 128, 128, 3)
+    pooled = large.reshape(2, 64, 2, 64, 2, 3).mean(axis=(2, 4))
+    assert np.abs(pooled - small).mean() < 0.5 and not np.array_equal(rendered(states[::-1], 128), large)
