@@ -437,6 +437,12 @@ TABLES = (
     ),
     Table(
         "docs/results/dubins.md",
+        "benchmarks/results/dubins_standardized_render160.json",
+        grid_closed_loop,
+        "sb3-hjsafe report benchmarks/results/dubins_standardized_render160.json",
+    ),
+    Table(
+        "docs/results/dubins.md",
         "benchmarks/results/dubins_hjddpg.json",
         grid_closed_loop,
         "sb3-hjsafe report benchmarks/results/dubins_hjddpg.json",
@@ -489,6 +495,7 @@ TABLES = (
     ),
     Table("docs/notes/hjddpg_dubins.md", "benchmarks/results/probe_actor.json", probe_actor),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead_long.json", probe_lookahead),
+    Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead_160.json", probe_lookahead),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_frame_history.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_proprio_scaling.json", probe_frame_history),
