@@ -130,6 +130,7 @@ def probe(
 ) -> dict[str, float]:
     th.manual_seed(seed)
     backbone = variant.build().eval()
+    stored_outputs(backbone, frames["train"][:8], variant.trained_blocks)  # warm-up: one-time costs stay off the timing
     started = time.perf_counter()
     train_inputs = stored_outputs(backbone, frames["train"], variant.trained_blocks)
     encode_ms = 1000 * (time.perf_counter() - started) / len(frames["train"])

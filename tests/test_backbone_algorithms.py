@@ -306,8 +306,9 @@ def test_hjddpg_target_values_of_several_actions_encode_the_observations_once():
         mu = model.actor_target(data.observations)
         best, taken = model._target_values(data.observations, mu, data.actions)
         assert len(calls) == 1
-        assert th.allclose(best, model.critic_target(data.observations, mu)[0], atol=1e-6)
-        assert th.allclose(taken, model.critic_target(data.observations, data.actions)[0], atol=1e-6)
+        for values, actions in ((best, mu), (taken, data.actions)):  # the minimum over the target critics
+            expected = th.cat(model.critic_target(data.observations, actions), dim=1).min(dim=1, keepdim=True).values
+            assert th.allclose(values, expected, atol=1e-6)
 
 
 def test_hjddpg_advantage_learning_is_saved_and_refused_out_of_range(tmp_path):
