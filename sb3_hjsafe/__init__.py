@@ -12,7 +12,7 @@ from sb3_hjsafe.hj.reach_avoid import GammaSchedule, reach_avoid_target
 from sb3_hjsafe.hj_ddpg import HJDDPG
 from sb3_hjsafe.hj_dqn import HJDQN
 from sb3_hjsafe.shield import SafetyFilter, ShieldedPolicy
-from sb3_hjsafe.wrappers import SafeActionMask, SafetyShieldVecEnv, SafetyShieldWrapper
+from sb3_hjsafe.wrappers import CounterfactualActions, SafeActionMask, SafetyShieldVecEnv, SafetyShieldWrapper
 
 register_envs()
 
@@ -21,6 +21,7 @@ __version__ = (Path(__file__).parent / "version.txt").read_text().strip()
 __all__ = [
     "HJDDPG",
     "HJDQN",
+    "CounterfactualActions",
     "DubinsCarEnv",
     "DubinsPID",
     "GammaSchedule",

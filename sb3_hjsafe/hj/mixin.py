@@ -32,6 +32,7 @@ from sb3_hjsafe.common.utils import atomic_path
 from sb3_hjsafe.hj.augmentation import Samples, image_keys, shift_samples
 from sb3_hjsafe.hj.buffers import MarginDictReplayBuffer, MarginReplayBuffer, MarginReplayBufferSamples, MarginStorage
 from sb3_hjsafe.hj.compact_buffers import CompactMarginDictReplayBuffer, CompactMarginReplayBuffer, CompactStorage
+from sb3_hjsafe.hj.counterfactual import check_counterfactual_env, counterfactual_batches, stored_observations
 from sb3_hjsafe.hj.margins import (
     CallableMargin,
     MarginFn,
@@ -78,7 +79,11 @@ class HJMixin:
         ignore_done: bool,
         margin_scale: float,
         random_shift: int = 0,
+        counterfactual_actions: bool = False,
     ) -> None:
+        if not isinstance(counterfactual_actions, bool):
+            raise ValueError(f"counterfactual_actions must be True or False, got {counterfactual_actions!r}")
+        self.counterfactual_actions = counterfactual_actions
         if not (isinstance(margin_scale, int | float) and math.isfinite(margin_scale) and margin_scale > 0):
             raise ValueError(f"margin_scale must be a positive finite number, got {margin_scale!r}")
         if isinstance(random_shift, bool) or not isinstance(random_shift, int) or random_shift < 0:
@@ -274,7 +279,28 @@ class HJMixin:
             raw_obs = self._last_obs if self._vec_normalize_env is None else self._last_original_obs
             margins = self.margin_source.reset_margins(raw_obs, self.env.unwrapped.reset_infos)
             self._current_margins = self._checked(margins, allow_nan=True)
+        if getattr(self, "counterfactual_actions", False):  # models saved before the option have none
+            self._check_counterfactual_setup()
         return result
+
+    def _check_counterfactual_setup(self) -> None:
+        assert self.env is not None and self.replay_buffer is not None
+        if not isinstance(self.env.action_space, spaces.Discrete):
+            raise ValueError(
+                f"counterfactual_actions=True stores the outcome of every other action, which needs a Discrete action "
+                f"space; got {self.env.action_space}"
+            )
+        if getattr(self.replay_buffer, "optimize_memory_usage", False):
+            raise ValueError(
+                "counterfactual_actions=True cannot use optimize_memory_usage=True: that buffer reads each next "
+                "observation from the following row, which holds another action's transition"
+            )
+        latent_encoder = getattr(self, "latent_encoder", None)
+
+        def is_latent_env(layer: Any) -> bool:
+            return latent_encoder is not None and getattr(layer, "encoder", None) is latent_encoder
+
+        check_counterfactual_env(self.env, is_latent_env)
 
     def _store_transition(
         self,
@@ -298,6 +324,9 @@ class HJMixin:
         )
         next_margins = self._checked(self.margin_source.step_margins(next_obs, original_reward, infos))
         margins = np.where(np.isnan(self._current_margins), next_margins, self._current_margins)
+        if getattr(self, "counterfactual_actions", False):
+            # before the real transition: the compact buffers chain it to the next step's first transition
+            self._store_counterfactuals(replay_buffer, buffer_action, margins, infos)
         replay_buffer.stage_margins(margins, next_margins)
         super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[misc]
         # The agent is now in the returned states, or in the first states of new episodes where one ended.
@@ -306,6 +335,19 @@ class HJMixin:
             reset = self._checked(self.margin_source.reset_margins(raw_obs, self.env.unwrapped.reset_infos), allow_nan=True)
             current[dones] = reset[dones]
         self._current_margins = current
+
+    def _store_counterfactuals(
+        self, replay_buffer: ReplayBuffer, taken: np.ndarray, margins: np.ndarray, infos: list[dict[str, Any]]
+    ) -> None:
+        """Store the outcome of each action not taken (``info["counterfactuals"]``) as a transition from ``s``."""
+        assert isinstance(replay_buffer, MarginStorage) and self.env is not None
+        encoder = getattr(self, "latent_encoder", None) if self._caches_latents() else None
+        ends = np.ones(self.env.num_envs, dtype=bool)  # each next observation is kept apart from the chain of steps
+        for batch in counterfactual_batches(infos, taken):
+            next_obs = stored_observations(self.env, batch.observations, None if encoder is None else encoder.encode_batch)
+            next_margins = self._checked(self.margin_source.step_margins(next_obs, batch.rewards, batch.infos))
+            replay_buffer.stage_margins(margins, next_margins)
+            replay_buffer.add(self._last_obs, next_obs, batch.actions, batch.rewards, ends, batch.end_infos())  # type: ignore[arg-type]
 
     def _checked(self, margins: np.ndarray, allow_nan: bool = False) -> np.ndarray:
         check_finite_margins(margins, self.margin_source, allow_nan=allow_nan)

@@ -84,6 +84,12 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
     :param compile_backbone: compile a fine-tuned backbone with ``torch.compile(dynamic=False)`` before the first
         gradient step (each batch shape compiles once; needs a C++ compiler on the CPU). A saved model keeps the
         option and loads eager: it compiles again only when it trains.
+    :param counterfactual_actions: store, beside each real transition, the outcome of every other action from the
+        same state, which the env reports in ``info["counterfactuals"]`` (wrap it in
+        :class:`~sb3_hjsafe.wrappers.counterfactual.CounterfactualActions`, which steps copies of the simulator):
+        every visited state is then trained with every action, each with its own next frame. Each environment step
+        fills ``n_actions`` rows of the replay buffer (size ``buffer_size`` accordingly); the gradient steps per
+        environment step are unchanged.
     :param kwargs: the keyword arguments of :class:`~stable_baselines3.DQN`.
     """
 
@@ -107,10 +113,11 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         compile_backbone: bool = False,
         adapter_rank: int | None = None,
         advantage_learning: float = 0.0,
+        counterfactual_actions: bool = False,
         **kwargs: Any,
     ) -> None:
         self.advantage_learning = check_advantage_learning(advantage_learning)
-        self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale, random_shift)
+        self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale, random_shift, counterfactual_actions)
         self._init_backbone(
             backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype, finetune_blocks, compile_backbone, adapter_rank
         )
