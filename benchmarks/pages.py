@@ -353,6 +353,25 @@ def probe_lookahead(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def action_gap_critics(record: dict[str, Any]) -> str:
+    """``experiments.probe_action_gap --critics``'s results: per trained HJDQN critic, how often near the hazards its
+    left-right gap has the true sign and its argmax is the best turn."""
+    lines = [
+        "| critic | gap sign | best turn | gap corr. | predicted / true gap near hazards | states with a clear gap |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for path, row in record["critics"].items():
+        ratio = row["mean_abs_predicted_gap_near_hazards"] / row["mean_abs_true_gap_near_hazards"]
+        lines.append(
+            f"| {Path(path).parent.name} | {row['gap_sign_agreement']:.2f} | {row['argmax_is_best_turn']:.2f} | "
+            f"{row['gap_correlation']:.2f} | {ratio:.2f} | {row['of_them_with_a_clear_gap']} |"
+        )
+    lines.append(
+        f"\n2,000 random states (the probe's test draws), gamma {record['gamma']}; {record['machine']['cpu']}, one thread."
+    )
+    return "\n".join(lines) + "\n"
+
+
 def probe_actor(record: dict[str, Any]) -> str:
     """``experiments.probe_actor``'s results: per HJDDPG critic, its ranking of the turns near the hazards and how
     well its actor finds its best turn."""
@@ -497,6 +516,9 @@ TABLES = (
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead_long.json", probe_lookahead),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_lookahead_160.json", probe_lookahead),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_frame_history.json", probe_frame_history),
+    Table(
+        "docs/notes/pretrained_backbones.md", "benchmarks/results/action_gap_critics_counterfactual.json", action_gap_critics
+    ),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_proprio_scaling.json", probe_frame_history),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training_dubins.json", safe_training),
