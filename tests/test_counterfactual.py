@@ -14,6 +14,7 @@ import sb3_hjsafe  # noqa: F401  (registers the envs)
 from sb3_hjsafe import HJDQN
 from sb3_hjsafe.hj.buffers import MarginReplayBuffer
 from sb3_hjsafe.hj.compact_buffers import CompactMarginReplayBuffer
+from sb3_hjsafe.hj.counterfactual import action_gap_loss
 from sb3_hjsafe.wrappers.counterfactual import CounterfactualActions
 
 
@@ -167,3 +168,43 @@ def test_the_option_is_saved_and_training_goes_on_after_loading(tmp_path):
     assert loaded.counterfactual_actions is True
     loaded.learn(20, reset_num_timesteps=False)  # a fresh buffer (not saved here): 10 steps of 2 envs, 2 rows each
     assert loaded.replay_buffer.pos == 20
+
+
+def test_the_gap_loss_compares_the_centred_values_of_each_state():
+    values = th.tensor([[1.0], [2.0], [3.0], [0.0], [0.0], [0.0]])
+    targets = th.tensor([[1.0], [1.0], [4.0], [5.0], [5.0], [5.0]])  # second state: same value shift for all actions
+    loss = action_gap_loss(values, targets, th.tensor([[0], [1], [2], [2], [0], [1]]), 3)
+    assert loss.item() == pytest.approx((0 + 1 + 1 + 0 + 0 + 0) / 6)  # centred: [-1, 0, 1] vs [-1, -1, 2]; [0]*3 vs [0]*3
+    with pytest.raises(ValueError, match="each action once"):
+        action_gap_loss(values, targets, th.tensor([[0], [0], [2], [2], [0], [1]]), 3)
+
+
+@pytest.mark.parametrize("buffer_class", [MarginReplayBuffer, CompactMarginReplayBuffer])
+def test_sampled_groups_are_one_state_with_every_action(buffer_class):
+    model = cart_model(buffer_class)
+    model.learn(64)
+    samples = model.replay_buffer.sample_groups(20, 2)
+    observations = samples.observations.numpy().reshape(20, 2, 4)
+    np.testing.assert_array_equal(observations[:, 0], observations[:, 1])
+    assert np.all(np.sort(samples.actions.numpy().reshape(20, 2), axis=1) == [0, 1])
+    with pytest.raises(ValueError, match="multiples of 3"):
+        model.replay_buffer.sample_groups(4, 3)
+
+
+def test_hjdqn_fits_the_gaps_with_its_own_loss():
+    model = cart_model(MarginReplayBuffer, action_gap_weight=5.0, train_freq=1, gradient_steps=1, batch_size=16)
+    model.learning_starts = 20
+    model.learn(100)
+    gap = model.logger.name_to_value.get("train/action_gap_loss")
+    assert model._n_updates > 0 and gap is not None and np.isfinite(gap)
+
+
+def test_the_gap_loss_needs_counterfactual_actions_and_whole_states():
+    with pytest.raises(ValueError, match="counterfactual_actions=True"):
+        HJDQN("MlpPolicy", "CartPole-v1", margin=cart_margin, action_gap_weight=1.0)
+    with pytest.raises(ValueError, match="action_gap_weight"):
+        HJDQN("MlpPolicy", "CartPole-v1", margin=cart_margin, action_gap_weight=-1.0)
+    env = make_vec_env("CartPole-v1", n_envs=1, seed=0, wrapper_class=CounterfactualActions)
+    model = HJDQN("MlpPolicy", env, margin=cart_margin, counterfactual_actions=True, action_gap_weight=1.0, buffer_size=1001)
+    with pytest.raises(ValueError, match="multiple of 2"):
+        model.learn(5)

@@ -54,6 +54,39 @@ class MarginStorage:
         self.next_margins = np.full((self.buffer_size, self.n_envs), np.nan, dtype=np.float32)
         self._staged: tuple[np.ndarray, np.ndarray] | None = None
 
+    def _draw_env_indices(self, n: int) -> np.ndarray:
+        """The environment column of each of ``n`` sampled rows: drawn as SB3 draws them, or those
+        :meth:`sample_groups` fixed."""
+        preset = getattr(self, "_preset_env_indices", None)  # a buffer pickled before sample_groups has none
+        return preset if preset is not None else np.random.randint(0, high=self.n_envs, size=(n,))
+
+    def sample_groups(self, n_groups: int, group_size: int, env: VecNormalize | None = None) -> MarginReplayBufferSamples:
+        """``n_groups`` groups of ``group_size`` consecutive rows of one environment each, group after group.
+
+        With counterfactual actions every environment step fills ``n_actions`` consecutive rows, one per action,
+        all from the same state (``HJDQN(counterfactual_actions=True)``): a group is then one state with every
+        action. Groups start at multiples of ``group_size``, so the buffer size must be one.
+
+        :param n_groups: how many groups.
+        :param group_size: rows in a group.
+        :param env: SB3's ``VecNormalize`` to normalise with, as in ``sample``.
+        :raises ValueError: if the buffer size or the rows stored are not a multiple of ``group_size``.
+        """
+        filled = self.buffer_size if self.full else self.pos
+        if self.buffer_size % group_size or filled % group_size or not filled:
+            raise ValueError(
+                f"sample_groups needs whole groups of {group_size} rows: the buffer holds {filled} of {self.buffer_size} "
+                f"rows (both must be positive multiples of {group_size}; with counterfactual actions, make buffer_size "
+                "a multiple of the number of actions)"
+            )
+        starts = np.random.randint(0, filled // group_size, size=n_groups) * group_size
+        batch_inds = (starts[:, None] + np.arange(group_size)).reshape(-1)
+        self._preset_env_indices = np.repeat(np.random.randint(0, high=self.n_envs, size=n_groups), group_size)
+        try:
+            return self._get_samples(batch_inds, env)  # type: ignore[attr-defined]  # SB3's buffer, next in the MRO
+        finally:
+            self._preset_env_indices = None
+
     def stage_margins(self, margins: np.ndarray, next_margins: np.ndarray) -> None:
         """Margins ``h(s)`` and ``h(s')`` (shape ``(n_envs,)``) of the transitions the next ``add`` stores.
 
@@ -181,7 +214,7 @@ class MarginReplayBuffer(MarginStorage, ReplayBuffer):
         self._init_margins()
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> MarginReplayBufferSamples:  # type: ignore[override]
-        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        env_indices = self._draw_env_indices(len(batch_inds))
         if self.optimize_memory_usage:
             next_obs = self.observations[(batch_inds + 1) % self.buffer_size, env_indices, :]
         else:
@@ -199,7 +232,7 @@ class MarginDictReplayBuffer(MarginStorage, DictReplayBuffer):
         self._init_margins()
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> MarginReplayBufferSamples:  # type: ignore[override]
-        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        env_indices = self._draw_env_indices(len(batch_inds))
 
         def pick(observations: dict[str, np.ndarray]) -> dict[str, th.Tensor]:
             normalized = self._normalize_obs({key: obs[batch_inds, env_indices, :] for key, obs in observations.items()}, env)

@@ -402,7 +402,7 @@ class CompactMarginReplayBuffer(CompactStorage, MarginReplayBuffer):
         self, batch_inds: np.ndarray, env: VecNormalize | None = None
     ) -> MarginReplayBufferSamples:
         # Drawn first, as SB3 does, so that a sample equals that of a MarginReplayBuffer for the same random state
-        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        env_indices = self._draw_env_indices(len(batch_inds))
         next_obs = self._next_fields(batch_inds, env_indices)[_ARRAY]
         observations = self.to_torch(self._normalize_obs(self.observations[batch_inds, env_indices], env))  # type: ignore[arg-type]
         next_observations = self.to_torch(self._normalize_obs(next_obs, env))  # type: ignore[arg-type]
@@ -462,7 +462,7 @@ class CompactMarginDictReplayBuffer(CompactStorage, MarginDictReplayBuffer):
         self, batch_inds: np.ndarray, env: VecNormalize | None = None
     ) -> MarginReplayBufferSamples:
         # Drawn first, as SB3 does, so that a sample equals that of a MarginDictReplayBuffer for the same random state
-        env_indices = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        env_indices = self._draw_env_indices(len(batch_inds))
 
         def to_tensors(observations: dict[str, np.ndarray]) -> TensorDict:
             normalized = self._normalize_obs(observations, env)

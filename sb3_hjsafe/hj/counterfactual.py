@@ -18,7 +18,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch as th
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, VecTransposeImage
+from torch.nn import functional as F
 
 #: the ``info`` key of the outcomes of the actions not taken
 COUNTERFACTUALS_KEY = "counterfactuals"
@@ -120,3 +122,45 @@ def stored_observations(env: VecEnv, observations: list[Any], encode: Callable[[
     if isinstance(transposer, VecTransposeImage):
         batch = transposer.transpose_observations(batch)
     return batch if encode is None else encode(batch)
+
+
+def action_gap_loss(values: th.Tensor, targets: th.Tensor, actions: th.Tensor, n_actions: int) -> th.Tensor:
+    """Mean squared error between each state's Q-values and its targets, both centred on their mean over the actions.
+
+    The rows come in groups of ``n_actions``, one state with every action once (the rows of one step with
+    counterfactual actions, :meth:`~sb3_hjsafe.hj.buffers.MarginStorage.sample_groups`). Centring removes what the
+    actions share (the state's value, and the critic's error in it), so the loss is on the differences between the
+    actions alone; it does not depend on the order of the rows within a group.
+
+    >>> action_gap_loss(th.tensor([[1.0], [2.0], [3.0]]), th.tensor([[1.0], [1.0], [4.0]]), th.tensor([[0], [1], [2]]), 3)
+    tensor(0.6667)
+
+    :param values: ``Q(s, a)`` of each row, shape ``(G * n_actions, 1)``.
+    :param targets: the target of each row, same shape.
+    :param actions: the action of each row, same shape.
+    :param n_actions: the rows of a group.
+    :raises ValueError: if a group does not hold every action once.
+    """
+    grouped_actions = actions.reshape(-1, n_actions).long()
+    if not th.equal(
+        grouped_actions.sort(dim=1).values, th.arange(n_actions, device=actions.device).expand_as(grouped_actions)
+    ):
+        raise ValueError(
+            f"action_gap_loss needs groups of {n_actions} rows holding each action once (one state with every action: "
+            "counterfactual_actions=True and sample_groups)"
+        )
+    q, y = values.reshape(-1, n_actions), targets.reshape(-1, n_actions)
+    return F.mse_loss(q - q.mean(dim=1, keepdim=True), y - y.mean(dim=1, keepdim=True))
+
+
+def check_action_gap_weight(weight: object, counterfactual_actions: object) -> float:
+    """``weight`` as a float, or a ``ValueError`` naming it: a number ``>= 0``, positive only with counterfactual
+    actions (the loss needs every action of a state)."""
+    if isinstance(weight, bool) or not isinstance(weight, int | float) or not (weight >= 0 and np.isfinite(weight)):
+        raise ValueError(f"action_gap_weight must be a finite number >= 0 (0: no gap loss), got {weight!r}")
+    if weight and counterfactual_actions is not True:
+        raise ValueError(
+            f"action_gap_weight={weight} fits the differences between the actions of one state, which needs every "
+            "action of it: pass counterfactual_actions=True (with the env wrapped in CounterfactualActions), or 0"
+        )
+    return float(weight)

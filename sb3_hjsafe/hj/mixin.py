@@ -290,6 +290,12 @@ class HJMixin:
                 f"counterfactual_actions=True stores the outcome of every other action, which needs a Discrete action "
                 f"space; got {self.env.action_space}"
             )
+        n_actions = int(self.env.action_space.n)
+        if getattr(self, "action_gap_weight", 0.0) and self.replay_buffer.buffer_size % n_actions:
+            raise ValueError(
+                f"action_gap_weight samples whole states, {n_actions} rows each: buffer_size "
+                f"({self.replay_buffer.buffer_size * self.env.num_envs}) must be a multiple of {n_actions} per env"
+            )
         if getattr(self.replay_buffer, "optimize_memory_usage", False):
             raise ValueError(
                 "counterfactual_actions=True cannot use optimize_memory_usage=True: that buffer reads each next "

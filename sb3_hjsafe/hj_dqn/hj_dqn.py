@@ -14,7 +14,8 @@ from torch.nn import functional as F
 
 from sb3_hjsafe.backbones.setup import BackboneMixin
 from sb3_hjsafe.common.utils import polyak_update_unshared
-from sb3_hjsafe.hj.buffers import MarginReplayBufferSamples
+from sb3_hjsafe.hj.buffers import MarginReplayBufferSamples, MarginStorage
+from sb3_hjsafe.hj.counterfactual import action_gap_loss, check_action_gap_weight
 from sb3_hjsafe.hj.margins import MarginFn, MarginSource
 from sb3_hjsafe.hj.mixin import HJMixin
 from sb3_hjsafe.hj.reach_avoid import GammaSchedule, advantage_learning_target, check_advantage_learning
@@ -90,6 +91,12 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         every visited state is then trained with every action, each with its own next frame. Each environment step
         fills ``n_actions`` rows of the replay buffer (size ``buffer_size`` accordingly); the gradient steps per
         environment step are unchanged.
+    :param action_gap_weight: with ``counterfactual_actions``, each gradient step samples whole states (every
+        action's row of one step, ``batch_size // n_actions`` of them) and adds, with this weight, the squared error
+        of the differences between a state's Q-values against the differences between their targets
+        (:func:`~sb3_hjsafe.hj.counterfactual.action_gap_loss`): the ranking of the actions is then fitted apart from
+        the error in the state's value. ``buffer_size`` must be a multiple of the number of actions. ``0``
+        (default): rows sampled one by one, the plain loss.
     :param kwargs: the keyword arguments of :class:`~stable_baselines3.DQN`.
     """
 
@@ -114,9 +121,11 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         adapter_rank: int | None = None,
         advantage_learning: float = 0.0,
         counterfactual_actions: bool = False,
+        action_gap_weight: float = 0.0,
         **kwargs: Any,
     ) -> None:
         self.advantage_learning = check_advantage_learning(advantage_learning)
+        self.action_gap_weight = check_action_gap_weight(action_gap_weight, counterfactual_actions)
         self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale, random_shift, counterfactual_actions)
         self._init_backbone(
             backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype, finetune_blocks, compile_backbone, adapter_rank
@@ -150,10 +159,15 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         self._update_learning_rate(self.policy.optimizer)
         self._update_gamma()
 
-        losses, unsafe_fractions = [], []
+        losses, gap_losses, unsafe_fractions = [], [], []
+        n_actions = int(self.action_space.n)  # type: ignore[attr-defined]  # DQN's space is Discrete
         for _ in range(gradient_steps):
             # The margin buffers return margins beside the transitions (see hj/buffers.py).
-            data = cast(MarginReplayBufferSamples, self.replay_buffer.sample(batch_size, env=self._vec_normalize_env))  # type: ignore[union-attr]
+            if self.action_gap_weight:  # whole states: every action's row of one step
+                buffer = cast(MarginStorage, self.replay_buffer)
+                data = buffer.sample_groups(max(batch_size // n_actions, 1), n_actions, env=self._vec_normalize_env)
+            else:
+                data = cast(MarginReplayBufferSamples, self.replay_buffer.sample(batch_size, env=self._vec_normalize_env))  # type: ignore[union-attr]
             data = self._augmented(data)
             with th.no_grad():
                 # Double DQN: the online network picks the next action, the target network values it.
@@ -166,6 +180,10 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
                 target = advantage_learning_target(target, target_q_values, data.actions, self.advantage_learning)
             current = th.gather(q_values, dim=1, index=data.actions.long())
             loss = F.smooth_l1_loss(current, target)
+            if self.action_gap_weight:
+                gap_loss = action_gap_loss(current, target, data.actions, n_actions)
+                gap_losses.append(gap_loss.item())
+                loss = loss + self.action_gap_weight * gap_loss
             losses.append(loss.item())
             unsafe_fractions.append(self._unsafe_fractions(data))
 
@@ -177,6 +195,8 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", np.mean(losses))
+        if gap_losses:
+            self.logger.record("train/action_gap_loss", np.mean(gap_losses))
         self._record_hj(losses, unsafe_fractions)
 
     def _next_q_values(self, next_observations: Any) -> tuple[th.Tensor, th.Tensor]:
