@@ -81,7 +81,9 @@ class MarginStorage:
             )
         starts = np.random.randint(0, filled // group_size, size=n_groups) * group_size
         batch_inds = (starts[:, None] + np.arange(group_size)).reshape(-1)
-        self._preset_env_indices = np.repeat(np.random.randint(0, high=self.n_envs, size=n_groups), group_size)
+        self._preset_env_indices: np.ndarray | None = np.repeat(
+            np.random.randint(0, high=self.n_envs, size=n_groups), group_size
+        )
         try:
             return self._get_samples(batch_inds, env)  # type: ignore[attr-defined]  # SB3's buffer, next in the MRO
         finally:

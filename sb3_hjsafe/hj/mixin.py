@@ -279,7 +279,7 @@ class HJMixin:
             raw_obs = self._last_obs if self._vec_normalize_env is None else self._last_original_obs
             margins = self.margin_source.reset_margins(raw_obs, self.env.unwrapped.reset_infos)
             self._current_margins = self._checked(margins, allow_nan=True)
-        if getattr(self, "counterfactual_actions", False):  # models saved before the option have none
+        if self.counterfactual_actions:
             self._check_counterfactual_setup()
         return result
 
@@ -291,7 +291,7 @@ class HJMixin:
                 f"space; got {self.env.action_space}"
             )
         n_actions = int(self.env.action_space.n)
-        if getattr(self, "action_gap_weight", 0.0) and self.replay_buffer.buffer_size % n_actions:
+        if getattr(self, "action_gap_weight", 0.0) and self.replay_buffer.buffer_size % n_actions:  # HJDQN's option
             raise ValueError(
                 f"action_gap_weight samples whole states, {n_actions} rows each: buffer_size "
                 f"({self.replay_buffer.buffer_size * self.env.num_envs}) must be a multiple of {n_actions} per env"
@@ -330,7 +330,7 @@ class HJMixin:
         )
         next_margins = self._checked(self.margin_source.step_margins(next_obs, original_reward, infos))
         margins = np.where(np.isnan(self._current_margins), next_margins, self._current_margins)
-        if getattr(self, "counterfactual_actions", False):
+        if self.counterfactual_actions:
             # before the real transition: the compact buffers chain it to the next step's first transition
             self._store_counterfactuals(replay_buffer, buffer_action, margins, infos)
         replay_buffer.stage_margins(margins, next_margins)
