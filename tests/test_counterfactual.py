@@ -14,7 +14,7 @@ import sb3_hjsafe  # noqa: F401  (registers the envs)
 from sb3_hjsafe import HJDQN
 from sb3_hjsafe.hj.buffers import MarginReplayBuffer
 from sb3_hjsafe.hj.compact_buffers import CompactMarginReplayBuffer
-from sb3_hjsafe.hj.counterfactual import action_gap_loss
+from sb3_hjsafe.hj.counterfactual import action_gap_loss, widened_gaps
 from sb3_hjsafe.wrappers.counterfactual import CounterfactualActions
 
 
@@ -208,3 +208,29 @@ def test_the_gap_loss_needs_counterfactual_actions_and_whole_states():
     model = HJDQN("MlpPolicy", env, margin=cart_margin, counterfactual_actions=True, action_gap_weight=1.0, buffer_size=1001)
     with pytest.raises(ValueError, match="multiple of 2"):
         model.learn(5)
+
+
+def test_widened_gaps_are_advantage_learnings_fixed_point_of_each_state():
+    targets = th.tensor([[0.5], [0.25], [0.375], [1.0], [0.75], [0.75]])
+    widened = widened_gaps(targets, th.tensor([[2], [0], [1], [0], [1], [2]]), 3, alpha=0.5)
+    # each state's best target stays, every gap to it doubles (1 / (1 - 0.5)), whatever the order of the rows
+    np.testing.assert_allclose(widened.numpy().ravel(), [0.5, 0.0, 0.25, 1.0, 0.5, 0.5])
+
+
+def test_counterfactual_advantage_trains_on_whole_states_and_needs_its_parts():
+    model = cart_model(
+        MarginReplayBuffer,
+        advantage_learning=0.5,
+        counterfactual_advantage=True,
+        train_freq=1,
+        gradient_steps=1,
+        batch_size=16,
+    )
+    assert model.samples_whole_states
+    model.learning_starts = 20
+    model.learn(100)
+    assert model._n_updates > 0 and np.isfinite(model.logger.name_to_value["train/loss"])
+    with pytest.raises(ValueError, match="advantage_learning > 0"):
+        HJDQN("MlpPolicy", "CartPole-v1", margin=cart_margin, counterfactual_actions=True, counterfactual_advantage=True)
+    with pytest.raises(ValueError, match="counterfactual_actions=True"):
+        HJDQN("MlpPolicy", "CartPole-v1", margin=cart_margin, advantage_learning=0.5, counterfactual_advantage=True)

@@ -153,6 +153,54 @@ def action_gap_loss(values: th.Tensor, targets: th.Tensor, actions: th.Tensor, n
     return F.mse_loss(q - q.mean(dim=1, keepdim=True), y - y.mean(dim=1, keepdim=True))
 
 
+def widened_gaps(targets: th.Tensor, actions: th.Tensor, n_actions: int, alpha: float) -> th.Tensor:
+    """Advantage learning's fixed point computed from each state's own targets: ``y_max - (y_max - y) / (1 - alpha)``.
+
+    At its fixed point advantage learning keeps ``V`` and multiplies every gap by ``1 / (1 - alpha)``; on its own it
+    gets there through the target network's gaps, a step of ``1 - alpha`` at a time, and a critic that cannot resolve
+    the small true gaps never builds them up. With every action's target of a state in the batch (groups of
+    ``n_actions`` rows, :func:`action_gap_loss`'s layout), the widened targets are computed directly.
+
+    >>> widened_gaps(th.tensor([[0.5], [0.25], [0.375]]), th.tensor([[0], [1], [2]]), 3, alpha=0.5)
+    tensor([[0.5000],
+            [0.0000],
+            [0.2500]])
+
+    :param targets: the target of each row, shape ``(G * n_actions, 1)``.
+    :param actions: the action of each row, same shape (checked: every action once per group).
+    :param n_actions: the rows of a group.
+    :param alpha: advantage learning's ``alpha`` in ``[0, 1)``.
+    """
+    check_groups(actions, n_actions)
+    grouped = targets.reshape(-1, n_actions)
+    best = grouped.max(dim=1, keepdim=True).values
+    return (best - (best - grouped) / (1.0 - alpha)).reshape(targets.shape)
+
+
+def check_groups(actions: th.Tensor, n_actions: int) -> None:
+    """Refuse rows that are not groups of ``n_actions`` holding each action once (``ValueError``)."""
+    grouped_actions = actions.reshape(-1, n_actions).long()
+    every_action = th.arange(n_actions, device=actions.device).expand_as(grouped_actions)
+    if not th.equal(grouped_actions.sort(dim=1).values, every_action):
+        raise ValueError(
+            f"the rows must come in groups of {n_actions} holding each action once (one state with every action: "
+            "counterfactual_actions=True and sample_groups)"
+        )
+
+
+def check_counterfactual_advantage(flag: object, counterfactual_actions: object, advantage_learning: float) -> bool:
+    """``flag``, or a ``ValueError``: a bool, ``True`` only with counterfactual actions and advantage learning."""
+    if not isinstance(flag, bool):
+        raise ValueError(f"counterfactual_advantage must be True or False, got {flag!r}")
+    if flag and (counterfactual_actions is not True or not advantage_learning):
+        raise ValueError(
+            "counterfactual_advantage=True widens each state's gaps from its own actions' targets by advantage "
+            "learning's 1 / (1 - alpha): it needs counterfactual_actions=True (the env wrapped in "
+            f"CounterfactualActions) and advantage_learning > 0 (got {counterfactual_actions!r} and {advantage_learning})"
+        )
+    return flag
+
+
 def check_action_gap_weight(weight: object, counterfactual_actions: object) -> float:
     """``weight`` as a float, or a ``ValueError`` naming it: a number ``>= 0``, positive only with counterfactual
     actions (the loss needs every action of a state)."""

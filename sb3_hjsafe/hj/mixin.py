@@ -291,9 +291,9 @@ class HJMixin:
                 f"space; got {self.env.action_space}"
             )
         n_actions = int(self.env.action_space.n)
-        if getattr(self, "action_gap_weight", 0.0) and self.replay_buffer.buffer_size % n_actions:  # HJDQN's option
+        if getattr(self, "samples_whole_states", False) and self.replay_buffer.buffer_size % n_actions:  # HJDQN's
             raise ValueError(
-                f"action_gap_weight samples whole states, {n_actions} rows each: buffer_size "
+                f"action_gap_weight and counterfactual_advantage sample whole states, {n_actions} rows each: buffer_size "
                 f"({self.replay_buffer.buffer_size * self.env.num_envs}) must be a multiple of {n_actions} per env"
             )
         if getattr(self.replay_buffer, "optimize_memory_usage", False):

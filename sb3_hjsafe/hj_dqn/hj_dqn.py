@@ -15,7 +15,12 @@ from torch.nn import functional as F
 from sb3_hjsafe.backbones.setup import BackboneMixin
 from sb3_hjsafe.common.utils import polyak_update_unshared
 from sb3_hjsafe.hj.buffers import MarginReplayBufferSamples, MarginStorage
-from sb3_hjsafe.hj.counterfactual import action_gap_loss, check_action_gap_weight
+from sb3_hjsafe.hj.counterfactual import (
+    action_gap_loss,
+    check_action_gap_weight,
+    check_counterfactual_advantage,
+    widened_gaps,
+)
 from sb3_hjsafe.hj.margins import MarginFn, MarginSource
 from sb3_hjsafe.hj.mixin import HJMixin
 from sb3_hjsafe.hj.reach_avoid import GammaSchedule, advantage_learning_target, check_advantage_learning
@@ -97,6 +102,10 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         (:func:`~sb3_hjsafe.hj.counterfactual.action_gap_loss`): the ranking of the actions is then fitted apart from
         the error in the state's value. ``buffer_size`` must be a multiple of the number of actions. ``0``
         (default): rows sampled one by one, the plain loss.
+    :param counterfactual_advantage: with ``counterfactual_actions`` and ``advantage_learning``, sample whole states
+        (as ``action_gap_weight`` does) and widen each state's gaps from its own actions' targets, advantage
+        learning's fixed point ``y_max - (y_max - y) / (1 - alpha)`` computed directly
+        (:func:`~sb3_hjsafe.hj.counterfactual.widened_gaps`), instead of through the target network's gaps.
     :param kwargs: the keyword arguments of :class:`~stable_baselines3.DQN`.
     """
 
@@ -122,10 +131,14 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         advantage_learning: float = 0.0,
         counterfactual_actions: bool = False,
         action_gap_weight: float = 0.0,
+        counterfactual_advantage: bool = False,
         **kwargs: Any,
     ) -> None:
         self.advantage_learning = check_advantage_learning(advantage_learning)
         self.action_gap_weight = check_action_gap_weight(action_gap_weight, counterfactual_actions)
+        self.counterfactual_advantage = check_counterfactual_advantage(
+            counterfactual_advantage, counterfactual_actions, self.advantage_learning
+        )
         self._init_hj(margin, margin_key, gamma_schedule, ignore_done, margin_scale, random_shift, counterfactual_actions)
         self._init_backbone(
             backbone, finetune, backbone_kwargs, backbone_lr, latent_dtype, finetune_blocks, compile_backbone, adapter_rank
@@ -163,7 +176,7 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
         n_actions = int(self.action_space.n)  # type: ignore[attr-defined]  # DQN's space is Discrete
         for _ in range(gradient_steps):
             # The margin buffers return margins beside the transitions (see hj/buffers.py).
-            if self.action_gap_weight:  # whole states: every action's row of one step
+            if self.samples_whole_states:  # every action's row of one step
                 buffer = cast(MarginStorage, self.replay_buffer)
                 data = buffer.sample_groups(max(batch_size // n_actions, 1), n_actions, env=self._vec_normalize_env)
             else:
@@ -176,7 +189,9 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
                 target = self.hj_target(data, next_values)
 
             q_values, target_q_values = self._current_q_values(data.observations)
-            if target_q_values is not None:  # advantage learning
+            if self.counterfactual_advantage:  # advantage learning's fixed point, from the state's own targets
+                target = widened_gaps(target, data.actions, n_actions, self.advantage_learning)
+            elif target_q_values is not None:  # advantage learning
                 target = advantage_learning_target(target, target_q_values, data.actions, self.advantage_learning)
             current = th.gather(q_values, dim=1, index=data.actions.long())
             loss = F.smooth_l1_loss(current, target)
@@ -199,6 +214,11 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
             self.logger.record("train/action_gap_loss", np.mean(gap_losses))
         self._record_hj(losses, unsafe_fractions)
 
+    @property
+    def samples_whole_states(self) -> bool:
+        """Whether a gradient step samples whole states (every action's row of one step) instead of rows."""
+        return bool(self.action_gap_weight or self.counterfactual_advantage)
+
     def _next_q_values(self, next_observations: Any) -> tuple[th.Tensor, th.Tensor]:
         """``Q(s', .)`` of the online and the target network (call under ``no_grad``); see :meth:`_both_q_values`."""
         return self._both_q_values(next_observations)
@@ -206,7 +226,7 @@ class HJDQN(HJMixin, BackboneMixin, DQN):
     def _current_q_values(self, observations: Any) -> tuple[th.Tensor, th.Tensor | None]:
         """``Q(s, .)`` of the online network, with its graph, and of the target network where advantage learning
         needs it (else ``None``); a backbone they share runs once for both."""
-        if not self.advantage_learning:
+        if not self.advantage_learning or self.counterfactual_advantage:  # the target network's gaps are not used
             return self.q_net(observations), None
         return self._both_q_values(observations, detach_target=True)
 
