@@ -312,6 +312,7 @@ def probe_pretrained(record: dict[str, Any]) -> str:
         "| frame encoded (ms) |",
         "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
+    alpha = "" if record.get("alpha") is None else f" (alpha {record['alpha']})"
     for name, row in record["results"].items():
         ratio = row["mean_abs_predicted_gap_near_hazards"] / row["mean_abs_true_gap_near_hazards"]
         lines.append(
@@ -320,7 +321,7 @@ def probe_pretrained(record: dict[str, Any]) -> str:
             f"{row['ms_encoding_per_frame']:.1f} |"
         )
     lines.append(
-        f"\nTarget: {record['target']} (alpha {record['alpha']}), {record['steps']:,} steps of batch "
+        f"\nTarget: {record['target']}{alpha}, {record['steps']:,} steps of batch "
         f"{record['batch_size']} on {record['train_states']:,} states, {record['test_states']:,} held out; "
         f"{record['machine']['cpu']}, one thread."
     )
@@ -529,6 +530,7 @@ TABLES = (
         "benchmarks/results/action_gap_critics_counterfactual_gap_loss.json",
         action_gap_critics,
     ),
+    Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized_q.json", probe_pretrained),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_proprio_scaling.json", probe_frame_history),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training_dubins.json", safe_training),
