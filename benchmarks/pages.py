@@ -531,6 +531,11 @@ TABLES = (
         action_gap_critics,
     ),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_pretrained_standardized_q.json", probe_pretrained),
+    Table(
+        "docs/notes/pretrained_backbones.md",
+        "benchmarks/results/action_gap_critics_counterfactual_advantage.json",
+        action_gap_critics,
+    ),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_proprio_scaling.json", probe_frame_history),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training_dubins.json", safe_training),

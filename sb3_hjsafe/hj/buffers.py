@@ -48,6 +48,9 @@ class MarginStorage:
     pos: int
     full: bool
     device: th.device
+    #: the environment columns :meth:`sample_groups` fixes while it samples (a class default: buffers pickled before
+    #: it existed load without one)
+    _preset_env_indices: np.ndarray | None = None
 
     def _init_margins(self) -> None:
         self.margins = np.full((self.buffer_size, self.n_envs), np.nan, dtype=np.float32)
@@ -57,7 +60,7 @@ class MarginStorage:
     def _draw_env_indices(self, n: int) -> np.ndarray:
         """The environment column of each of ``n`` sampled rows: drawn as SB3 draws them, or those
         :meth:`sample_groups` fixed."""
-        preset = getattr(self, "_preset_env_indices", None)  # a buffer pickled before sample_groups has none
+        preset = self._preset_env_indices
         return preset if preset is not None else np.random.randint(0, high=self.n_envs, size=(n,))
 
     def sample_groups(self, n_groups: int, group_size: int, env: VecNormalize | None = None) -> MarginReplayBufferSamples:
@@ -81,9 +84,7 @@ class MarginStorage:
             )
         starts = np.random.randint(0, filled // group_size, size=n_groups) * group_size
         batch_inds = (starts[:, None] + np.arange(group_size)).reshape(-1)
-        self._preset_env_indices: np.ndarray | None = np.repeat(
-            np.random.randint(0, high=self.n_envs, size=n_groups), group_size
-        )
+        self._preset_env_indices = np.repeat(np.random.randint(0, high=self.n_envs, size=n_groups), group_size)
         try:
             return self._get_samples(batch_inds, env)  # type: ignore[attr-defined]  # SB3's buffer, next in the MRO
         finally:

@@ -141,14 +141,7 @@ def action_gap_loss(values: th.Tensor, targets: th.Tensor, actions: th.Tensor, n
     :param n_actions: the rows of a group.
     :raises ValueError: if a group does not hold every action once.
     """
-    grouped_actions = actions.reshape(-1, n_actions).long()
-    if not th.equal(
-        grouped_actions.sort(dim=1).values, th.arange(n_actions, device=actions.device).expand_as(grouped_actions)
-    ):
-        raise ValueError(
-            f"action_gap_loss needs groups of {n_actions} rows holding each action once (one state with every action: "
-            "counterfactual_actions=True and sample_groups)"
-        )
+    check_groups(actions, n_actions)
     q, y = values.reshape(-1, n_actions), targets.reshape(-1, n_actions)
     return F.mse_loss(q - q.mean(dim=1, keepdim=True), y - y.mean(dim=1, keepdim=True))
 
