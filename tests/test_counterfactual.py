@@ -234,3 +234,17 @@ def test_counterfactual_advantage_trains_on_whole_states_and_needs_its_parts():
         HJDQN("MlpPolicy", "CartPole-v1", margin=cart_margin, counterfactual_actions=True, counterfactual_advantage=True)
     with pytest.raises(ValueError, match="counterfactual_actions=True"):
         HJDQN("MlpPolicy", "CartPole-v1", margin=cart_margin, advantage_learning=0.5, counterfactual_advantage=True)
+
+
+def test_a_buffer_that_would_take_truncations_for_terminations_is_refused():
+    env = make_vec_env("CartPole-v1", n_envs=1, seed=0, wrapper_class=CounterfactualActions)
+    model = HJDQN(
+        "MlpPolicy",
+        env,
+        margin=cart_margin,
+        counterfactual_actions=True,
+        learning_starts=10_000,
+        replay_buffer_kwargs={"handle_timeout_termination": False},
+    )
+    with pytest.raises(ValueError, match="handle_timeout_termination"):
+        model.learn(5)

@@ -301,6 +301,12 @@ class HJMixin:
                 "counterfactual_actions=True cannot use optimize_memory_usage=True: that buffer reads each next "
                 "observation from the following row, which holds another action's transition"
             )
+        if not getattr(self.replay_buffer, "handle_timeout_termination", True):
+            raise ValueError(
+                "counterfactual_actions=True stores each counterfactual transition as a time-limit truncation (so that "
+                "its next observation is kept apart), which a buffer with handle_timeout_termination=False would take "
+                "for a termination: leave replay_buffer_kwargs['handle_timeout_termination'] at True"
+            )
         latent_encoder = getattr(self, "latent_encoder", None)
 
         def is_latent_env(layer: Any) -> bool:
