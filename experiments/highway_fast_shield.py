@@ -71,9 +71,18 @@ def env_factory(run: Path, protocol_env_kwargs: dict[str, Any] | None = None) ->
     return make_env
 
 
+def training_of(config: dict[str, Any]) -> str:
+    """A run config's backbone training in the grid's words (``frozen``, ``partial``: its last blocks, ``finetuned``),
+    with ``standardised`` where its frozen tokens are standardised."""
+    training = "frozen" if not config.get("finetune", True) else "partial" if config.get("finetune_blocks") else "finetuned"
+    extractor = (config.get("policy_kwargs") or {}).get("features_extractor_kwargs") or {}
+    return f"{training}, standardised" if extractor.get("standardize_tokens") else training
+
+
 def evaluate_critic(
     run: Path, agent: Any, protocol: EvaluationProtocol, rule: ShieldRule, files: dict[str, Path]
 ) -> dict[str, Any]:
+    config = yaml.safe_load((run / "config.yml").read_text())
     critic = load_safety_model(run / "model.zip", device="cpu")
     envs = env_factory(run, protocol.env_kwargs)
     report = evaluate_under(protocol, rule, envs, lambda env: agent, {"final": critic}, files=files)
@@ -81,6 +90,9 @@ def evaluate_critic(
     speeds = {"alone": alone["info_means"]["speed"], "shielded": shielded["info_means"]["speed"]}
     return {
         "run": str(run),
+        "backbone": config["backbone"],
+        "training": training_of(config),
+        "model_mb": (run / "model.zip").stat().st_size / 1e6,
         "tau": report["tau"],
         "tau_validation": report["tau_validation"],
         "alone": alone,

@@ -248,3 +248,21 @@ def test_probe_pretrained_draws_the_frames_at_the_variants_size():
     assert small.shape == (2, 64, 64, 3) and large.shape == (2, 128, 128, 3)
     pooled = large.reshape(2, 64, 2, 64, 2, 3).mean(axis=(2, 4))
     assert np.abs(pooled - small).mean() < 0.5 and not np.array_equal(rendered(states[::-1], 128), large)
+
+
+@pytest.mark.parametrize(
+    ("config", "expected"),
+    [
+        ({"backbone": "scratch_cnn", "finetune": True}, "finetuned"),
+        ({"finetune": True, "finetune_blocks": 1}, "partial"),
+        (
+            {"finetune": False, "policy_kwargs": {"features_extractor_kwargs": {"standardize_tokens": True}}},
+            "frozen, standardised",
+        ),
+        ({"finetune": False, "policy_kwargs": {"net_arch": [8]}}, "frozen"),
+    ],
+)
+def test_highway_fast_results_name_each_critics_backbone_training_as_the_grid_does(config, expected):
+    from experiments.highway_fast_shield import training_of
+
+    assert training_of(config) == expected

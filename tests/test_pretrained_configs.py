@@ -6,6 +6,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import yaml
 
 from sb3_hjsafe.envs import reference_controller
 from sb3_hjsafe.hj.algorithms import load_safety_model
@@ -49,7 +50,8 @@ def trained_critic(algo: str, env_id: str, config: str, folder: Path, overrides:
     result = train(algo, env_id, folder, CONFIGS / config, n_timesteps=STEPS, overrides={**SMALL, **overrides},
                    progress_bar=False)  # fmt: skip
     critic = load_safety_model(result.model_path, device="cpu")
-    assert critic.num_timesteps == STEPS and critic.backbone_spec.name == overrides.get("backbone", "dinov2_cls")
+    (shipped,) = yaml.safe_load((CONFIGS / config).read_text()).values()
+    assert critic.num_timesteps == STEPS and critic.backbone_spec.name == overrides.get("backbone", shipped["backbone"])
     return result.model_path, critic
 
 
@@ -88,8 +90,20 @@ def test_maniskills_pretrained_config_trains_saves_loads_and_shields(variant, tm
     run_case("maniskill", variant, tmp_path / "run")
 
 
-@pytest.mark.parametrize("variant", VARIANT_PARAMS)
-def test_highway_fasts_pretrained_config_trains_saves_loads_and_shields_an_sb3_agent(variant, tmp_path):
+#: highway-fast-v0's pre-trained configs: the trained-block one with the grids' variants, and the two frozen ones on
+#: standardised tokens as shipped
+HIGHWAY_FAST_CASES = [
+    *(
+        pytest.param("highway/hjdqn_highway_fast_pretrained.yml", VARIANTS[p.values[0]], marks=p.marks, id=p.values[0])
+        for p in VARIANT_PARAMS
+    ),
+    pytest.param("highway/hjdqn_highway_fast_frozen_dinov2.yml", {}, id="frozen dinov2 standardised"),
+    pytest.param("highway/hjdqn_highway_fast_frozen_efficientnet.yml", {}, id="frozen efficientnet standardised"),
+]
+
+
+@pytest.mark.parametrize(("config", "changes"), HIGHWAY_FAST_CASES)
+def test_highway_fasts_pretrained_config_trains_saves_loads_and_shields_an_sb3_agent(config, changes, tmp_path):
     """highway-fast-v0 is highway-env's env, and its nominal an SB3 DQN on the kinematics (untrained here): the
     critic reads the frames of the same Dict observation, as experiments.highway_fast_shield runs it."""
     import highway_env  # noqa: F401  (registers highway-fast-v0)
@@ -99,9 +113,11 @@ def test_highway_fasts_pretrained_config_trains_saves_loads_and_shields_an_sb3_a
     from sb3_hjsafe.eval.protocol import ShieldRule
 
     folder = tmp_path / "run"
-    _, critic = trained_critic(
-        "hjdqn", "highway-fast-v0", "highway/hjdqn_highway_fast_pretrained.yml", folder, VARIANTS[variant]
-    )
+    _, critic = trained_critic("hjdqn", "highway-fast-v0", config, folder, changes)
+    extractor = critic.q_net.features_extractor
+    standardized = bool(critic.policy_kwargs.get("features_extractor_kwargs", {}).get("standardize_tokens"))
+    # standardised tokens: the statistics were fitted before the first gradient step and came back with the model
+    assert extractor.standardize_tokens == standardized and not extractor.needs_token_statistics
     agent = DQN("MlpPolicy", gym.make("highway-fast-v0"), device="cpu", seed=0)
     policy = ShieldedPolicy.from_rule(agent, critic, ShieldRule.load(CONFIGS / "rules" / "highway_fast.yml"), tau=0.0)
     shield_a_few_steps(policy, env_factory(folder)())
