@@ -146,7 +146,8 @@ def highway_fast_backbones(records: list[dict[str, Any]]) -> str:
     alone = records[0]["runs"][0]["alone"]
     lines = [
         f"| backbone | training | critic seeds | crashes / episode (DQN {alone['violations_per_episode']:.2f}) "
-        "| crashes kept | speed kept | interventions / episode | decision (ms) | size (MB) |",
+        f"| crashes kept | speed kept (DQN {records[0]['runs'][0]['mean_speed']['alone']:.1f} m/s) "
+        "| interventions / episode | decision (ms) | size (MB) |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for record in records:
@@ -156,8 +157,9 @@ def highway_fast_backbones(records: list[dict[str, Any]]) -> str:
         interventions = summary["interventions_per_episode"]
         decision = sum(run["shielded"]["mean_decision_ms"] for run in runs) / len(runs)
         size = f"{sum(run['model_mb'] for run in runs) / len(runs):.1f}" if "model_mb" in first else ""
+        seeds = ", ".join(Path(run["run"]).name.removeprefix("seed") for run in runs)
         lines.append(
-            f"| {first.get('backbone', 'scratch_cnn')} | {first.get('training', 'finetuned')} | {len(runs)} "
+            f"| {first.get('backbone', 'scratch_cnn')} | {first.get('training', 'finetuned')} | {seeds} "
             f"| {crashes['mean']:.2f} ± {crashes['sd']:.2f} | {kept['mean']:.0%} ± {kept['sd']:.0%} "
             f"| {speed['mean']:.1%} ± {speed['sd']:.1%} | {interventions['mean']:.1f} ± {interventions['sd']:.1f} "
             f"| {decision:.1f} | {size} |"

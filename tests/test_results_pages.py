@@ -80,9 +80,10 @@ def test_a_tasks_results_page_opens_with_a_generated_table():
 def test_the_highway_fast_backbone_table_has_one_row_per_results_file_beside_the_agent_alone():
     from benchmarks.pages import highway_fast_backbones
 
-    def run(crashes: float, decision_ms: float, **facts) -> dict:
-        shielded = {"violations_per_episode": crashes, "interventions_per_episode": 3.0, "mean_decision_ms": decision_ms}
-        return {"alone": {"violations_per_episode": 0.5}, "shielded": shielded, **facts}
+    def run(seed: int, decision_ms: float, **facts) -> dict:
+        shielded = {"violations_per_episode": 0.2, "interventions_per_episode": 3.0, "mean_decision_ms": decision_ms}
+        alone = {"violations_per_episode": 0.5}
+        return {"run": f"runs/x/seed{seed}", "alone": alone, "shielded": shielded, "mean_speed": {"alone": 25.44}, **facts}
 
     def spread(mean: float, sd: float) -> dict:
         return {"mean": mean, "sd": sd}
@@ -93,12 +94,12 @@ def test_the_highway_fast_backbone_table_has_one_row_per_results_file_beside_the
         "speed_kept": spread(0.91, 0.012),
         "interventions_per_episode": spread(3.0, 0.0),
     }
-    scratch = {"runs": [run(0.2, 4.0)], "summary": summary}  # recorded before the backbone was
+    scratch = {"runs": [run(3, 4.0)], "summary": summary}  # recorded before the backbone was
     frozen = {"training": "frozen, standardised", "backbone": "dinov2_cls", "model_mb": 89.0}
-    dinov2 = {"runs": [run(0.2, 30.0, **frozen), run(0.2, 40.0, **frozen)], "summary": summary}
+    dinov2 = {"runs": [run(0, 30.0, **frozen), run(1, 40.0, **frozen)], "summary": summary}
     lines = highway_fast_backbones([scratch, dinov2]).splitlines()
-    assert "(DQN 0.50)" in lines[0] and len(lines) == 4
-    assert lines[2] == "| scratch_cnn | finetuned | 1 | 0.20 ± 0.05 | 40% ± 10% | 91.0% ± 1.2% | 3.0 ± 0.0 | 4.0 |  |"
+    assert "(DQN 0.50)" in lines[0] and "(DQN 25.4 m/s)" in lines[0] and len(lines) == 4
+    assert lines[2] == "| scratch_cnn | finetuned | 3 | 0.20 ± 0.05 | 40% ± 10% | 91.0% ± 1.2% | 3.0 ± 0.0 | 4.0 |  |"
     assert lines[3] == (
-        "| dinov2_cls | frozen, standardised | 2 | 0.20 ± 0.05 | 40% ± 10% | 91.0% ± 1.2% | 3.0 ± 0.0 | 35.0 | 89.0 |"
+        "| dinov2_cls | frozen, standardised | 0, 1 | 0.20 ± 0.05 | 40% ± 10% | 91.0% ± 1.2% | 3.0 ± 0.0 | 35.0 | 89.0 |"
     )
