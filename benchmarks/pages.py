@@ -530,6 +530,16 @@ TABLES = (
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_preferred.json", highway_fast),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_confirm.json", highway_fast),
     Table("docs/results/highway.md", "benchmarks/results/highway_fast_advantage.json", highway_fast),
+    Table(
+        "docs/results/highway.md",
+        (
+            "benchmarks/results/highway_fast_preferred.json",
+            "benchmarks/results/highway_fast_confirm.json",
+            "benchmarks/results/highway_fast_frozen_dinov2.json",
+            "benchmarks/results/highway_fast_frozen_efficientnet.json",
+        ),
+        highway_fast_backbones,
+    ),
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_filter_advantage_checkpoints.json", car_goal),
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_spread.json", filter_spread),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_filter.json", maniskill),
