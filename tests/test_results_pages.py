@@ -42,6 +42,9 @@ def test_the_readmes_headline_numbers_are_those_of_the_results_files():
     fast = json.loads((ROOT / "benchmarks/results/highway_fast_preferred.json").read_text())["summary"]
     crashes, speed = fast["crashes_kept"], fast["speed_kept"]
     assert f"{crashes['mean']:.0%} ± {crashes['sd']:.0%} of its crashes at {speed['mean']:.0%} of its speed" in readme
+    frozen = json.loads((ROOT / "benchmarks/results/highway_fast_frozen_efficientnet.json").read_text())["summary"]
+    kept = frozen["crashes_kept"]
+    assert f"frozen: {kept['mean']:.0%} ± {kept['sd']:.0%} of the DQN's crashes (Scratch {crashes['mean']:.0%}" in readme
     goal = json.loads((ROOT / "benchmarks/results/car_goal_filter_advantage_checkpoints.json").read_text())
     (group,) = goal["over_seeds"].values()
     violations, goals = group["kept_violations"], group["kept_goals"]
