@@ -94,16 +94,16 @@ def test_maniskills_pretrained_config_trains_saves_loads_and_shields(variant, tm
 #: standardised tokens as shipped
 HIGHWAY_FAST_CASES = [
     *(
-        pytest.param("highway/hjdqn_highway_fast_pretrained.yml", VARIANTS[p.values[0]], marks=p.marks, id=p.values[0])
+        pytest.param("highway/hjdqn_highway_fast_pretrained.yml", VARIANTS[p.values[0]], False, marks=p.marks, id=p.values[0])
         for p in VARIANT_PARAMS
     ),
-    pytest.param("highway/hjdqn_highway_fast_frozen_dinov2.yml", {}, id="frozen dinov2 standardised"),
-    pytest.param("highway/hjdqn_highway_fast_frozen_efficientnet.yml", {}, id="frozen efficientnet standardised"),
+    pytest.param("highway/hjdqn_highway_fast_frozen_dinov2.yml", {}, True, id="frozen dinov2 standardised"),
+    pytest.param("highway/hjdqn_highway_fast_frozen_efficientnet.yml", {}, True, id="frozen efficientnet standardised"),
 ]
 
 
-@pytest.mark.parametrize(("config", "changes"), HIGHWAY_FAST_CASES)
-def test_highway_fasts_pretrained_config_trains_saves_loads_and_shields_an_sb3_agent(config, changes, tmp_path):
+@pytest.mark.parametrize(("config", "changes", "standardized"), HIGHWAY_FAST_CASES)
+def test_highway_fasts_pretrained_config_trains_saves_loads_and_shields_an_sb3_agent(config, changes, standardized, tmp_path):
     """highway-fast-v0 is highway-env's env, and its nominal an SB3 DQN on the kinematics (untrained here): the
     critic reads the frames of the same Dict observation, as experiments.highway_fast_shield runs it."""
     import highway_env  # noqa: F401  (registers highway-fast-v0)
@@ -115,7 +115,6 @@ def test_highway_fasts_pretrained_config_trains_saves_loads_and_shields_an_sb3_a
     folder = tmp_path / "run"
     _, critic = trained_critic("hjdqn", "highway-fast-v0", config, folder, changes)
     extractor = critic.q_net.features_extractor
-    standardized = bool(critic.policy_kwargs.get("features_extractor_kwargs", {}).get("standardize_tokens"))
     # standardised tokens: the statistics were fitted before the first gradient step and came back with the model
     assert extractor.standardize_tokens == standardized and not extractor.needs_token_statistics
     agent = DQN("MlpPolicy", gym.make("highway-fast-v0"), device="cpu", seed=0)
