@@ -19,6 +19,7 @@ evaluate:
   nominal: runs/cargoal_ppo.zip
   nominal_algo: ppo
   env_kwargs: {obs_keys: [image, proprio, state]}
+  validation_side_by_side: 10   # ten validation episodes at a time, one batched decision: the same episodes, faster
 backbones:
   efficientnet_lite0:
     config: zoo_configs/cargoal/hjdqn_pretrained.yml
