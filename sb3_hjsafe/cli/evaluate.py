@@ -179,20 +179,54 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     critics = run_critics(args.model) if protocol.checkpoints else {"final": model}
     files = {"protocol": args.protocol, "rule": args.rule}
+    output = Path(args.output) if args.output else Path(args.model).parent
+    name = rule.output_name(protocol)
+    log = _pass_log(output / f"{name}.passes.json", args, protocol, rule, env_kwargs, starts)
     report = evaluate_under(
-        protocol, rule, make_env, make_nominal(args), critics, world_model, files, args.validation_side_by_side
+        protocol, rule, make_env, make_nominal(args), critics, world_model, files, args.validation_side_by_side, log=log
     )
     for warning in _low_nominal_warnings(report["tau_validation"], protocol.tau_tolerance):
         print(f"warning: {warning}", file=sys.stderr)
     report["starts"] = starts
     report["env_kwargs"] = env_kwargs
-    output = Path(args.output) if args.output else Path(args.model).parent
-    name = rule.output_name(protocol)
+    if log.resumed:  # the results file says the run was resumed, and how much of it was read back
+        report["validation_passes_resumed"] = log.resumed
     write_json_atomic(output / f"{name}.json", report)
     table = markdown_table(report)
     write_text_atomic(output / f"{name}.md", table)
+    log.remove()
     print(table)
     return 0
+
+
+def _pass_log(path: Path, args: argparse.Namespace, protocol: Any, rule: Any, env_kwargs: dict[str, Any], starts: str) -> Any:
+    """The log of this evaluation's validation passes (a stopped run resumes from it), for exactly these critic
+    files, nominal, protocol, rule and environment: a log of any other evaluation is started afresh."""
+    from sb3_hjsafe.common.utils import sha256_file
+    from sb3_hjsafe.eval.pass_log import PassLog
+    from sb3_hjsafe.zoo.run import run_checkpoints
+
+    model = Path(args.model)
+    critic_files = [model]
+    if protocol.checkpoints:
+        critic_files += [path for _, path in run_checkpoints(model.parent / "checkpoints")]
+    nominal = Path(args.nominal) if args.nominal and Path(args.nominal).is_file() else None
+    context = {
+        "env": args.env,
+        "env_kwargs": env_kwargs,
+        "starts": starts,
+        "protocol": protocol.to_dict(),
+        "rule": rule.to_dict(),
+        "side_by_side": args.validation_side_by_side,
+        "critics": {path.name: sha256_file(path) for path in critic_files},
+        "nominal": {"name": args.nominal, "algo": args.nominal_algo, "sha256": nominal and sha256_file(nominal)},
+    }
+    log = PassLog(path, context)
+    if log.discarded:
+        print(f"validation passes start afresh: {log.discarded}")
+    elif log.resumed:
+        print(f"resuming the validation: {log.resumed} passes read back from {path}")
+    return log
 
 
 def _check_side_by_side(args: argparse.Namespace, tau: float | str) -> None:

@@ -22,6 +22,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from tqdm.auto import tqdm
 
 from sb3_hjsafe.common.utils import check_finite_number
+from sb3_hjsafe.eval.pass_log import NOMINAL, PassLog
 from sb3_hjsafe.eval.protocol import (
     CRITERIA,
     CRITERION_NAMES,
@@ -339,6 +340,31 @@ def format_rate(rate: float | None) -> str:
     return "n/a" if rate is None else f"{rate:.2f}"
 
 
+def _checked_choice(
+    critics: Mapping[str, Any],
+    candidates: Sequence[float],
+    criterion: str,
+    side_by_side: int,
+    mode: str,
+    rescale_gaps: bool,
+    fallback: str,
+) -> list[float]:
+    """:func:`select_critic`'s options checked before any episode runs; the tau candidates as numbers."""
+    if not critics:
+        raise ValueError("critics must hold at least one critic")
+    if not candidates:
+        raise ValueError("candidates must hold at least one tau")
+    if criterion not in TAU_CRITERIA:
+        raise ValueError(f"criterion must be one of {TAU_CRITERIA}, got {criterion!r}")
+    if isinstance(side_by_side, bool) or not isinstance(side_by_side, int) or side_by_side < 1:
+        raise ValueError(f"side_by_side must be a whole number of episodes, at least 1; got {side_by_side!r}")
+    for safety in critics.values():
+        if not isinstance(safety, SafetyFilter):  # options a critic cannot take fail before any episode too
+            gap_scale(safety, mode, rescale_gaps)
+            check_fallback(fallback, safety, mode, "torch")
+    return [check_finite_number("a tau candidate", tau) for tau in candidates]
+
+
 #: what :func:`select_tau` keeps of the nominal policy's performance (the registry: ``protocol.CRITERIA``)
 TAU_CRITERIA = CRITERION_NAMES
 
@@ -429,6 +455,7 @@ def select_critic(
     rescale_gaps: bool = False,
     fallback: str = "safest",
     side_by_side: int = 1,
+    log: PassLog | None = None,
 ) -> tuple[str, float, list[dict[str, Any]]]:
     """Pick a critic among several, and its switching margin, on validation episodes: :func:`select_tau` over
     every pair (critic, ``tau``).
@@ -442,42 +469,41 @@ def select_critic(
 
     :param critics: name -> trained safety critic (or ready :class:`~sb3_hjsafe.shield.SafetyFilter`), in order.
     :param side_by_side: validation episodes run at a time (see :func:`select_tau`).
+    :param log: where each pass's summary is kept as it ends, and read back from instead of run again (a stopped
+        evaluation resumes: :class:`~sb3_hjsafe.eval.pass_log.PassLog`).
     :return: the chosen critic's name, its ``tau``, and one row per pair (``critic`` names it; the rest as
         :func:`select_tau`'s rows) in the order tried: each critic's candidates in increasing ``tau``.
     """
-    if not critics:
-        raise ValueError("critics must hold at least one critic")
-    if not candidates:
-        raise ValueError("candidates must hold at least one tau")
-    if criterion not in TAU_CRITERIA:
-        raise ValueError(f"criterion must be one of {TAU_CRITERIA}, got {criterion!r}")
+    candidates = _checked_choice(critics, candidates, criterion, side_by_side, mode, rescale_gaps, fallback)
     info_mean = CRITERIA[criterion].info_mean if criterion in CRITERIA else None
     info_keys = [info_mean] if info_mean else []
-    if isinstance(side_by_side, bool) or not isinstance(side_by_side, int) or side_by_side < 1:
-        raise ValueError(f"side_by_side must be a whole number of episodes, at least 1; got {side_by_side!r}")
-    candidates = [check_finite_number("a tau candidate", tau) for tau in candidates]  # before any episode runs
-    for safety in critics.values():
-        if not isinstance(safety, SafetyFilter):  # options a critic cannot take fail before any episode too
-            gap_scale(safety, mode, rescale_gaps)
-            check_fallback(fallback, safety, mode, "torch")
     # side by side, the nominal is built on a DummyVecEnv of the episodes' envs: one that reads its env's state (a
     # reference controller) reads every row's
     env: Any = make_env() if side_by_side == 1 else DummyVecEnv([make_env] * min(side_by_side, n_episodes))
 
-    def summary(policy: NominalPolicy, desc: str) -> EvaluationSummary:
-        return EvaluationSummary.of(
-            run_episodes(env, policy, n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key, info_keys)
+    def summary(key: str, policy: Callable[[], NominalPolicy], desc: str) -> EvaluationSummary:
+        stored = log.get(key) if log is not None else None
+        if stored is not None:
+            return EvaluationSummary(**stored)
+        found = EvaluationSummary.of(
+            run_episodes(env, policy(), n_episodes, seed, max_steps, failure_key, desc, progress_bar, success_key, info_keys)
         )
+        if log is not None:
+            log.put(key, asdict(found))
+        return found
 
-    nominal = summary(KeyedPolicy(make_nominal(env), nominal_keys), "validation: nominal")
+    nominal = summary(NOMINAL, lambda: KeyedPolicy(make_nominal(env), nominal_keys), "validation: nominal")
     rows = []
     for name, safety in critics.items():
         for tau in sorted(candidates):
-            policy = ShieldedPolicy(
-                make_nominal(env), safety, tau, mode, world_model, nominal_keys, critic_keys, rescale_gaps, fallback
-            )
+
+            def shielded(safety: Any = safety, tau: float = tau) -> NominalPolicy:
+                return ShieldedPolicy(
+                    make_nominal(env), safety, tau, mode, world_model, nominal_keys, critic_keys, rescale_gaps, fallback
+                )
+
             desc = f"validation: {name}, tau={tau}" if name else f"validation: tau={tau}"
-            rows.append({"critic": name, "tau": tau, **asdict(summary(policy, desc))})
+            rows.append({"critic": name, "tau": tau, **asdict(summary(PassLog.key(name, tau), shielded, desc))})
     env.close()
 
     kept = resolve_criterion(criterion, nominal.success_rate is not None)

@@ -15,6 +15,7 @@ import gymnasium as gym
 
 from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, run_episodes, select_critic
 from sb3_hjsafe.eval.nominal_mode import acting
+from sb3_hjsafe.eval.pass_log import PassLog
 from sb3_hjsafe.eval.protocol import CRITERIA, EvaluationProtocol, ShieldRule, provenance
 from sb3_hjsafe.shield import KeyedPolicy, ShieldedPolicy
 
@@ -29,6 +30,7 @@ def evaluate_under(
     files: Mapping[str, str | Path | None] | None = None,
     side_by_side: int = 1,
     progress_bar: bool = True,
+    log: PassLog | None = None,
 ) -> dict[str, Any]:
     """The report of :func:`~sb3_hjsafe.eval.closed_loop.compare_with_and_without_shield` under ``protocol`` and
     ``rule``, with ``tau_validation`` (the rows of the choice), ``critic`` (the chosen one's name, with
@@ -40,13 +42,17 @@ def evaluate_under(
         rule fixes tau.
     :param files: the protocol and rule files the values were read from (``{"protocol": path, "rule": path}``).
     :param side_by_side: validation episodes run at a time (how the protocol runs, not part of it).
+    :param log: the validation passes kept as each ends and read back on a resumed run
+        (:class:`~sb3_hjsafe.eval.pass_log.PassLog`).
     """
     nominal = acting(make_nominal, protocol.nominal_mode, seed=protocol.test_seed)
     options = rule.filter_options()
     keys: dict[str, Any] = {"failure_key": protocol.failure_key, "success_key": protocol.success_key}
     criterion = CRITERIA.get(protocol.tau_criterion)  # its info mean (speed) is reported beside the test numbers too
     info_means = (criterion.info_mean,) if criterion is not None and criterion.info_mean else ()
-    name, tau, validation = choose_under(protocol, rule, make_env, nominal, critics, world_model, side_by_side, progress_bar)
+    name, tau, validation = choose_under(
+        protocol, rule, make_env, nominal, critics, world_model, side_by_side, progress_bar, log
+    )
     report = compare_with_and_without_shield(
         make_env,
         nominal,
@@ -80,6 +86,7 @@ def choose_under(
     world_model: Any = None,
     side_by_side: int = 1,
     progress_bar: bool = True,
+    log: PassLog | None = None,
 ) -> tuple[str, float, list[dict[str, Any]]]:
     """The critic's name, tau and the validation rows of the choice: by
     :func:`~sb3_hjsafe.eval.closed_loop.select_critic` on the validation episodes where the rule says ``tau: auto``
@@ -105,6 +112,7 @@ def choose_under(
         world_model=world_model,
         side_by_side=side_by_side,
         progress_bar=progress_bar,
+        log=log,
         failure_key=protocol.failure_key,
         success_key=protocol.success_key,
         **rule.filter_options(),
@@ -120,6 +128,7 @@ def tradeoff_under(
     world_model: Any = None,
     side_by_side: int = 1,
     progress_bar: bool = True,
+    log: PassLog | None = None,
 ) -> dict[str, Any]:
     """The choice of :func:`evaluate_under` (critic and tau on the validation episodes), then the trade-off over
     tau: the nominal alone and the chosen critic's filter at every candidate tau on the test episodes, each policy
@@ -130,7 +139,7 @@ def tradeoff_under(
         episodes, every candidate).
     """
     nominal = acting(make_nominal, protocol.nominal_mode, seed=protocol.test_seed)
-    choice = choose_under(protocol, rule, make_env, nominal, critics, world_model, side_by_side, progress_bar)
+    choice = choose_under(protocol, rule, make_env, nominal, critics, world_model, side_by_side, progress_bar, log)
     name, chosen, validation = choice
     options = rule.filter_options()
     env = make_env()
