@@ -303,7 +303,8 @@ def test_evaluation_env_options_layer_defaults_training_protocol_and_overrides(t
 
 def test_quickstart_results_hold_recoverable_starts_seed_threads_and_wall_time(tmp_path):
     """A quickstart cut to 100 steps (no gradient step yet): what results.json records, not what a filter learns."""
-    from sb3_hjsafe.eval.protocol import TEST_SEED, sha256_of
+    from sb3_hjsafe.common.utils import sha256_file
+    from sb3_hjsafe.eval.protocol import TEST_SEED
     from sb3_hjsafe.quickstart import PROTOCOL_FILE, run_quickstart
 
     results = run_quickstart(tmp_path, n_timesteps=100, n_episodes=2, tau=0.1, seed=3, threads=2, progress_bar=False)
@@ -321,7 +322,7 @@ def test_quickstart_results_hold_recoverable_starts_seed_threads_and_wall_time(t
     episodes = json.loads((tmp_path / "episodes.json").read_text())
     assert [row["seed"] for row in episodes["recoverable_shielded_episodes"]] == [TEST_SEED, TEST_SEED + 1]
     # the shipped protocol file it ran under, with its digest; its test count is the one asked for
-    assert results["protocol_sha256"] == sha256_of(PROTOCOL_FILE) and results["protocol"]["test_episodes"] == 2
+    assert results["protocol_sha256"] == sha256_file(PROTOCOL_FILE) and results["protocol"]["test_episodes"] == 2
     assert results["rule"]["tau"] == 0.1 and results["validation_seeds"] == [20_000, 20_019]
     report = (tmp_path / "report.md").read_text()
     assert "## Recoverable starts" in report and "## Ordinary starts" in report and "2 torch thread" in report

@@ -14,8 +14,9 @@ from test_select_critic import HandCritic, PushLeft, make_env
 
 from sb3_hjsafe import HJDQN
 from sb3_hjsafe.cli import main
+from sb3_hjsafe.common.utils import sha256_file
 from sb3_hjsafe.eval.closed_loop import select_tau
-from sb3_hjsafe.eval.protocol import CRITERIA, EvaluationProtocol, ShieldRule, provenance, sha256_of
+from sb3_hjsafe.eval.protocol import CRITERIA, EvaluationProtocol, ShieldRule, provenance
 
 SHIPPED = Path(__file__).resolve().parents[1] / "zoo_configs"
 
@@ -30,10 +31,10 @@ def test_values_go_to_yaml_and_back_and_every_shipped_file_reads(tmp_path):
         EvaluationProtocol.load(path)
     for path in sorted((SHIPPED / "rules").glob("*.yml")):
         ShieldRule.load(path)
-    assert sha256_of(tmp_path / "p.yml") == hashlib.sha256((tmp_path / "p.yml").read_bytes()).hexdigest()
+    assert sha256_file(tmp_path / "p.yml") == hashlib.sha256((tmp_path / "p.yml").read_bytes()).hexdigest()
     record = provenance(protocol, rule, {"protocol": tmp_path / "p.yml", "rule": None})
     assert record["protocol"]["tau_candidates"] == [0.0, 1.5] and record["rule"]["tau"] == 0.1
-    assert record["protocol_sha256"] == sha256_of(tmp_path / "p.yml") and "rule_sha256" not in record
+    assert record["protocol_sha256"] == sha256_file(tmp_path / "p.yml") and "rule_sha256" not in record
     assert record["commit"] is None or len(record["commit"]) == 40
 
 
@@ -112,7 +113,7 @@ def test_evaluate_runs_under_protocol_and_rule_files_and_records_them(tmp_path, 
     files = ["--protocol", str(tmp_path / "protocol.yml"), "--rule", str(tmp_path / "rule.yml")]
     assert main([*base, *files]) == 0
     report = json.loads((tmp_path / "evaluation.json").read_text())
-    assert report["protocol"] == protocol.to_dict() and report["protocol_sha256"] == sha256_of(tmp_path / "protocol.yml")
+    assert report["protocol"] == protocol.to_dict() and report["protocol_sha256"] == sha256_file(tmp_path / "protocol.yml")
     assert report["rule_file"] == str(tmp_path / "rule.yml") and report["rule"]["tau"] == "auto"
     assert len(report["tau_validation"]) == 1 and report["tau_validation"][0]["n_episodes"] == 2
     assert report["shielded"]["n_episodes"] == 1 and np.isfinite(report["tau"])

@@ -17,7 +17,6 @@ mode, the fallback, gap rescaling, the world model and the observation keys. Bot
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import subprocess
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -26,7 +25,7 @@ from typing import Any
 
 import yaml
 
-from sb3_hjsafe.common.utils import check_finite_number, is_finite_number, write_text_atomic
+from sb3_hjsafe.common.utils import check_finite_number, is_finite_number, sha256_file, write_text_atomic
 from sb3_hjsafe.eval.nominal_mode import parse_nominal_mode
 
 #: the first test seed, the first validation seed and their counts: the defaults of every evaluation
@@ -217,18 +216,13 @@ class ShieldRule:
         return _write_yaml(path, self.to_dict())
 
 
-def sha256_of(path: str | Path) -> str:
-    """The SHA-256 of a file's bytes: what a results file records of the protocol and rule files it ran under."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def provenance(protocol: EvaluationProtocol, rule: ShieldRule, files: Mapping[str, str | Path | None]) -> dict[str, Any]:
     """What a results file records of how it was made: the protocol and rule values, each file given (``"protocol"``,
     ``"rule"``) with its SHA-256, and the git commit of the package (``None`` outside a git checkout)."""
     record: dict[str, Any] = {"protocol": protocol.to_dict(), "rule": rule.to_dict(), "commit": _commit()}
     for name, path in files.items():
         if path is not None:
-            record[f"{name}_file"], record[f"{name}_sha256"] = str(path), sha256_of(path)
+            record[f"{name}_file"], record[f"{name}_sha256"] = str(path), sha256_file(path)
     return record
 
 
@@ -297,5 +291,4 @@ __all__ = [
     "ShieldRule",
     "provenance",
     "resolve_criterion",
-    "sha256_of",
 ]
