@@ -33,6 +33,7 @@ from benchmarks.bench_car_goal import FIGURES, summary_row
 from benchmarks.common import save, save_figure
 from experiments.common import SEED_SUFFIX, filter_results, over_seeds, parse_filter, protocol_and_rule, tradeoff_rows
 from sb3_hjsafe.common.utils import sha256_file
+from sb3_hjsafe.eval.pass_log import PassLog
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule
 from sb3_hjsafe.eval.under_protocol import tradeoff_under
 from sb3_hjsafe.hj.algorithms import load_safety_model
@@ -55,14 +56,16 @@ def make_env(**env_kwargs: Any) -> gym.Env:
     return gym.make(ENV_ID, **{"obs_keys": ("image", "proprio", "state"), **env_kwargs})
 
 
-def evaluate_filter(run: Path, agent_path: str, protocol: EvaluationProtocol, rule: ShieldRule) -> dict[str, Any]:
+def evaluate_filter(
+    run: Path, agent_path: str, protocol: EvaluationProtocol, rule: ShieldRule, log: PassLog | None = None
+) -> dict[str, Any]:
     from stable_baselines3 import PPO
 
     agent = PPO.load(agent_path, device="cpu")
     model = run / "model.zip"
     critics = run_critics(model) if protocol.checkpoints else {"final": load_safety_model(model, device="cpu")}
     envs = partial(make_env, **protocol.env_kwargs)
-    return tradeoff_rows(tradeoff_under(protocol, rule, envs, lambda env: agent, critics), summary_row)
+    return tradeoff_rows(tradeoff_under(protocol, rule, envs, lambda env: agent, critics, log=log), summary_row)
 
 
 def tradeoff_figure(
@@ -122,7 +125,7 @@ def main(
         protocol,
         key,
         f"{CACHE}_{rule.output_name(protocol)}.json",
-        lambda run, own: evaluate_filter(run, agent_path, own, rule),
+        lambda run, own, log: evaluate_filter(run, agent_path, own, rule, log),
         progress=("goals_per_episode", "goals"),
     )
     record = {"env": ENV_ID, "agent": agent_path, **made, "filters": results}

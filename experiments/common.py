@@ -13,7 +13,9 @@ from typing import Any
 
 from benchmarks.common import spread
 from sb3_hjsafe.common.utils import write_json_atomic
+from sb3_hjsafe.eval.pass_log import PassLog
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule, provenance
+from sb3_hjsafe.zoo.run import critic_digests
 
 
 def cached_evaluation(path: Path, protocol: dict[str, Any], evaluate: Callable[[], dict[str, Any]]) -> dict[str, Any]:
@@ -87,17 +89,28 @@ def filter_results(
     :param protocol: the evaluation protocol.
     :param key: what every evaluation depends on besides the run and its protocol (the agent, the rule).
     :param cache: the cache file's name inside each run folder.
-    :param evaluate: ``evaluate(run, protocol)`` -> ``{"tau", "alone", "shielded": {str(tau): row}, ...}``.
+    :param evaluate: ``evaluate(run, protocol, log)`` -> ``{"tau", "alone", "shielded": {str(tau): row}, ...}``;
+        ``log`` (:class:`~sb3_hjsafe.eval.pass_log.PassLog`, in the run's folder beside the cache) keeps each pass as
+        it ends, so that a stopped evaluation resumes, and is deleted once the evaluation is cached.
     :param progress: ``(row key, name)`` of the task's progress, e.g. ``("success_rate", "success")``: the share
         kept is stored as ``kept_<name>``.
     """
     row_key, name_of_progress = progress
     results: dict[str, Any] = {}
+    passes = cache.replace(".json", ".passes.json")
+
+    def logged(run: Path, own: EvaluationProtocol) -> dict[str, Any]:
+        context = {**key, "protocol": own.to_dict(), "critics": critic_digests(run / "model.zip", own.checkpoints)}
+        log = PassLog(run / passes, context)
+        if log.resumed:
+            print(f"{run}: resuming its evaluation, {log.resumed} passes read back")
+        made = evaluate(run, own, log)
+        return {**made, "passes_resumed": log.resumed} if log.resumed else made
+
     for name, run, taus in filters:
         own = protocol if taus is None else dataclasses.replace(protocol, tau_candidates=tuple(taus))
-        result = cached_evaluation(
-            run / cache, {**key, "protocol": own.to_dict()}, lambda run=run, own=own: evaluate(run, own)
-        )
+        result = cached_evaluation(run / cache, {**key, "protocol": own.to_dict()}, lambda run=run, own=own: logged(run, own))
+        (run / passes).unlink(missing_ok=True)  # cached: its passes are done with
         chosen, alone = result["shielded"][str(result["tau"])], result["alone"]
         results[name] = {
             "run": str(run),

@@ -30,6 +30,7 @@ from benchmarks.common import save
 from experiments.car_goal_filter import tradeoff_figure
 from experiments.common import filter_results, over_seeds, parse_filter, protocol_and_rule, tradeoff_rows
 from sb3_hjsafe.envs.maniskill_apple import PickAndPlaceScript
+from sb3_hjsafe.eval.pass_log import PassLog
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule
 from sb3_hjsafe.eval.under_protocol import tradeoff_under
 from sb3_hjsafe.hj.algorithms import load_safety_model
@@ -45,10 +46,11 @@ def make_env(**env_kwargs: Any) -> gym.Env:
     return gym.make(ENV_ID, **env_kwargs)
 
 
-def evaluate_filter(run: Path, protocol: EvaluationProtocol, rule: ShieldRule) -> dict[str, Any]:
+def evaluate_filter(run: Path, protocol: EvaluationProtocol, rule: ShieldRule, log: PassLog | None = None) -> dict[str, Any]:
     critic = load_safety_model(run / "model.zip", device="cpu")
     envs = partial(make_env, **protocol.env_kwargs)
-    return tradeoff_rows(tradeoff_under(protocol, rule, envs, PickAndPlaceScript, {"final": critic}), summary_row)
+    made = tradeoff_under(protocol, rule, envs, PickAndPlaceScript, {"final": critic}, log=log)
+    return tradeoff_rows(made, summary_row)
 
 
 def main(
@@ -64,7 +66,7 @@ def main(
         protocol,
         {"rule": made["rule"]},
         f"{CACHE}_{rule.output_name(protocol)}.json",
-        lambda run, own: evaluate_filter(run, own, rule),
+        lambda run, own, log: evaluate_filter(run, own, rule, log),
         progress=("success_rate", "success"),
     )
     save("maniskill_filter", {"env": ENV_ID, **made, "filters": results, "over_seeds": over_seeds(results, "success")})

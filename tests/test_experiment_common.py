@@ -8,8 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from experiments.common import over_seeds, parse_filter, protocol_and_rule
+from experiments.common import filter_results, over_seeds, parse_filter, protocol_and_rule
 from sb3_hjsafe.common.utils import sha256_file
+from sb3_hjsafe.eval.protocol import EvaluationProtocol
 
 CONFIGS = Path(__file__).resolve().parents[1] / "zoo_configs"
 
@@ -63,3 +64,30 @@ def test_protocol_and_rule_files_with_the_fields_a_command_line_replaces():
     assert made["overrides"] == {"protocol": {"checkpoints": False}, "rule": {"fallback": "safest"}}
     with pytest.raises(ValueError, match="unknown fallback 'nearest'"):
         protocol_and_rule(protocol_file, rule_file, rule_fields={"fallback": "nearest"})
+
+
+def test_a_stopped_filter_evaluation_resumes_from_its_runs_pass_log_and_the_log_goes_once_cached(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "model.zip").write_bytes(b"a critic")
+    protocol, calls = EvaluationProtocol(checkpoints=False), []
+
+    def evaluate(run, own, log):
+        calls.append(log.resumed)
+        if log.get("first") is None:
+            log.put("first", {"violations_per_episode": 2.0})
+            raise KeyboardInterrupt  # stopped after its first pass
+        alone, shielded = {"violations_per_episode": 4.0, "g": 2.0}, {"violations_per_episode": 1.0, "g": 1.0}
+        return {"tau": 0.0, "alone": alone, "shielded": {"0.0": shielded}}
+
+    def results():
+        filters = [("a filter", run, None)]
+        return filter_results(filters, protocol, {"agent": "x"}, "task.json", evaluate, progress=("g", "goals"))
+
+    with pytest.raises(KeyboardInterrupt):
+        results()
+    assert (run / "task.passes.json").is_file() and not (run / "task.json").exists()
+    found = results()["a filter"]
+    assert calls == [0, 1] and found["passes_resumed"] == 1
+    assert found["kept_violations"] == 0.25 and found["kept_goals"] == 0.5
+    assert not (run / "task.passes.json").exists() and (run / "task.json").is_file()

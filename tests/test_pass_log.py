@@ -15,11 +15,13 @@ from helpers import SMALL_IMAGE, TINY_CNN
 from test_select_critic import HandCritic, PushLeft, make_env
 
 import sb3_hjsafe.eval.closed_loop as closed_loop
+import sb3_hjsafe.eval.under_protocol as under_protocol
 from sb3_hjsafe import HJDQN
 from sb3_hjsafe.cli import main
 from sb3_hjsafe.eval.closed_loop import select_critic
 from sb3_hjsafe.eval.pass_log import NOMINAL, PassLog
 from sb3_hjsafe.eval.protocol import EvaluationProtocol, ShieldRule
+from sb3_hjsafe.eval.under_protocol import tradeoff_under
 
 
 class Stop(Exception):
@@ -48,7 +50,8 @@ def stopping_at_pass(monkeypatch, number: int) -> None:
             raise Stop
         return real_run_episodes(*args, **kwargs)
 
-    monkeypatch.setattr(closed_loop, "run_episodes", run_episodes)
+    monkeypatch.setattr(closed_loop, "run_episodes", run_episodes)  # the validation's passes
+    monkeypatch.setattr(under_protocol, "run_episodes", run_episodes)  # the trade-off's test passes
 
 
 def outcome(row: dict) -> dict:
@@ -80,6 +83,34 @@ def test_a_stopped_choice_resumes_from_its_log_and_chooses_as_an_uninterrupted_o
     assert pusher.calls == 0, "the pusher's passes were read back, not run again"
     assert balancer.calls > 0, "the balancer's stopped pass ran"
     assert len(resumed_log) == 5 and resumed_log.get("balancer, tau=0.0")["violations_per_episode"] == 0
+
+
+def test_the_trade_off_keeps_its_test_passes_too_and_a_resumed_one_equals_an_uninterrupted_one(tmp_path, monkeypatch):
+    protocol = EvaluationProtocol(
+        validation_episodes=2, test_episodes=2, max_steps=60, starts="all", tau_candidates=[0.0, -2.0],
+        tau_criterion="return", success_key=None,
+    )  # fmt: skip
+    rule = ShieldRule(tau="auto")
+
+    def trade_off(critic, log):
+        return tradeoff_under(protocol, rule, make_env, lambda env: PushLeft(), {"final": critic}, log=log)
+
+    whole = trade_off(HandCritic(True), None)
+    log = PassLog(tmp_path / "passes.json", {"evaluation": 2})
+    with monkeypatch.context() as patch:  # validation: the nominal and two taus; test: the nominal and tau 0 end
+        stopping_at_pass(patch, 6)
+        with pytest.raises(Stop):
+            trade_off(HandCritic(True), log)
+    assert sorted(name for name in log.passes if name.startswith("test")) == ["test: nominal alone", "test: tau=0"]
+    critic = CountingCritic(True)
+    resumed = trade_off(critic, PassLog(tmp_path / "passes.json", {"evaluation": 2}))
+    assert (resumed["critic"], resumed["tau"]) == (whole["critic"], whole["tau"]) == ("final", 0.0)
+    assert critic.calls > 0  # the last test pass ran
+    for tau in (0.0, -2.0):
+        assert [episode.violations for episode in resumed["shielded"][tau]] == [
+            episode.violations for episode in whole["shielded"][tau]
+        ]
+    assert [episode.steps for episode in resumed["alone"]] == [episode.steps for episode in whole["alone"]]
 
 
 def test_a_log_of_another_evaluation_or_an_unreadable_one_is_started_afresh(tmp_path):

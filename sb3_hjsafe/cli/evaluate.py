@@ -204,12 +204,8 @@ def _pass_log(path: Path, args: argparse.Namespace, protocol: Any, rule: Any, en
     files, nominal, protocol, rule and environment: a log of any other evaluation is started afresh."""
     from sb3_hjsafe.common.utils import sha256_file
     from sb3_hjsafe.eval.pass_log import PassLog
-    from sb3_hjsafe.zoo.run import run_checkpoints
+    from sb3_hjsafe.zoo.run import critic_digests
 
-    model = Path(args.model)
-    critic_files = [model]
-    if protocol.checkpoints:
-        critic_files += [path for _, path in run_checkpoints(model.parent / "checkpoints")]
     nominal = Path(args.nominal) if args.nominal and Path(args.nominal).is_file() else None
     context = {
         "env": args.env,
@@ -218,7 +214,7 @@ def _pass_log(path: Path, args: argparse.Namespace, protocol: Any, rule: Any, en
         "protocol": protocol.to_dict(),
         "rule": rule.to_dict(),
         "side_by_side": args.validation_side_by_side,
-        "critics": {path.name: sha256_file(path) for path in critic_files},
+        "critics": critic_digests(args.model, protocol.checkpoints),
         "nominal": {"name": args.nominal, "algo": args.nominal_algo, "sha256": nominal and sha256_file(nominal)},
     }
     log = PassLog(path, context)

@@ -2,8 +2,9 @@
 
 Choosing a critic among a run's checkpoints and its tau drives every pair (critic, tau) through the validation
 episodes: for a vision critic on a CPU that is hours, longer than a machine may be held. :class:`PassLog` writes
-each pass's summary atomically the moment it ends; :func:`~sb3_hjsafe.eval.closed_loop.select_critic` reads a pass
-back instead of running it again. A log belongs to one evaluation: its ``context`` (the protocol and rule, the
+each pass's summary atomically the moment it ends; :func:`~sb3_hjsafe.eval.closed_loop.select_critic` (and
+:func:`~sb3_hjsafe.eval.under_protocol.tradeoff_under`, for its test passes too) reads a pass back instead of running
+it again. A log belongs to one evaluation: its ``context`` (the protocol and rule, the
 critics' files, anything else that decides the episodes) is stored with it, and a log whose context differs is
 started afresh rather than mixed with passes of another evaluation. The episodes are seeded, so a pass read back
 equals the pass a fresh run would have made.

@@ -8,12 +8,13 @@ was made. ``sb3-hjsafe evaluate``, the quickstart and the task experiments run t
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 
-from sb3_hjsafe.eval.closed_loop import compare_with_and_without_shield, run_episodes, select_critic
+from sb3_hjsafe.eval.closed_loop import EpisodeResult, compare_with_and_without_shield, run_episodes, select_critic
 from sb3_hjsafe.eval.nominal_mode import acting
 from sb3_hjsafe.eval.pass_log import PassLog
 from sb3_hjsafe.eval.protocol import CRITERIA, EvaluationProtocol, ShieldRule, provenance
@@ -134,6 +135,8 @@ def tradeoff_under(
     tau: the nominal alone and the chosen critic's filter at every candidate tau on the test episodes, each policy
     with a nominal of its own (so that each draws the same per-episode noise).
 
+    :param log: the validation and test passes kept as each ends and read back on a resumed run
+        (:class:`~sb3_hjsafe.eval.pass_log.PassLog`).
     :return: ``critic`` (the chosen one's name), ``tau``, ``tau_validation`` (the rows of the choice), ``alone`` (the
         nominal's test episodes, :class:`~sb3_hjsafe.eval.closed_loop.EpisodeResult`) and ``shielded`` (tau ->
         episodes, every candidate).
@@ -144,16 +147,25 @@ def tradeoff_under(
     options = rule.filter_options()
     env = make_env()
 
-    def test(policy: Any, desc: str) -> list[Any]:
-        return run_episodes(
-            env, policy, protocol.test_episodes, protocol.test_seed, protocol.max_steps, protocol.failure_key,
+    def test(policy: Callable[[], Any], desc: str) -> list[EpisodeResult]:
+        key = f"test: {desc}"  # the test passes are kept in the log too, beside the validation's
+        stored = log.get(key) if log is not None else None
+        if stored is not None:
+            return [EpisodeResult(**episode) for episode in stored["episodes"]]
+        episodes = run_episodes(
+            env, policy(), protocol.test_episodes, protocol.test_seed, protocol.max_steps, protocol.failure_key,
             desc, progress_bar, protocol.success_key,
         )  # fmt: skip
+        if log is not None:
+            log.put(key, {"episodes": [asdict(episode) for episode in episodes]})
+        return episodes
 
-    alone = test(KeyedPolicy(nominal(env), options["nominal_keys"]), "nominal alone")
+    alone = test(lambda: KeyedPolicy(nominal(env), options["nominal_keys"]), "nominal alone")
     taus = protocol.tau_candidates if rule.tau == "auto" else (chosen,)
     shielded = {
-        tau: test(ShieldedPolicy.from_rule(nominal(env), critics[name], rule, tau, world_model), f"tau={tau:g}")
+        tau: test(
+            lambda tau=tau: ShieldedPolicy.from_rule(nominal(env), critics[name], rule, tau, world_model), f"tau={tau:g}"
+        )
         for tau in taus
     }
     env.close()

@@ -21,7 +21,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.noise import ActionNoise, NormalActionNoise, OrnsteinUhlenbeckActionNoise
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_hjsafe.common.utils import atomic_path, package_versions, write_json_atomic, write_text_atomic
+from sb3_hjsafe.common.utils import atomic_path, package_versions, sha256_file, write_json_atomic, write_text_atomic
 from sb3_hjsafe.envs import (
     check_env_id,
     check_observation_space,
@@ -281,6 +281,14 @@ def run_critics(model_path: str | Path, device: str = "cpu") -> dict[str, Any]:
         if steps < final.num_timesteps
     }
     return {**critics, "final": final}
+
+
+def critic_digests(model_path: str | Path, checkpoints: bool) -> dict[str, str]:
+    """File name -> SHA-256 of the critics an evaluation draws from: the model, and with ``checkpoints`` every
+    checkpoint of its run (what decides :class:`~sb3_hjsafe.eval.pass_log.PassLog`'s passes)."""
+    model = Path(model_path)
+    files = [model, *(path for _, path in run_checkpoints(model.parent / "checkpoints"))] if checkpoints else [model]
+    return {path.name: sha256_file(path) for path in files}
 
 
 def latest_checkpoint(folder: Path) -> Path | None:
