@@ -7,7 +7,10 @@ each step a real ``sb3-hjsafe`` command in a child process.
 import copy
 import json
 import shutil
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -17,6 +20,8 @@ from sb3_hjsafe.cli import main
 from sb3_hjsafe.grid import GridError, GridStepError, load_grid, parse_grid, plan_grid, run_grid
 from sb3_hjsafe.grid.report import closed_loop_markdown, closed_loop_rows, merge_results, saliency_report
 from sb3_hjsafe.grid.run import done_file, log_file
+from sb3_hjsafe.zoo.resume import read_resume_point
+from sb3_hjsafe.zoo.run import training_parts
 
 TINY_GRID = {
     "env": "sb3_hjsafe/DubinsCar-v0",
@@ -241,6 +246,33 @@ def test_an_interrupted_training_resumes_from_its_checkpoint(finished_grid, tmp_
     assert f"resumed from {cell / 'checkpoints' / 'checkpoint_24_steps.zip'}" in log_file(out, train).read_text()
     assert (cell / "model.zip").is_file() and (cell / "evaluation.json").is_file()
     assert done_file(out, train).is_file() and done_file(out, evaluate).is_file()
+
+
+def test_a_stopped_grid_stops_its_running_training_at_a_resume_point(tmp_path):
+    """``kill GRID_PID`` (SIGTERM) reaches the step's own process: no training runs on in the cell as an orphan."""
+    grid = copy.deepcopy(TINY_GRID)
+    grid.update(seeds=[0], n_timesteps=20_000, checkpoint_freq=50)
+    path = write_grid(tmp_path, grid)
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "sb3_hjsafe", "grid", str(path), "--output", str(out)]
+    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    cell = out / "cells" / "scratch_cnn-finetuned-seed0"
+    deadline = time.time() + 240
+    try:
+        while read_resume_point(cell / "checkpoints") is None:
+            assert process.poll() is None, f"the grid ended before its training's first resume point: {process.stdout.read()}"
+            assert time.time() < deadline, "no resume point within 240 s"
+            time.sleep(0.2)
+        process.send_signal(signal.SIGTERM)
+        output = process.communicate(timeout=120)[0]
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode != 0 and "stopped by a signal, with a resume point" in output
+    (part,) = training_parts(cell)
+    assert part["stopped"] and part["end_step"] < 20_000  # the training got the signal and stopped, saved
+    assert read_resume_point(cell / "checkpoints")["num_timesteps"] == part["end_step"]
+    assert not (cell / "model.zip").exists()
 
 
 def test_only_runs_the_matching_steps_and_what_they_need(monkeypatch, tmp_path):

@@ -11,8 +11,10 @@ from __future__ import annotations
 import fcntl
 import fnmatch
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -80,11 +82,11 @@ def run_step(
             handle.flush()
             where = cwd if cwd is not None and Path(cwd).is_dir() else None
             command = [sys.executable, "-m", "sb3_hjsafe", *argv]
-            result = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, cwd=where)
-    if result.returncode != 0:
+            returncode = run_child(command, handle, where)
+    if returncode != 0:
         tail = Path(log).read_text().splitlines()[-5:]
         # 130: a training stopped by SIGTERM / SIGINT at a resume point (sb3-hjsafe train's exit code for it)
-        how = "stopped by a signal, with a resume point" if result.returncode == 130 else f"failed (exit {result.returncode})"
+        how = "stopped by a signal, with a resume point" if returncode == 130 else f"failed (exit {returncode})"
         raise GridStepError(f"step {how}: sb3-hjsafe {' '.join(argv)}\nlog {log}:\n" + "\n".join(tail))
     seconds = time.time() - start
     record: dict[str, Any] = {"argv": list(argv), "seconds": seconds, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
@@ -96,6 +98,28 @@ def run_step(
         write_json_atomic(Path(folder) / "cell.json", cell_record)
     write_json_atomic(done, record)
     return seconds
+
+
+def run_child(command: list[str], handle: Any, cwd: str | None) -> int:
+    """Run a step's process to its end; its exit code.
+
+    A SIGTERM to the grid process (``kill``, a scheduler's stop) is passed on to the step's process, so that a stopped
+    grid leaves nothing running on in its cell (a training then stops at a resume point, and a re-run of the grid
+    resumes it rather than starting a second training beside an orphan). Only the main thread can take signals:
+    elsewhere (a Ray worker) the step runs as it is.
+    """
+    child = subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, cwd=cwd)
+    forwarding = threading.current_thread() is threading.main_thread()
+    if forwarding:
+        previous = signal.signal(signal.SIGTERM, lambda signum, frame: child.send_signal(signum))
+    try:
+        return child.wait()
+    finally:
+        if forwarding:
+            signal.signal(signal.SIGTERM, previous)
+        if child.poll() is None:  # the grid process itself is going (an error, Ctrl-C): its step goes with it
+            child.terminate()
+            child.wait()
 
 
 def resumed_from_steps(folder: Path) -> list[int]:
