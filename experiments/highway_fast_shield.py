@@ -59,7 +59,11 @@ def history_stride(spec: Any) -> int:
 def env_factory(run: Path, protocol_env_kwargs: dict[str, Any] | None = None) -> Any:
     """Evaluation envs with the critic's frames (as it was trained) beside the agent's kinematics, and a protocol's
     options on top of the run's."""
-    config = yaml.safe_load((run / "config.yml").read_text())
+    return env_factory_of(yaml.safe_load((run / "config.yml").read_text()), protocol_env_kwargs)
+
+
+def env_factory_of(config: dict[str, Any], protocol_env_kwargs: dict[str, Any] | None = None) -> Any:
+    """:func:`env_factory` of a critic config's hyperparameters (a run's ``config.yml``, or a config file's entry)."""
     env_kwargs = {**(config.get("env_kwargs") or {}), **(protocol_env_kwargs or {})}
     stride = history_stride(config.get("env_wrapper"))
 

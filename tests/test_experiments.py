@@ -266,3 +266,61 @@ def test_highway_fast_results_name_each_critics_backbone_training_as_the_grid_do
     from experiments.highway_fast_shield import training_of
 
     assert training_of(config) == expected
+
+
+def test_probe_highway_fast_margins_of_the_neighbouring_lanes_by_hand():
+    import yaml as yaml_
+
+    from experiments.highway_fast_shield import ENV_ID, env_factory_of
+    from experiments.probe_highway_fast import CONFIG, MIN_GAP, neighbour_margin, targets_of
+
+    env = env_factory_of(yaml_.safe_load(CONFIG.read_text())[ENV_ID])()
+    checked = set()
+    for seed in range(6):
+        _, info = env.reset(seed=seed)
+        road, ego = env.unwrapped.road, env.unwrapped.vehicle
+        start, end, lane = ego.lane_index
+        lanes = len(road.network.graph[start][end])
+        for offset in (-1, 1):
+            if not 0 <= lane + offset < lanes:
+                assert neighbour_margin(env, offset) == -MIN_GAP  # no lane there: as unsafe as a touch
+                checked.add("no lane")
+                continue
+            ahead = [
+                (ego.lane_distance_to(v), v) for v in road.vehicles
+                if v is not ego and v.lane_index == (start, end, lane + offset) and ego.lane_distance_to(v) > 0
+            ]  # fmt: skip
+            if not ahead:
+                continue
+            distance, front = min(ahead, key=lambda pair: pair[0])
+            gap = min(distance - (ego.LENGTH + front.LENGTH) / 2, 100.0)
+            by_hand = gap - (MIN_GAP + max(ego.speed - front.speed, 0.0))
+            assert neighbour_margin(env, offset) == pytest.approx(by_hand)
+            checked.add("a lane")
+        margin, gap, closing, *_ = targets_of(env, info)
+        assert margin == info["margin"] and gap == pytest.approx(margin + MIN_GAP + closing)
+    env.close()
+    assert checked == {"no lane", "a lane"}  # both cases were met
+
+
+def test_probe_highway_fast_runs_on_real_weights(tmp_path, results):
+    from stable_baselines3 import DQN
+
+    from experiments import probe_highway_fast
+
+    agent = tmp_path / "dqn.zip"
+    DQN("MlpPolicy", gym.make("highway-fast-v0"), buffer_size=10).save(agent)
+    rows = probe_highway_fast.main(str(agent), episodes=4, steps=5, results="probe_fast")
+    record = json.loads((results / "probe_fast.json").read_text())
+    assert (
+        list(record["results"])
+        == list(rows)
+        == [
+            "dinov2_cls, frozen, standardised",
+            "efficientnet_lite0, frozen, standardised",
+            "scratch_cnn trained with the head",
+        ]
+    )
+    assert set(rows["scratch_cnn trained with the head"]) == {*probe_highway_fast.TARGETS, "ms_per_observation"}
+    assert rows["dinov2_cls, frozen, standardised"]["ms_per_observation"] > 0
+    assert record["observations"]["train"] > 0 and record["observations"]["test"] > 0

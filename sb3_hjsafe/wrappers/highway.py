@@ -72,7 +72,9 @@ class HighwayMargin(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, self._with_safety(info)
 
 
-def lane_gap_margin(road: Any, ego: Any, min_gap: float, time_headway: float, horizon: float) -> float:
+def lane_gap_margin(
+    road: Any, ego: Any, min_gap: float, time_headway: float, horizon: float, lane_index: Any = None
+) -> float:
     """The gap to the vehicle ahead in ``ego``'s lane, bumper to bumper, minus a closing-speed safe distance.
 
     :param road: a highway-env ``Road``.
@@ -80,9 +82,11 @@ def lane_gap_margin(road: Any, ego: Any, min_gap: float, time_headway: float, ho
     :param min_gap: the gap, in metres, below which the ego is unsafe even at equal speeds.
     :param time_headway: seconds of closing speed added to the safe distance.
     :param horizon: the gap reported when no vehicle is ahead (and the largest one reported).
+    :param lane_index: another lane's highway-env index (a neighbouring lane, for the margin the ego would have
+        there); default: its own.
     :return: the margin; at most ``-min_gap`` once the ego has crashed.
     """
-    front, _ = road.neighbour_vehicles(ego, ego.lane_index)
+    front, _ = road.neighbour_vehicles(ego, ego.lane_index if lane_index is None else lane_index)
     if front is None:
         gap, closing = horizon, 0.0
     else:
