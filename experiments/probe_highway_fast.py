@@ -13,6 +13,8 @@ critics' ``standardize_tokens``; the shipped Scratch encoder trained with the he
 the held-out episodes: R^2 of each target, the error where the margin is small, and the encoding cost.
 
     python -m experiments.probe_highway_fast --agent runs/agents/dqn/highway-fast-v0_1/highway-fast-v0.zip
+    python -m experiments.probe_highway_fast --agent AGENT --backbones dinov2_patch --no-scratch \\
+        --results probe_highway_fast_patch
 
 Results: ``benchmarks/results/probe_highway_fast.json``; the table in ``docs/notes/pretrained_backbones.md``.
 """
@@ -101,7 +103,15 @@ def scores(true: np.ndarray, predicted: np.ndarray) -> dict[str, dict[str, float
     return found
 
 
-def main(agent_path: str, episodes: int, steps: int, results: str = "probe_highway_fast", seed: int = 0) -> dict[str, Any]:
+def main(
+    agent_path: str,
+    episodes: int,
+    steps: int,
+    results: str = "probe_highway_fast",
+    seed: int = 0,
+    backbones: tuple[str, ...] = FROZEN,
+    scratch: bool = True,
+) -> dict[str, Any]:
     from stable_baselines3 import DQN
 
     th.set_num_threads(1)
@@ -117,12 +127,13 @@ def main(agent_path: str, episodes: int, steps: int, results: str = "probe_highw
         rows[name] = {**scores(targets[~train], predicted[~train]), "ms_per_observation": ms}
         print(f"{name}: " + ", ".join(f"{k} R2 {rows[name][k]['r2']:.3f}" for k in TARGETS), flush=True)
 
-    for name in FROZEN:
+    for name in backbones:
         features, ms = encode(make_backbone(name, **BACKBONES[name]).eval(), data["image"], "history as one image")
         record(f"{name}, frozen, standardised", features, ms)
         rows[f"{name}, frozen, standardised"]["token_variation"] = token_variation(features[train])
-    images = backbone_inputs(data["image"], "history as one image")
-    record("scratch_cnn trained with the head", images, None, make_backbone("scratch_cnn"))
+    if scratch:  # the reference: the shipped Scratch encoder, trained with the head
+        images = backbone_inputs(data["image"], "history as one image")
+        record("scratch_cnn trained with the head", images, None, make_backbone("scratch_cnn"))
     save(
         results,
         {
@@ -132,7 +143,7 @@ def main(agent_path: str, episodes: int, steps: int, results: str = "probe_highw
             "explore": 0.3,
             "observations": {"train": int(train.sum()), "test": int((~train).sum()), "near_boundary": NEAR_BOUNDARY},
             "head": {"net_arch": [256, 256], "steps": steps, "batch_size": 64, "learning_rate": 5e-4},
-            "backbones": {name: BACKBONES[name] for name in FROZEN},
+            "backbones": {name: BACKBONES[name] for name in backbones},
             "results": rows,
         },
     )
@@ -144,6 +155,8 @@ if __name__ == "__main__":
     parser.add_argument("--agent", required=True, help="the saved DQN agent on the kinematics (.zip)")
     parser.add_argument("--episodes", type=int, default=200, help="episodes collected (a quarter held out; default: 200)")
     parser.add_argument("--steps", type=int, default=3000, help="gradient steps of each head (default: 3000)")
+    parser.add_argument("--backbones", nargs="+", default=list(FROZEN), choices=list(BACKBONES), help="frozen backbones")
+    parser.add_argument("--no-scratch", action="store_true", help="leave out the Scratch encoder trained with the head")
     parser.add_argument("--results", default="probe_highway_fast", help="results file stem (benchmarks/results/)")
     args = parser.parse_args()
-    main(args.agent, args.episodes, args.steps, args.results)
+    main(args.agent, args.episodes, args.steps, args.results, backbones=tuple(args.backbones), scratch=not args.no_scratch)

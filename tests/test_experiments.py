@@ -324,3 +324,6 @@ def test_probe_highway_fast_runs_on_real_weights(tmp_path, results):
     assert set(rows["scratch_cnn trained with the head"]) == {*probe_highway_fast.TARGETS, "ms_per_observation"}
     assert rows["dinov2_cls, frozen, standardised"]["ms_per_observation"] > 0
     assert record["observations"]["train"] > 0 and record["observations"]["test"] > 0
+    patch = probe_highway_fast.main(str(agent), 4, 5, "probe_patch", backbones=("dinov2_patch",), scratch=False)
+    assert list(patch) == ["dinov2_patch, frozen, standardised"]
+    assert list(json.loads((results / "probe_patch.json").read_text())["backbones"]) == ["dinov2_patch"]
