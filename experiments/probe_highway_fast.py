@@ -90,13 +90,14 @@ def collect(agent: Any, episodes: int, seed: int, explore: float = 0.3) -> dict[
 
 def scores(true: np.ndarray, predicted: np.ndarray) -> dict[str, dict[str, float | None]]:
     """Per target: R^2 over the held-out rows, RMSE there, and RMSE where the true margin is below
-    :data:`~experiments.probe_frame_history.NEAR_BOUNDARY`."""
+    :data:`~experiments.probe_frame_history.NEAR_BOUNDARY`; R^2 is ``None`` where the target does not vary there."""
     near = true[:, 0] < NEAR_BOUNDARY
     found: dict[str, dict[str, float | None]] = {}
     for i, name in enumerate(TARGETS):
         error = true[:, i] - predicted[:, i]
+        spread = ((true[:, i] - true[:, i].mean()) ** 2).sum()
         found[name] = {
-            "r2": float(1.0 - (error**2).sum() / ((true[:, i] - true[:, i].mean()) ** 2).sum()),
+            "r2": float(1.0 - (error**2).sum() / spread) if spread > 0 else None,
             "rmse": float(np.sqrt((error**2).mean())),
             "rmse_near_boundary": float(np.sqrt((error[near] ** 2).mean())) if near.any() else None,
         }
@@ -125,7 +126,7 @@ def main(
         # (proprioception "raw": there is none to standardise)
         predicted = fit(inputs, no_proprio, targets, train, steps, seed, encoder, proprio_scaling="raw")
         rows[name] = {**scores(targets[~train], predicted[~train]), "ms_per_observation": ms}
-        print(f"{name}: " + ", ".join(f"{k} R2 {rows[name][k]['r2']:.3f}" for k in TARGETS), flush=True)
+        print(f"{name}: " + ", ".join(f"{k} R2 {rows[name][k]['r2']}" for k in TARGETS), flush=True)
 
     for name in backbones:
         features, ms = encode(make_backbone(name, **BACKBONES[name]).eval(), data["image"], "history as one image")
