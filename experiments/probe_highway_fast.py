@@ -15,6 +15,7 @@ the held-out episodes: R^2 of each target, the error where the margin is small, 
     python -m experiments.probe_highway_fast --agent runs/agents/dqn/highway-fast-v0_1/highway-fast-v0.zip
     python -m experiments.probe_highway_fast --agent AGENT --backbones dinov2_patch --no-scratch \\
         --results probe_highway_fast_patch
+    python -m experiments.probe_highway_fast --agent AGENT --render-size 128 --no-scratch --results probe_highway_fast_128
 
 Results: ``benchmarks/results/probe_highway_fast.json``; the table in ``docs/notes/pretrained_backbones.md``.
 """
@@ -66,9 +67,32 @@ def targets_of(env: gym.Env, info: dict[str, Any]) -> list[float]:
     return [info["margin"], gap, closing, neighbour_margin(env, -1), neighbour_margin(env, 1)]
 
 
-def collect(agent: Any, episodes: int, seed: int, explore: float = 0.3) -> dict[str, np.ndarray]:
-    """The critic's frames and their targets over the agent's episodes, a random action ``explore`` of the time."""
-    config = yaml.safe_load(CONFIG.read_text())[ENV_ID]
+#: the shipped critic's frame size (``screen_width`` / ``screen_height`` of its config)
+RENDER_SIZE = 64
+
+
+def rendered_at(config: dict[str, Any], size: int) -> dict[str, Any]:
+    """The critic config with its frames drawn at ``size`` pixels: the same view of the road (the scaling grows
+    with the screen), more pixels per car."""
+    screen = config["env_kwargs"]["config"]
+    scaling = screen["scaling"] * size / screen["screen_width"]
+    env_config = {**screen, "screen_width": size, "screen_height": size, "scaling": scaling}
+    return {**config, "env_kwargs": {**config["env_kwargs"], "config": env_config}}
+
+
+def backbone_options(name: str, size: int) -> dict[str, Any]:
+    """A probe backbone's options for frames of ``size`` pixels: EfficientNet at that size, DINOv2 at the largest
+    multiple of its 14 px patch not above it (the shipped 56 px for the 64 px frames)."""
+    options = dict(BACKBONES[name])
+    if size != RENDER_SIZE:
+        options["image_size"] = 14 * (size // 14) if name.startswith("dinov2") else size
+    return options
+
+
+def collect(agent: Any, episodes: int, seed: int, explore: float = 0.3, size: int = RENDER_SIZE) -> dict[str, np.ndarray]:
+    """The critic's frames (drawn at ``size`` pixels) and their targets over the agent's episodes, a random action
+    ``explore`` of the time."""
+    config = rendered_at(yaml.safe_load(CONFIG.read_text())[ENV_ID], size)
     env = env_factory_of(config)()
     rng = np.random.default_rng(seed)
     rows: dict[str, list[Any]] = {"image": [], "episode": [], "targets": []}
@@ -112,11 +136,12 @@ def main(
     seed: int = 0,
     backbones: tuple[str, ...] = FROZEN,
     scratch: bool = True,
+    size: int = RENDER_SIZE,
 ) -> dict[str, Any]:
     from stable_baselines3 import DQN
 
     th.set_num_threads(1)
-    data = collect(DQN.load(agent_path, device="cpu"), episodes, seed)
+    data = collect(DQN.load(agent_path, device="cpu"), episodes, seed, size=size)
     targets = data["targets"].astype(np.float32)
     train = data["episode"] < int(0.75 * episodes)  # whole episodes held out: no neighbouring frames in both splits
     no_proprio = th.zeros((len(targets), 0))  # the highway-fast critics see the frames alone
@@ -129,7 +154,8 @@ def main(
         print(f"{name}: " + ", ".join(f"{k} R2 {rows[name][k]['r2']}" for k in TARGETS), flush=True)
 
     for name in backbones:
-        features, ms = encode(make_backbone(name, **BACKBONES[name]).eval(), data["image"], "history as one image")
+        backbone = make_backbone(name, **backbone_options(name, size)).eval()
+        features, ms = encode(backbone, data["image"], "history as one image")
         record(f"{name}, frozen, standardised", features, ms)
         rows[f"{name}, frozen, standardised"]["token_variation"] = token_variation(features[train])
     if scratch:  # the reference: the shipped Scratch encoder, trained with the head
@@ -144,7 +170,8 @@ def main(
             "explore": 0.3,
             "observations": {"train": int(train.sum()), "test": int((~train).sum()), "near_boundary": NEAR_BOUNDARY},
             "head": {"net_arch": [256, 256], "steps": steps, "batch_size": 64, "learning_rate": 5e-4},
-            "backbones": {name: BACKBONES[name] for name in backbones},
+            "render_size": size,
+            "backbones": {name: backbone_options(name, size) for name in backbones},
             "results": rows,
         },
     )
@@ -158,6 +185,10 @@ if __name__ == "__main__":
     parser.add_argument("--steps", type=int, default=3000, help="gradient steps of each head (default: 3000)")
     parser.add_argument("--backbones", nargs="+", default=list(FROZEN), choices=list(BACKBONES), help="frozen backbones")
     parser.add_argument("--no-scratch", action="store_true", help="leave out the Scratch encoder trained with the head")
+    parser.add_argument("--render-size", type=int, default=RENDER_SIZE, help="frame size in pixels (default: 64)")
     parser.add_argument("--results", default="probe_highway_fast", help="results file stem (benchmarks/results/)")
     args = parser.parse_args()
-    main(args.agent, args.episodes, args.steps, args.results, backbones=tuple(args.backbones), scratch=not args.no_scratch)
+    main(
+        args.agent, args.episodes, args.steps, args.results, backbones=tuple(args.backbones),
+        scratch=not args.no_scratch, size=args.render_size,
+    )  # fmt: skip

@@ -327,3 +327,24 @@ def test_probe_highway_fast_runs_on_real_weights(tmp_path, results):
     patch = probe_highway_fast.main(str(agent), 4, 5, "probe_patch", backbones=("dinov2_patch",), scratch=False)
     assert list(patch) == ["dinov2_patch, frozen, standardised"]
     assert list(json.loads((results / "probe_patch.json").read_text())["backbones"]) == ["dinov2_patch"]
+
+
+def test_probe_highway_fast_draws_the_same_view_at_more_pixels():
+    import yaml as yaml_
+
+    from experiments.highway_fast_shield import ENV_ID, env_factory_of
+    from experiments.probe_highway_fast import CONFIG, backbone_options, rendered_at
+
+    config = yaml_.safe_load(CONFIG.read_text())[ENV_ID]
+    frames = {}
+    for size in (64, 128):
+        env = env_factory_of(rendered_at(config, size))()
+        frames[size] = env.reset(seed=3)[0]["image"]
+        env.close()
+    assert frames[64].shape == (64, 64, 3) and frames[128].shape == (128, 128, 3)
+    # the same view: the larger frame, halved, is the smaller one up to the drawing's anti-aliasing
+    halved = frames[128].reshape(64, 2, 64, 2, 3).mean((1, 3))
+    assert np.abs(halved - frames[64]).mean() < 9  # (5 measured; 14 where the scaling is left at 64 px's)
+    assert backbone_options("dinov2_cls", 64)["image_size"] == 56  # the shipped sizes at the shipped frames
+    assert backbone_options("dinov2_cls", 128)["image_size"] == 126  # the largest multiple of its 14 px patch
+    assert backbone_options("efficientnet_lite0", 128)["image_size"] == 128
