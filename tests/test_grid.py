@@ -588,3 +588,18 @@ def test_report_of_a_folder_that_is_no_grid(tmp_path, capsys):
     write_grid(tmp_path / "empty", TINY_GRID, "grid.yml")
     assert main(["report", str(tmp_path / "empty")]) == 2
     assert "has no trained cell yet" in capsys.readouterr().err
+
+
+def test_a_cells_evaluation_is_found_under_the_name_its_rule_gives_it(tmp_path):
+    from sb3_hjsafe.grid.report import evaluation_file
+
+    cell = tmp_path / "cell"
+    cell.mkdir()
+    assert evaluation_file(cell, "critic") == cell / "evaluation.json"  # none yet: the default name
+    for name in ("evaluation_preferred.json", "evaluation_preferred_checkpoints.json", "evaluation_lookahead_preferred.json"):
+        (cell / name).write_text("{}")
+    (cell / "evaluation_preferred_checkpoints.passes.json").write_text("{}")  # a stopped run's log is no evaluation
+    assert evaluation_file(cell, "critic") == cell / "evaluation_preferred_checkpoints.json"  # the chosen checkpoint's
+    assert evaluation_file(cell, "lookahead") == cell / "evaluation_lookahead_preferred.json"
+    (cell / "evaluation.json").write_text("{}")
+    assert evaluation_file(cell, "critic") == cell / "evaluation.json"  # the default rule's name comes first

@@ -37,10 +37,24 @@ EVALUATION_FILES = {"critic": "evaluation.json", "lookahead": "evaluation_lookah
 
 def evaluation_file(folder: Path, mode: str) -> Path:
     """A cell's evaluation in ``mode``: the one whose critic was chosen among the run's checkpoints
-    (``evaluate --checkpoints``, a grid's ``evaluate.checkpoints``) where there is one, else the final model's."""
+    (``evaluate --checkpoints``, a grid's ``evaluate.checkpoints``) where there is one, else the final model's.
+
+    Under a rule file the name says the rule's choices (``ShieldRule.output_name``: ``evaluation_preferred_checkpoints``
+    for CarGoal's fallback); where the default names are absent, the cell's one evaluation of that mode is taken
+    under whatever name it has (a grid evaluates one rule per mode), those of the chosen checkpoints first.
+    """
     plain = Path(folder) / EVALUATION_FILES[mode]
     chosen = plain.with_name(f"{plain.stem}_checkpoints.json")
-    return chosen if chosen.is_file() else plain
+    for path in (chosen, plain):
+        if path.is_file():
+            return path
+    others = [
+        path
+        for path in sorted(Path(folder).glob("evaluation*.json"))
+        if not path.name.endswith(".passes.json") and path.stem.startswith("evaluation_lookahead") == (mode == "lookahead")
+    ]
+    others.sort(key=lambda path: "_checkpoints" not in path.stem)  # (a stable sort: by name after that)
+    return others[0] if others else plain
 
 
 SALIENCY_FRAMES = 2
