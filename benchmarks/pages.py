@@ -427,6 +427,42 @@ def probe_actor(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: ``experiments.probe_highway_fast.TARGETS``, in its table's column order
+HIGHWAY_FAST_PROBE_TARGETS = ("margin", "gap", "closing speed", "margin, left lane", "margin, right lane")
+
+
+def probe_highway_fast(records: list[dict[str, Any]]) -> str:
+    """``experiments.probe_highway_fast``'s results files (each run's rows on the same episodes, its frames drawn at
+    its ``render_size``): per input, the head's R^2 of each target on held-out episodes, its margin error where the
+    margin is small, how much the frozen tokens move between observations next to their size, and the encoding
+    cost."""
+    near = records[0]["observations"]["near_boundary"]
+    lines = [
+        "| input | margin R² | gap R² | closing speed R² | left lane margin R² | right lane margin R² "
+        f"| margin RMSE, margin < {near:g} m (m) | token variation | encoding (ms / observation) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for record in records:
+        size = record.get("render_size", 64)  # (the first runs drew the shipped 64 px frames and did not say so)
+        for name, row in record["results"].items():
+            r2 = [row[target]["r2"] for target in HIGHWAY_FAST_PROBE_TARGETS]
+            label = name if size == 64 else f"{name}, frames drawn at {size} px"
+            lines.append(
+                f"| {label} | " + " | ".join(_number(value, 3) for value in r2)
+                + f" | {_number(row['margin']['rmse_near_boundary'], 2)} | {_number(row.get('token_variation'), 3)} "
+                f"| {_number(row['ms_per_observation'], 1)} |"
+            )  # fmt: skip
+    first = records[0]
+    observations = first["observations"]
+    lines.append(
+        f"\n{observations['train']:,} observations from {int(first['episodes'] * 0.75)} episodes of the agent (a random "
+        f"action {first['explore']:.0%} of the time) train each head, {observations['test']:,} from the other "
+        f"{first['episodes'] - int(first['episodes'] * 0.75)} test it ({first['head']['steps']:,} steps of batch "
+        f"{first['head']['batch_size']}); {first['machine']['cpu']}, one thread, beside other processes."
+    )
+    return "\n".join(lines) + "\n"
+
+
 def probe_frame_history(record: dict[str, Any]) -> str:
     """``experiments.probe_frame_history``'s results: per input, the head's R^2 on held-out episodes, its error where
     the margin is small, how much the frozen tokens move between observations next to their size, and the encoding
@@ -581,6 +617,15 @@ TABLES = (
         action_gap_critics,
     ),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_feature_scaling.json", probe_frame_history),
+    Table(
+        "docs/notes/pretrained_backbones.md",
+        (
+            "benchmarks/results/probe_highway_fast.json",
+            "benchmarks/results/probe_highway_fast_patch.json",
+            "benchmarks/results/probe_highway_fast_128.json",
+        ),
+        probe_highway_fast,
+    ),
     Table("docs/notes/pretrained_backbones.md", "benchmarks/results/probe_proprio_scaling.json", probe_frame_history),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training_dubins.json", safe_training),
     # earlier configs, kept for the record on the notes pages

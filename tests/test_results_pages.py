@@ -106,3 +106,26 @@ def test_the_highway_fast_backbone_table_has_one_row_per_results_file_beside_the
     assert lines[3] == (
         "| dinov2_cls | frozen, standardised | 0, 1 | 0.20 ± 0.05 | 40% ± 10% | 91.0% ± 1.2% | 3.0 ± 0.0 | 35.0 | 89.0 |"
     )
+
+
+def test_the_highway_fast_probe_table_labels_each_files_frame_size_and_leaves_missing_values_empty():
+    from benchmarks.pages import HIGHWAY_FAST_PROBE_TARGETS, probe_highway_fast
+
+    def row(r2: float | None, near: float | None, ms: float | None, **extra) -> dict:
+        scores = {target: {"r2": r2, "rmse": 1.0, "rmse_near_boundary": near} for target in HIGHWAY_FAST_PROBE_TARGETS}
+        return {**scores, "ms_per_observation": ms, **extra}
+
+    common = {
+        "observations": {"train": 2517, "test": 862, "near_boundary": 10.0},
+        "episodes": 200,
+        "explore": 0.3,
+        "head": {"steps": 3000, "batch_size": 64},
+        "machine": {"cpu": "AMD EPYC"},
+    }
+    first = {**common, "results": {"a, frozen": row(0.1234, 21.0, 3.56, token_variation=0.7), "scratch": row(0.7, 5.4, None)}}
+    larger = {**common, "render_size": 128, "results": {"a, frozen": row(None, None, 10.0)}}
+    lines = probe_highway_fast([first, larger]).splitlines()
+    assert lines[2] == "| a, frozen | 0.123 | 0.123 | 0.123 | 0.123 | 0.123 | 21.00 | 0.700 | 3.6 |"
+    assert lines[3] == "| scratch | 0.700 | 0.700 | 0.700 | 0.700 | 0.700 | 5.40 |  |  |"
+    assert lines[4] == "| a, frozen, frames drawn at 128 px |  |  |  |  |  |  |  | 10.0 |"
+    assert lines[6].startswith("2,517 observations from 150 episodes of the agent (a random action 30% of the time)")
