@@ -453,12 +453,12 @@ def probe_highway_fast(records: list[dict[str, Any]]) -> str:
                 f"| {_number(row['ms_per_observation'], 1)} |"
             )  # fmt: skip
     first = records[0]
-    observations = first["observations"]
+    counts = "; ".join(f"{r['observations']['train']:,} / {r['observations']['test']:,}" for r in records)
     lines.append(
-        f"\n{observations['train']:,} observations from {int(first['episodes'] * 0.75)} episodes of the agent (a random "
-        f"action {first['explore']:.0%} of the time) train each head, {observations['test']:,} from the other "
-        f"{first['episodes'] - int(first['episodes'] * 0.75)} test it ({first['head']['steps']:,} steps of batch "
-        f"{first['head']['batch_size']}); {first['machine']['cpu']}, one thread, beside other processes."
+        f"\nEach run: {int(first['episodes'] * 0.75)} episodes of the agent (a random action {first['explore']:.0%} of "
+        f"the time) train each head, the other {first['episodes'] - int(first['episodes'] * 0.75)} test it "
+        f"({first['head']['steps']:,} steps of batch {first['head']['batch_size']}); observations (train / test), run "
+        f"by run: {counts}. {first['machine']['cpu']}, one thread, beside other processes."
     )
     return "\n".join(lines) + "\n"
 

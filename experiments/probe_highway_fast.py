@@ -104,8 +104,8 @@ def collect(agent: Any, episodes: int, seed: int, explore: float = 0.3, size: in
             rows["episode"].append(episode)
             rows["targets"].append(targets_of(env, info))
             action = agent.predict(obs["kinematics"], deterministic=True)[0]
-            if rng.random() < explore:
-                action = env.action_space.sample()
+            if rng.random() < explore:  # from the probe's own generator: a run's episodes repeat with its seed
+                action = rng.integers(env.action_space.n)  # type: ignore[attr-defined]
             obs, _, terminated, truncated, info = env.step(int(action))
             done = terminated or truncated
     env.close()

@@ -128,4 +128,5 @@ def test_the_highway_fast_probe_table_labels_each_files_frame_size_and_leaves_mi
     assert lines[2] == "| a, frozen | 0.123 | 0.123 | 0.123 | 0.123 | 0.123 | 21.00 | 0.700 | 3.6 |"
     assert lines[3] == "| scratch | 0.700 | 0.700 | 0.700 | 0.700 | 0.700 | 5.40 |  |  |"
     assert lines[4] == "| a, frozen, frames drawn at 128 px |  |  |  |  |  |  |  | 10.0 |"
-    assert lines[6].startswith("2,517 observations from 150 episodes of the agent (a random action 30% of the time)")
+    assert lines[6].startswith("Each run: 150 episodes of the agent (a random action 30% of the time) train each head")
+    assert "observations (train / test), run by run: 2,517 / 862; 2,517 / 862." in lines[6]
