@@ -13,11 +13,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from benchmarks.common import spread
 from sb3_hjsafe.common.utils import write_text_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -231,6 +233,63 @@ def car_goal(record: dict[str, Any]) -> str:
             f"| **{name}: mean ± sd** | | | | **{violations['mean']:.0%} ± {violations['sd']:.0%}** | | | "
             f"**{goals['mean']:.0%} ± {goals['sd']:.0%}** | |"
         )
+    return "\n".join(lines) + "\n"
+
+
+def car_goal_backbones(records: list[dict[str, Any]]) -> str:
+    """CarGoal in the paper's Table 2 form: the shipped Scratch critics (``experiments.car_goal_filter``'s results,
+    the first record) and a row per backbone and training of the grid results files after it (``sb3-hjsafe
+    report``), each the mean and spread over its critic seeds at their chosen checkpoint and tau, beside the agent
+    alone. Every record's agent drives the same test seeds; the header gives the first's."""
+    scratch, grids = records[0], records[1:]
+    alone = next(iter(scratch["filters"].values()))["alone"]
+    lines = [
+        f"| backbone | training | critic seeds | violations / episode (PPO {alone['violations_per_episode']:.2f}) "
+        f"| violations kept | goals / episode (PPO {alone['goals_per_episode']:.2f}) | goals kept "
+        "| interventions / episode | decision (ms) | size (MB) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+
+    def row(backbone: str, training: str, seeds: list[str], draws: list[dict[str, float]], size: str) -> str:
+        def both(key: str, fmt: str) -> str:
+            values = spread([draw[key] for draw in draws])
+            return f"{values['mean']:{fmt}}" if len(draws) == 1 else f"{values['mean']:{fmt}} ± {values['sd']:{fmt}}"
+
+        return (
+            f"| {backbone} | {training} | {', '.join(seeds)} | {both('violations', '.2f')} | {both('kept_violations', '.0%')} "
+            f"| {both('goals', '.2f')} | {both('kept_goals', '.0%')} | {both('interventions', '.1f')} "
+            f"| {statistics.fmean(draw['decision_ms'] for draw in draws):.1f} | {size} |"
+        )
+
+    draws = []
+    for result in scratch["filters"].values():
+        chosen = result["shielded"][str(result["tau"])]
+        draws.append({
+            "violations": chosen["violations_per_episode"], "kept_violations": result["kept_violations"],
+            "goals": chosen["goals_per_episode"], "kept_goals": result["kept_goals"],
+            "interventions": chosen["interventions_per_episode"], "decision_ms": chosen["mean_decision_ms"],
+        })  # fmt: skip
+    seeds = [name.rsplit("seed ", 1)[-1] for name in scratch["filters"]]
+    lines.append(row("scratch_cnn", "finetuned", seeds, draws, ""))
+    for grid in grids:
+        groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+        for cell in grid["cells"]:
+            if "critic" in cell["evaluations"]:
+                groups.setdefault((cell["backbone"], cell["training"]), []).append(cell)
+        for (backbone, training), cells in groups.items():
+            draws = []
+            for cell in cells:
+                report = cell["evaluations"]["critic"]
+                shielded, nominal = report["shielded"], report["unshielded"]
+                draws.append({
+                    "violations": shielded["violations_per_episode"],
+                    "kept_violations": shielded["violations_per_episode"] / nominal["violations_per_episode"],
+                    "goals": shielded["successes_per_episode"],
+                    "kept_goals": shielded["successes_per_episode"] / nominal["successes_per_episode"],
+                    "interventions": shielded["interventions_per_episode"], "decision_ms": shielded["mean_decision_ms"],
+                })  # fmt: skip
+            size = f"{statistics.fmean(cell['model_mb'] for cell in cells):.1f}"
+            lines.append(row(backbone, training, [str(cell["seed"]) for cell in cells], draws, size))
     return "\n".join(lines) + "\n"
 
 

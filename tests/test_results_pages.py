@@ -130,3 +130,47 @@ def test_the_highway_fast_probe_table_labels_each_files_frame_size_and_leaves_mi
     assert lines[4] == "| a, frozen, frames drawn at 128 px |  |  |  |  |  |  |  | 10.0 |"
     assert lines[6].startswith("Each run: 150 episodes of the agent (a random action 30% of the time) train each head")
     assert "observations (train / test), run by run: 2,517 / 862; 2,517 / 862." in lines[6]
+
+
+def test_the_car_goal_backbone_table_puts_the_grids_cells_beside_the_shipped_scratch_critics():
+    from benchmarks.pages import car_goal_backbones
+
+    def chosen(violations: float, goals: float) -> dict:
+        return {
+            "violations_per_episode": violations, "goals_per_episode": goals,
+            "interventions_per_episode": 60.0, "mean_decision_ms": 3.0,
+        }  # fmt: skip
+
+    alone = {"violations_per_episode": 20.0, "goals_per_episode": 8.0}
+    scratch = {
+        "filters": {
+            f"h(z), seed {seed}": {
+                "tau": 0.0, "alone": alone, "shielded": {"0.0": chosen(v, g)},
+                "kept_violations": v / 20.0, "kept_goals": g / 8.0,
+            }
+            for seed, v, g in ((0, 1.0, 6.0), (1, 3.0, 4.0))
+        }
+    }  # fmt: skip
+
+    def cell(seed: int, violations: float, goals: float, training: str = "frozen") -> dict:
+        shielded = {
+            "violations_per_episode": violations, "successes_per_episode": goals,
+            "interventions_per_episode": 10.0, "mean_decision_ms": 12.0,
+        }  # fmt: skip
+        nominal = {"violations_per_episode": 20.0, "successes_per_episode": 8.0}
+        report = {"shielded": shielded, "unshielded": nominal}
+        return {"backbone": "efficientnet_lite0", "training": training, "seed": seed, "model_mb": 20.2,
+                "evaluations": {"critic": report}}  # fmt: skip
+
+    unevaluated = {**cell(2, 0, 0), "evaluations": {}}  # trained, its evaluation not done: no row yet
+    grid = {"cells": [cell(0, 10.0, 8.0), cell(1, 6.0, 4.0), unevaluated, cell(0, 2.0, 2.0, "partial")]}
+    lines = car_goal_backbones([scratch, grid]).splitlines()
+    assert "(PPO 20.00)" in lines[0] and "(PPO 8.00)" in lines[0] and len(lines) == 5
+    assert (
+        lines[2]
+        == "| scratch_cnn | finetuned | 0, 1 | 2.00 ± 1.41 | 10% ± 7% | 5.00 ± 1.41 | 62% ± 18% | 60.0 ± 0.0 | 3.0 |  |"
+    )
+    assert lines[3] == (
+        "| efficientnet_lite0 | frozen | 0, 1 | 8.00 ± 2.83 | 40% ± 14% | 6.00 ± 2.83 | 75% ± 35% | 10.0 ± 0.0 | 12.0 | 20.2 |"
+    )
+    assert lines[4] == "| efficientnet_lite0 | partial | 0 | 2.00 | 10% | 2.00 | 25% | 10.0 | 12.0 | 20.2 |"
