@@ -277,6 +277,7 @@ def car_goal_backbones(records: list[dict[str, Any]]) -> str:
             if "critic" in cell["evaluations"]:
                 groups.setdefault((cell["backbone"], cell["training"]), []).append(cell)
         for (backbone, training), cells in groups.items():
+            label = f"{training}, standardised" if _standardised(grid["grid"], backbone) else training
             draws = []
             for cell in cells:
                 report = cell["evaluations"]["critic"]
@@ -289,8 +290,18 @@ def car_goal_backbones(records: list[dict[str, Any]]) -> str:
                     "interventions": shielded["interventions_per_episode"], "decision_ms": shielded["mean_decision_ms"],
                 })  # fmt: skip
             size = f"{statistics.fmean(cell['model_mb'] for cell in cells):.1f}"
-            lines.append(row(backbone, training, [str(cell["seed"]) for cell in cells], draws, size))
+            lines.append(row(backbone, label, [str(cell["seed"]) for cell in cells], draws, size))
     return "\n".join(lines) + "\n"
+
+
+def _standardised(grid: dict[str, Any], backbone: str) -> bool:
+    """Whether a grid file trains ``backbone``'s critics on standardised tokens (its own or the grid's
+    ``policy_kwargs.features_extractor_kwargs.standardize_tokens``)."""
+    for hyperparams in (grid.get("hyperparams") or {}, (grid["backbones"][backbone] or {}).get("hyperparams") or {}):
+        extractor = (hyperparams.get("policy_kwargs") or {}).get("features_extractor_kwargs") or {}
+        if extractor.get("standardize_tokens"):
+            return True
+    return False
 
 
 def maniskill(record: dict[str, Any]) -> str:
@@ -637,6 +648,11 @@ TABLES = (
     ),
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_filter_advantage_checkpoints.json", car_goal),
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_spread.json", filter_spread),
+    Table(
+        "docs/results/cargoal.md",
+        ("benchmarks/results/car_goal_filter_advantage_checkpoints.json", "benchmarks/results/car_goal_standardized.json"),
+        car_goal_backbones,
+    ),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_filter.json", maniskill),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_spread.json", filter_spread),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training.json", safe_training),

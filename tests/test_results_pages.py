@@ -163,7 +163,9 @@ def test_the_car_goal_backbone_table_puts_the_grids_cells_beside_the_shipped_scr
                 "evaluations": {"critic": report}}  # fmt: skip
 
     unevaluated = {**cell(2, 0, 0), "evaluations": {}}  # trained, its evaluation not done: no row yet
-    grid = {"cells": [cell(0, 10.0, 8.0), cell(1, 6.0, 4.0), unevaluated, cell(0, 2.0, 2.0, "partial")]}
+    standardised = {"policy_kwargs": {"features_extractor_kwargs": {"standardize_tokens": True}}}
+    spec = {"backbones": {"efficientnet_lite0": {"hyperparams": standardised}}}
+    grid = {"grid": spec, "cells": [cell(0, 10.0, 8.0), cell(1, 6.0, 4.0), unevaluated, cell(0, 2.0, 2.0, "partial")]}
     lines = car_goal_backbones([scratch, grid]).splitlines()
     assert "(PPO 20.00)" in lines[0] and "(PPO 8.00)" in lines[0] and len(lines) == 5
     assert (
@@ -171,6 +173,8 @@ def test_the_car_goal_backbone_table_puts_the_grids_cells_beside_the_shipped_scr
         == "| scratch_cnn | finetuned | 0, 1 | 2.00 ± 1.41 | 10% ± 7% | 5.00 ± 1.41 | 62% ± 18% | 60.0 ± 0.0 | 3.0 |  |"
     )
     assert lines[3] == (
-        "| efficientnet_lite0 | frozen | 0, 1 | 8.00 ± 2.83 | 40% ± 14% | 6.00 ± 2.83 | 75% ± 35% | 10.0 ± 0.0 | 12.0 | 20.2 |"
+        "| efficientnet_lite0 | frozen, standardised | 0, 1 | 8.00 ± 2.83 | 40% ± 14% | 6.00 ± 2.83 | 75% ± 35% | 10.0 ± 0.0 "
+        "| 12.0 | 20.2 |"
     )
-    assert lines[4] == "| efficientnet_lite0 | partial | 0 | 2.00 | 10% | 2.00 | 25% | 10.0 | 12.0 | 20.2 |"
+    # (a grid's backbone options hold for every training variant of it)
+    assert lines[4] == "| efficientnet_lite0 | partial, standardised | 0 | 2.00 | 10% | 2.00 | 25% | 10.0 | 12.0 | 20.2 |"
