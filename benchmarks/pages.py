@@ -643,6 +643,7 @@ TABLES = (
             "benchmarks/results/highway_fast_confirm.json",
             "benchmarks/results/highway_fast_frozen_dinov2.json",
             "benchmarks/results/highway_fast_frozen_efficientnet.json",
+            "benchmarks/results/highway_fast_pretrained.json",
         ),
         highway_fast_backbones,
     ),
