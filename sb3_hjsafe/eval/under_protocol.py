@@ -160,13 +160,11 @@ def tradeoff_under(
             log.put(key, {"episodes": [asdict(episode) for episode in episodes]})
         return episodes
 
+    def filtered(tau: float) -> Callable[[], Any]:
+        return lambda: ShieldedPolicy.from_rule(nominal(env), critics[name], rule, tau, world_model)
+
     alone = test(lambda: KeyedPolicy(nominal(env), options["nominal_keys"]), "nominal alone")
     taus = protocol.tau_candidates if rule.tau == "auto" else (chosen,)
-    shielded = {
-        tau: test(
-            lambda tau=tau: ShieldedPolicy.from_rule(nominal(env), critics[name], rule, tau, world_model), f"tau={tau:g}"
-        )
-        for tau in taus
-    }
+    shielded = {tau: test(filtered(tau), f"tau={tau:g}") for tau in taus}
     env.close()
     return {"critic": name, "tau": chosen, "tau_validation": validation, "alone": alone, "shielded": shielded}

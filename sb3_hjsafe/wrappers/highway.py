@@ -72,9 +72,7 @@ class HighwayMargin(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, self._with_safety(info)
 
 
-def lane_gap_margin(
-    road: Any, ego: Any, min_gap: float, time_headway: float, horizon: float, lane_index: Any = None
-) -> float:
+def lane_gap_margin(road: Any, ego: Any, min_gap: float, time_headway: float, horizon: float, lane_index: Any = None) -> float:
     """The gap to the vehicle ahead in ``ego``'s lane, bumper to bumper, minus a closing-speed safe distance.
 
     :param road: a highway-env ``Road``.
