@@ -228,6 +228,8 @@ def car_goal(record: dict[str, Any]) -> str:
             f"| {result['kept_goals']:.0%} | {row['interventions_per_episode']:.1f} |"
         )
     for name, group in record.get("over_seeds", {}).items():
+        if len(group["seeds"]) < 2:  # one draw: its row is all there is
+            continue
         violations, goals = group["kept_violations"], group["kept_goals"]
         lines.append(
             f"| **{name}: mean ± sd** | | | | **{violations['mean']:.0%} ± {violations['sd']:.0%}** | | | "
@@ -649,6 +651,7 @@ TABLES = (
     ),
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_filter_advantage_checkpoints.json", car_goal),
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_spread.json", filter_spread),
+    Table("docs/results/cargoal.md", "benchmarks/results/car_goal_filter_confirmation.json", car_goal),
     Table(
         "docs/results/cargoal.md",
         ("benchmarks/results/car_goal_filter_advantage_checkpoints.json", "benchmarks/results/car_goal_standardized.json"),
