@@ -118,20 +118,20 @@ def encode(backbone: Backbone, images: np.ndarray, kind: str, chunk: int = 128) 
 NEAR_BOUNDARY = 10.0
 
 
-def scores(true: np.ndarray, predicted: np.ndarray) -> dict[str, dict[str, float]]:
-    """Per target: R^2 over the held-out rows, RMSE there, and RMSE where the true margin is below :data:`NEAR_BOUNDARY`."""
+def scores(true: np.ndarray, predicted: np.ndarray, targets: tuple[str, ...] = TARGETS) -> dict[str, dict[str, float | None]]:
+    """Per target (the columns, margin first): R^2 over the held-out rows (``None`` where the target does not vary
+    there), RMSE there, and RMSE where the true margin is below :data:`NEAR_BOUNDARY` (``None`` where none is)."""
     near = true[:, 0] < NEAR_BOUNDARY
-    residual = ((true - predicted) ** 2).sum(0)
-    total = ((true - true.mean(0)) ** 2).sum(0)
-    return {
-        name: {
-            "r2": float(1.0 - residual[i] / total[i]),
-            "rmse": float(np.sqrt(((true[:, i] - predicted[:, i]) ** 2).mean())),
-            # None where no held-out margin is that small
-            "rmse_near_boundary": float(np.sqrt(((true[near, i] - predicted[near, i]) ** 2).mean())) if near.any() else None,
+    found: dict[str, dict[str, float | None]] = {}
+    for i, name in enumerate(targets):
+        error = true[:, i] - predicted[:, i]
+        spread = ((true[:, i] - true[:, i].mean()) ** 2).sum()
+        found[name] = {
+            "r2": float(1.0 - (error**2).sum() / spread) if spread > 0 else None,
+            "rmse": float(np.sqrt((error**2).mean())),
+            "rmse_near_boundary": float(np.sqrt((error[near] ** 2).mean())) if near.any() else None,
         }
-        for i, name in enumerate(TARGETS)
-    }
+    return found
 
 
 def token_variation(features: th.Tensor) -> float:

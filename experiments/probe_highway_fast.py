@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from benchmarks.common import save
 from experiments.highway_fast_shield import ENV_ID, env_factory_of
-from experiments.probe_frame_history import BACKBONES, NEAR_BOUNDARY, backbone_inputs, encode, fit, token_variation
+from experiments.probe_frame_history import BACKBONES, NEAR_BOUNDARY, backbone_inputs, encode, fit, scores, token_variation
 from sb3_hjsafe.backbones import make_backbone
 from sb3_hjsafe.wrappers.highway import lane_gap_margin
 
@@ -112,22 +112,6 @@ def collect(agent: Any, episodes: int, seed: int, explore: float = 0.3, size: in
     return {key: np.asarray(value) for key, value in rows.items()}
 
 
-def scores(true: np.ndarray, predicted: np.ndarray) -> dict[str, dict[str, float | None]]:
-    """Per target: R^2 over the held-out rows, RMSE there, and RMSE where the true margin is below
-    :data:`~experiments.probe_frame_history.NEAR_BOUNDARY`; R^2 is ``None`` where the target does not vary there."""
-    near = true[:, 0] < NEAR_BOUNDARY
-    found: dict[str, dict[str, float | None]] = {}
-    for i, name in enumerate(TARGETS):
-        error = true[:, i] - predicted[:, i]
-        spread = ((true[:, i] - true[:, i].mean()) ** 2).sum()
-        found[name] = {
-            "r2": float(1.0 - (error**2).sum() / spread) if spread > 0 else None,
-            "rmse": float(np.sqrt((error**2).mean())),
-            "rmse_near_boundary": float(np.sqrt((error[near] ** 2).mean())) if near.any() else None,
-        }
-    return found
-
-
 def main(
     agent_path: str,
     episodes: int,
@@ -150,7 +134,7 @@ def main(
     def record(name: str, inputs: th.Tensor, ms: float | None, encoder: Any = None) -> None:
         # (proprioception "raw": there is none to standardise)
         predicted = fit(inputs, no_proprio, targets, train, steps, seed, encoder, proprio_scaling="raw")
-        rows[name] = {**scores(targets[~train], predicted[~train]), "ms_per_observation": ms}
+        rows[name] = {**scores(targets[~train], predicted[~train], TARGETS), "ms_per_observation": ms}
         print(f"{name}: " + ", ".join(f"{k} R2 {rows[name][k]['r2']}" for k in TARGETS), flush=True)
 
     for name in backbones:
