@@ -296,6 +296,51 @@ def car_goal_backbones(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def dubins_backbones(records: list[dict[str, Any]]) -> str:
+    """The Dubins car in the paper's Table 2 form: the quickstart's Scratch critics (``experiments.dubins_seeds``'s
+    results, the first record), then a row per backbone, training and rule of the grid results files after it
+    (``sb3-hjsafe report``), each the mean and spread over its critic seeds. A row an earlier file already gave (the
+    lookahead grid's own critic-only row) is left out: the first file holding a row is its source. Every record's
+    PID drives the same 50 recoverable test starts; the header gives the first's."""
+    from sb3_hjsafe.grid.report import closed_loop_rows
+
+    quickstart, grids = records[0], records[1:]
+    pid = quickstart["seeds"][0]["recoverable"]["unshielded"]
+    lines = [
+        f"| backbone | training | rule | seeds | violations / episode (PID {pid['violations_per_episode']:.2f}) "
+        f"| share of the PID's | success (PID {pid['success_rate']:.2f}) | interventions / episode "
+        "| BRS IoU (training gamma) | BRS IoU (gamma 1) | decision (ms) | size (MB) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    mean, sd = quickstart["mean"], quickstart["std"]
+
+    def both(key: str, fmt: str) -> str:
+        return f"{mean[key]:{fmt}} ± {sd[key]:{fmt}}"
+
+    decision = statistics.fmean(run["recoverable"]["shielded"]["mean_decision_ms"] for run in quickstart["seeds"])
+    lines.append(
+        f"| scratch_cnn | trained with the critic | critic-only | {len(quickstart['seeds'])} "
+        f"| {both('recoverable.shielded.violations_per_episode', '.2f')} | {both('recoverable.violation_share', '.0%')} "
+        f"| {both('recoverable.shielded.success_rate', '.2f')} "
+        f"| {both('recoverable.shielded.interventions_per_episode', '.1f')} | | {both('brs_iou', '.2f')} "
+        f"| {decision:.1f} | |"
+    )
+    shown: set[tuple[str, str, str]] = set()
+    for grid in grids:
+        for row in closed_loop_rows(grid["cells"]):
+            label = f"{row['training']}, standardised" if _standardised(grid["grid"], row["backbone"]) else row["training"]
+            if (row["backbone"], label, row["mode"]) in shown:
+                continue
+            shown.add((row["backbone"], label, row["mode"]))
+            rule = "critic-only" if row["mode"] == "critic" else row["mode"]
+            lines.append(
+                f"| {row['backbone']} | {label} | {rule} | {row['seeds']} | {row['violations']} | {row['share']} "
+                f"| {row['success']} | {row['interventions']} | {row['brs_iou_discounted']} | {row['brs_iou']} "
+                f"| {row['decision_ms']} | {row['size_mb']} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def _standardised(grid: dict[str, Any], backbone: str) -> bool:
     """Whether a grid file trains ``backbone``'s critics on standardised tokens (its own or the grid's
     ``policy_kwargs.features_extractor_kwargs.standardize_tokens``)."""
@@ -605,6 +650,12 @@ TABLES = (
     ),
     Table(
         "docs/results/dubins.md",
+        "benchmarks/results/dubins_standardized_wmr.json",
+        grid_closed_loop,
+        "sb3-hjsafe report benchmarks/results/dubins_standardized_wmr.json",
+    ),
+    Table(
+        "docs/results/dubins.md",
         "benchmarks/results/dubins_hjddpg.json",
         grid_closed_loop,
         "sb3-hjsafe report benchmarks/results/dubins_hjddpg.json",
@@ -614,6 +665,18 @@ TABLES = (
         "benchmarks/results/dubins_hjddpg_advantage.json",
         grid_closed_loop,
         "sb3-hjsafe report benchmarks/results/dubins_hjddpg_advantage.json",
+    ),
+    Table(
+        "docs/results/dubins.md",
+        (
+            "benchmarks/results/dubins_seeds_advantage_polyak.json",
+            "benchmarks/results/dubins_standardized.json",
+            "benchmarks/results/dubins_standardized_lookahead.json",
+            "benchmarks/results/dubins_standardized_last_stage.json",
+            "benchmarks/results/dubins_standardized_wmr.json",
+            "benchmarks/results/dubins_pretrained.json",
+        ),
+        dubins_backbones,
     ),
     Table("docs/results/dubins.md", "benchmarks/results/dubins_seeds_advantage_polyak.json", dubins_seeds),
     Table("docs/results/highway.md", "benchmarks/results/highway_follow_advantage.json", highway_follow),
