@@ -178,3 +178,43 @@ def test_the_car_goal_backbone_table_puts_the_grids_cells_beside_the_shipped_scr
     )
     # (a grid's backbone options hold for every training variant of it)
     assert lines[4] == "| efficientnet_lite0 | partial, standardised | 0 | 2.00 | 10% | 2.00 | 25% | 10.0 | 12.0 | 20.2 |"
+
+
+def test_the_dubins_backbone_table_puts_each_row_once_beside_the_quickstarts_scratch_critics():
+    from benchmarks.pages import dubins_backbones
+
+    def run(violations: float, success: float, iou: float) -> dict:
+        shielded = {"violations_per_episode": violations, "success_rate": success, "mean_decision_ms": 1.0}
+        return {"recoverable": {"unshielded": {"violations_per_episode": 10.0, "success_rate": 0.9}, "shielded": shielded},
+                "brs_iou": iou}  # fmt: skip
+
+    keys = ("recoverable.shielded.violations_per_episode", "recoverable.violation_share",
+            "recoverable.shielded.success_rate", "recoverable.shielded.interventions_per_episode", "brs_iou")  # fmt: skip
+    quickstart = {
+        "seeds": [run(1.0, 0.9, 0.9), run(0.0, 0.9, 0.8)],
+        "mean": dict(zip(keys, (0.5, 0.05, 0.9, 12.0, 0.85), strict=True)),
+        "std": dict(zip(keys, (0.7, 0.07, 0.0, 1.0, 0.07), strict=True)),
+    }
+
+    def cell(seed: int, violations: float, modes: tuple[str, ...] = ("critic",)) -> dict:
+        report = {"tau": 0.0, "shielded": {"violations_per_episode": violations, "success_rate": 0.8,
+                                           "interventions_per_episode": 20.0, "mean_decision_ms": 15.0},
+                  "unshielded": {"violations_per_episode": 10.0, "success_rate": 0.9}}  # fmt: skip
+        return {"backbone": "efficientnet_lite0", "training": "frozen", "seed": seed, "model_mb": 20.2, "brs": None,
+                "evaluations": {mode: report for mode in modes}}  # fmt: skip
+
+    standardised = {"policy_kwargs": {"features_extractor_kwargs": {"standardize_tokens": True}}}
+    spec = {"backbones": {"efficientnet_lite0": {"hyperparams": standardised}}}
+    first = {"grid": spec, "cells": [cell(0, 8.0), cell(1, 6.0)]}
+    # a second grid whose critic-only row repeats the first's: only its lookahead row is new
+    second = {"grid": spec, "cells": [cell(0, 2.0, ("critic", "lookahead")), cell(1, 2.0, ("critic", "lookahead"))]}
+    raw = {"grid": {"backbones": {"efficientnet_lite0": {}}}, "cells": [cell(0, 9.0)]}
+    lines = dubins_backbones([quickstart, first, second, raw]).splitlines()
+    assert "(PID 10.00)" in lines[0] and "(PID 0.90)" in lines[0] and len(lines) == 6
+    assert lines[2] == (
+        "| scratch_cnn | trained with the critic | critic-only | 2 | 0.50 ± 0.70 | 5% ± 7% | 0.90 ± 0.00 | 12.0 ± 1.0 "
+        "| | 0.85 ± 0.07 | 1.0 | |"
+    )
+    assert lines[3].startswith("| efficientnet_lite0 | frozen, standardised | critic-only | 2 | 7.00 ± 1.41 | 70% ± 14% |")
+    assert lines[4].startswith("| efficientnet_lite0 | frozen, standardised | lookahead | 2 | 2.00 ± 0.00 | 20% ± 0% |")
+    assert lines[5].startswith("| efficientnet_lite0 | frozen | critic-only | 1 | 9.00 | 90% |")
