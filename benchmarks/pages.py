@@ -208,6 +208,49 @@ def highway_follow(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def highway_follow_backbones(records: list[dict[str, Any]]) -> str:
+    """HighwayFollow in the paper's Table 2 form: the shipped Scratch critics (``experiments.highway_follow_seeds``'s
+    results, the first record), then a row per backbone and training of the grid results files after it (``sb3-hjsafe
+    report``), each the mean and spread over its critic seeds at their chosen tau. A row an earlier file already gave
+    is left out (the first file holding a row is its source). Every record's PID drives the same test seeds; the
+    header gives the first's. The distance kept is the return kept (a step's reward is its metres driven)."""
+    from sb3_hjsafe.grid.report import closed_loop_rows
+
+    shipped, grids = records[0], records[1:]
+    pid = shipped["runs"][0]["pid"]
+    lines = [
+        f"| backbone | training | seeds | collisions / episode (PID {pid['violations_per_episode']:.2f}) "
+        f"| share of the PID's | distance kept (PID {pid['mean_return'] * METRES_PER_RETURN:.0f} m) "
+        "| interventions / episode | decision (ms) | size (MB) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    summary, runs = shipped["summary"], shipped["runs"]
+    kept, distance, interventions = summary["collisions_kept"], summary["distance_kept"], summary["interventions_per_episode"]
+    decision = statistics.fmean(run["shielded"]["mean_decision_ms"] for run in runs)
+    lines.append(
+        f"| scratch_cnn | trained with the critic (shipped) | {len(runs)} "
+        f"| {_spread(summary['shielded_collisions_per_episode'], 1)} | {kept['mean']:.0%} ± {kept['sd']:.0%} "
+        f"| {distance['mean']:.0%} ± {distance['sd']:.0%} | {interventions['mean']:.1f} ± {interventions['sd']:.1f} "
+        f"| {decision:.1f} | |"
+    )
+    shown: set[tuple[str, str]] = set()
+    for grid in grids:
+        for row in closed_loop_rows(grid["cells"]):
+            if row["mode"] != "critic":
+                continue
+            label = f"{row['training']}, standardised" if _standardised(grid["grid"], row["backbone"]) else row["training"]
+            if row["backbone"] == "scratch_cnn":
+                label = "trained with the critic (grid)"
+            if (row["backbone"], label) in shown:
+                continue
+            shown.add((row["backbone"], label))
+            lines.append(
+                f"| {row['backbone']} | {label} | {row['seeds']} | {row['violations']} | {row['share']} "
+                f"| {row['return_kept']} | {row['interventions']} | {row['decision_ms']} | {row['size_mb']} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def car_goal(record: dict[str, Any]) -> str:
     """``experiments.car_goal_filter``'s results: each filter at its chosen critic and tau, the agent alone, and the
     mean and spread of the shares kept over each group of seeds."""
@@ -680,6 +723,16 @@ TABLES = (
     ),
     Table("docs/results/dubins.md", "benchmarks/results/dubins_seeds_advantage_polyak.json", dubins_seeds),
     Table("docs/results/highway.md", "benchmarks/results/highway_follow_advantage.json", highway_follow),
+    Table(
+        "docs/results/highway.md",
+        (
+            "benchmarks/results/highway_follow_advantage.json",
+            "benchmarks/results/highway_follow_pretrained.json",
+            "benchmarks/results/highway_follow_standardized.json",
+            "benchmarks/results/highway_follow_efficientnet_standardized.json",
+        ),
+        highway_follow_backbones,
+    ),
     Table(
         "docs/results/highway.md",
         "benchmarks/results/highway_follow_pretrained.json",

@@ -218,3 +218,40 @@ def test_the_dubins_backbone_table_puts_each_row_once_beside_the_quickstarts_scr
     assert lines[3].startswith("| efficientnet_lite0 | frozen, standardised | critic-only | 2 | 7.00 ± 1.41 | 70% ± 14% |")
     assert lines[4].startswith("| efficientnet_lite0 | frozen, standardised | lookahead | 2 | 2.00 ± 0.00 | 20% ± 0% |")
     assert lines[5].startswith("| efficientnet_lite0 | frozen | critic-only | 1 | 9.00 | 90% |")
+
+
+def test_the_highway_follow_backbone_table_puts_each_critic_only_row_once_beside_the_shipped_scratch_critics():
+    from benchmarks.pages import highway_follow_backbones
+
+    pid = {"violations_per_episode": 0.5, "mean_return": 100.0}
+    runs = [{"pid": pid, "shielded": {"mean_decision_ms": ms}} for ms in (2.0, 4.0)]
+    summary = {
+        "shielded_collisions_per_episode": {"mean": 0.01, "sd": 0.01}, "collisions_kept": {"mean": 0.02, "sd": 0.02},
+        "distance_kept": {"mean": 1.3, "sd": 0.03}, "interventions_per_episode": {"mean": 20.0, "sd": 5.0},
+    }  # fmt: skip
+    shipped = {"runs": runs, "summary": summary}
+
+    def cell(backbone: str, seed: int, collisions: float, modes: tuple[str, ...] = ("critic",)) -> dict:
+        report = {"tau": 2.0, "shielded": {"violations_per_episode": collisions, "success_rate": None,
+                                           "interventions_per_episode": 30.0, "mean_decision_ms": 10.0,
+                                           "mean_return": 120.0},
+                  "unshielded": {"violations_per_episode": 0.5, "success_rate": None, "mean_return": 100.0}}  # fmt: skip
+        return {"backbone": backbone, "training": "frozen" if backbone != "scratch_cnn" else "finetuned", "seed": seed,
+                "model_mb": 20.0, "brs": None, "evaluations": {mode: report for mode in modes}}  # fmt: skip
+
+    raw = {"grid": {"backbones": {"efficientnet_lite0": {}, "scratch_cnn": {}}},
+           "cells": [cell("efficientnet_lite0", 0, 0.1, ("critic", "lookahead")), cell("efficientnet_lite0", 1, 0.2),
+                     cell("scratch_cnn", 0, 0.0)]}  # fmt: skip
+    standardised = {"policy_kwargs": {"features_extractor_kwargs": {"standardize_tokens": True}}}
+    std = {"grid": {"backbones": {"efficientnet_lite0": {"hyperparams": standardised}}},
+           "cells": [cell("efficientnet_lite0", 0, 0.05)]}  # fmt: skip
+    lines = highway_follow_backbones([shipped, raw, std, raw]).splitlines()
+    assert "(PID 0.50)" in lines[0] and "(PID 700 m)" in lines[0]
+    assert lines[2] == (
+        "| scratch_cnn | trained with the critic (shipped) | 2 | 0.010 ± 0.010 | 2% ± 2% | 130% ± 3% | 20.0 ± 5.0 | 3.0 | |"
+    )
+    # the raw grid's rows (its lookahead row left out), then the standardised one; the repeated file adds nothing
+    assert len(lines) == 6
+    assert lines[3].startswith("| efficientnet_lite0 | frozen | 2 | 0.15 ± 0.07 | 30% ± 14% | 120% ± 0% |")
+    assert lines[4].startswith("| scratch_cnn | trained with the critic (grid) | 1 | 0.00 | 0% | 120% |")
+    assert lines[5].startswith("| efficientnet_lite0 | frozen, standardised | 1 | 0.05 | 10% | 120% |")
