@@ -281,16 +281,40 @@ def car_goal(record: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def car_goal_backbones(records: list[dict[str, Any]]) -> str:
-    """CarGoal in the paper's Table 2 form: the shipped Scratch critics (``experiments.car_goal_filter``'s results,
-    the first record) and a row per backbone and training of the grid results files after it (``sb3-hjsafe
-    report``), each the mean and spread over its critic seeds at their chosen checkpoint and tau, beside the agent
-    alone. Every record's agent drives the same test seeds; the header gives the first's."""
+@dataclass(frozen=True)
+class TradeoffMeasure:
+    """The measure a task's filter keeps beside its violations, as its trade-off experiment and a grid's evaluation
+    name it (CarGoal's goals, ManiSkill's success rate)."""
+
+    #: the column's name, its kept share's, and the nominal's name in the header
+    label: str
+    kept_label: str
+    nominal: str
+    #: in a trade-off experiment's rows, and its kept share
+    experiment_key: str
+    kept_key: str
+    #: in a grid evaluation's ``shielded`` / ``unshielded`` reports
+    grid_key: str
+
+
+CAR_GOAL_GOALS = TradeoffMeasure(
+    "goals / episode", "goals kept", "PPO", "goals_per_episode", "kept_goals", "successes_per_episode"
+)
+MANISKILL_SUCCESS = TradeoffMeasure("success rate", "success kept", "script", "success_rate", "kept_success", "success_rate")
+
+
+def tradeoff_backbones(records: list[dict[str, Any]], measure: TradeoffMeasure) -> str:
+    """A task in the paper's Table 2 form: the shipped Scratch critics (a trade-off experiment's results, the first
+    record: ``experiments.car_goal_filter``, ``experiments.maniskill_filter``) and a row per backbone and training of
+    the grid results files after it (``sb3-hjsafe report``), each the mean and spread over its critic seeds at their
+    chosen checkpoint and tau, beside the nominal alone. Every record's nominal drives the same test seeds; the
+    header gives the first's."""
     scratch, grids = records[0], records[1:]
     alone = next(iter(scratch["filters"].values()))["alone"]
+    nominal = measure.nominal
     lines = [
-        f"| backbone | training | critic seeds | violations / episode (PPO {alone['violations_per_episode']:.2f}) "
-        f"| violations kept | goals / episode (PPO {alone['goals_per_episode']:.2f}) | goals kept "
+        f"| backbone | training | critic seeds | violations / episode ({nominal} {alone['violations_per_episode']:.2f}) "
+        f"| violations kept | {measure.label} ({nominal} {alone[measure.experiment_key]:.2f}) | {measure.kept_label} "
         "| interventions / episode | decision (ms) | size (MB) |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
@@ -302,7 +326,7 @@ def car_goal_backbones(records: list[dict[str, Any]]) -> str:
 
         return (
             f"| {backbone} | {training} | {', '.join(seeds)} | {both('violations', '.2f')} | {both('kept_violations', '.0%')} "
-            f"| {both('goals', '.2f')} | {both('kept_goals', '.0%')} | {both('interventions', '.1f')} "
+            f"| {both('kept', '.2f')} | {both('kept_share', '.0%')} | {both('interventions', '.1f')} "
             f"| {statistics.fmean(draw['decision_ms'] for draw in draws):.1f} | {size} |"
         )
 
@@ -311,7 +335,7 @@ def car_goal_backbones(records: list[dict[str, Any]]) -> str:
         chosen = result["shielded"][str(result["tau"])]
         draws.append({
             "violations": chosen["violations_per_episode"], "kept_violations": result["kept_violations"],
-            "goals": chosen["goals_per_episode"], "kept_goals": result["kept_goals"],
+            "kept": chosen[measure.experiment_key], "kept_share": result[measure.kept_key],
             "interventions": chosen["interventions_per_episode"], "decision_ms": chosen["mean_decision_ms"],
         })  # fmt: skip
     seeds = [name.rsplit("seed ", 1)[-1] for name in scratch["filters"]]
@@ -326,17 +350,29 @@ def car_goal_backbones(records: list[dict[str, Any]]) -> str:
             draws = []
             for cell in cells:
                 report = cell["evaluations"]["critic"]
-                shielded, nominal = report["shielded"], report["unshielded"]
+                shielded, nominal_report = report["shielded"], report["unshielded"]
                 draws.append({
                     "violations": shielded["violations_per_episode"],
-                    "kept_violations": shielded["violations_per_episode"] / nominal["violations_per_episode"],
-                    "goals": shielded["successes_per_episode"],
-                    "kept_goals": shielded["successes_per_episode"] / nominal["successes_per_episode"],
+                    "kept_violations": shielded["violations_per_episode"] / nominal_report["violations_per_episode"],
+                    "kept": shielded[measure.grid_key],
+                    "kept_share": shielded[measure.grid_key] / nominal_report[measure.grid_key],
                     "interventions": shielded["interventions_per_episode"], "decision_ms": shielded["mean_decision_ms"],
                 })  # fmt: skip
             size = f"{statistics.fmean(cell['model_mb'] for cell in cells):.1f}"
             lines.append(row(backbone, label, [str(cell["seed"]) for cell in cells], draws, size))
     return "\n".join(lines) + "\n"
+
+
+def car_goal_backbones(records: list[dict[str, Any]]) -> str:
+    """CarGoal in the paper's Table 2 form (:func:`tradeoff_backbones`): the shipped Scratch critics of
+    ``experiments.car_goal_filter`` and the grids' rows, violations beside goals."""
+    return tradeoff_backbones(records, CAR_GOAL_GOALS)
+
+
+def maniskill_backbones(records: list[dict[str, Any]]) -> str:
+    """ManiSkill's apple-in-bowl in the paper's Table 2 form (:func:`tradeoff_backbones`): the Scratch critics of
+    ``experiments.maniskill_filter`` and the grids' rows, violations beside the success rate."""
+    return tradeoff_backbones(records, MANISKILL_SUCCESS)
 
 
 def dubins_backbones(records: list[dict[str, Any]]) -> str:

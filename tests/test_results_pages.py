@@ -255,3 +255,31 @@ def test_the_highway_follow_backbone_table_puts_each_critic_only_row_once_beside
     assert lines[3].startswith("| efficientnet_lite0 | frozen | 2 | 0.15 ± 0.07 | 30% ± 14% | 120% ± 0% |")
     assert lines[4].startswith("| scratch_cnn | trained with the critic (grid) | 1 | 0.00 | 0% | 120% |")
     assert lines[5].startswith("| efficientnet_lite0 | frozen, standardised | 1 | 0.05 | 10% | 120% |")
+
+
+def test_the_maniskill_backbone_table_keeps_the_success_rate_beside_the_violations():
+    from benchmarks.pages import maniskill_backbones
+
+    alone = {"violations_per_episode": 10.0, "success_rate": 0.5}
+    chosen = {"violations_per_episode": 2.0, "success_rate": 0.4, "interventions_per_episode": 20.0, "mean_decision_ms": 4.0}
+    scratch = {
+        "filters": {
+            f"h(z), seed {seed}": {"tau": 0.5, "alone": alone, "shielded": {"0.5": chosen}, "kept_violations": 0.2,
+                                   "kept_success": 0.8}
+            for seed in (3, 4)
+        }
+    }  # fmt: skip
+    report = {
+        "shielded": {"violations_per_episode": 5.0, "success_rate": 0.25, "interventions_per_episode": 30.0,
+                     "mean_decision_ms": 9.0},
+        "unshielded": {"violations_per_episode": 10.0, "success_rate": 0.5},
+    }  # fmt: skip
+    cell = {"backbone": "efficientnet_lite0", "training": "frozen", "seed": 0, "model_mb": 20.0,
+            "evaluations": {"critic": report}}  # fmt: skip
+    lines = maniskill_backbones([scratch, {"grid": {"backbones": {"efficientnet_lite0": {}}}, "cells": [cell]}]).splitlines()
+    assert "(script 10.00)" in lines[0] and "success rate (script 0.50) | success kept" in lines[0]
+    assert (
+        lines[2]
+        == "| scratch_cnn | finetuned | 3, 4 | 2.00 ± 0.00 | 20% ± 0% | 0.40 ± 0.00 | 80% ± 0% | 20.0 ± 0.0 | 4.0 |  |"
+    )
+    assert lines[3] == "| efficientnet_lite0 | frozen | 0 | 5.00 | 50% | 0.25 | 50% | 30.0 | 9.0 | 20.0 |"
