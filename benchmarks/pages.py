@@ -326,7 +326,7 @@ def tradeoff_backbones(records: list[dict[str, Any]], measure: TradeoffMeasure) 
 
         return (
             f"| {backbone} | {training} | {', '.join(seeds)} | {both('violations', '.2f')} | {both('kept_violations', '.0%')} "
-            f"| {both('kept', '.2f')} | {both('kept_share', '.0%')} | {both('interventions', '.1f')} "
+            f"| {both('measure', '.2f')} | {both('measure_kept', '.0%')} | {both('interventions', '.1f')} "
             f"| {statistics.fmean(draw['decision_ms'] for draw in draws):.1f} | {size} |"
         )
 
@@ -335,7 +335,7 @@ def tradeoff_backbones(records: list[dict[str, Any]], measure: TradeoffMeasure) 
         chosen = result["shielded"][str(result["tau"])]
         draws.append({
             "violations": chosen["violations_per_episode"], "kept_violations": result["kept_violations"],
-            "kept": chosen[measure.experiment_key], "kept_share": result[measure.kept_key],
+            "measure": chosen[measure.experiment_key], "measure_kept": result[measure.kept_key],
             "interventions": chosen["interventions_per_episode"], "decision_ms": chosen["mean_decision_ms"],
         })  # fmt: skip
     seeds = [name.rsplit("seed ", 1)[-1] for name in scratch["filters"]]
@@ -354,8 +354,8 @@ def tradeoff_backbones(records: list[dict[str, Any]], measure: TradeoffMeasure) 
                 draws.append({
                     "violations": shielded["violations_per_episode"],
                     "kept_violations": shielded["violations_per_episode"] / nominal_report["violations_per_episode"],
-                    "kept": shielded[measure.grid_key],
-                    "kept_share": shielded[measure.grid_key] / nominal_report[measure.grid_key],
+                    "measure": shielded[measure.grid_key],
+                    "measure_kept": shielded[measure.grid_key] / nominal_report[measure.grid_key],
                     "interventions": shielded["interventions_per_episode"], "decision_ms": shielded["mean_decision_ms"],
                 })  # fmt: skip
             size = f"{statistics.fmean(cell['model_mb'] for cell in cells):.1f}"
