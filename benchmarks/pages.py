@@ -811,6 +811,11 @@ TABLES = (
     ),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_filter.json", maniskill),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_spread.json", filter_spread),
+    Table(
+        "docs/results/maniskill.md",
+        ("benchmarks/results/maniskill_filter.json", "benchmarks/results/maniskill_standardized.json"),
+        maniskill_backbones,
+    ),
     Table("docs/notes/history_maniskill.md", "benchmarks/results/maniskill_filter_before_fix.json", maniskill),
     Table("docs/notes/history_maniskill.md", "benchmarks/results/maniskill_spread_before_fix.json", filter_spread),
     Table("docs/results/safe_training.md", "benchmarks/results/safe_training.json", safe_training),
