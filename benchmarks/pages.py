@@ -214,8 +214,6 @@ def highway_follow_backbones(records: list[dict[str, Any]]) -> str:
     report``), each the mean and spread over its critic seeds at their chosen tau. A row an earlier file already gave
     is left out (the first file holding a row is its source). Every record's PID drives the same test seeds; the
     header gives the first's. The distance kept is the return kept (a step's reward is its metres driven)."""
-    from sb3_hjsafe.grid.report import closed_loop_rows
-
     shipped, grids = records[0], records[1:]
     pid = shipped["runs"][0]["pid"]
     lines = [
@@ -233,21 +231,14 @@ def highway_follow_backbones(records: list[dict[str, Any]]) -> str:
         f"| {distance['mean']:.0%} ± {distance['sd']:.0%} | {interventions['mean']:.1f} ± {interventions['sd']:.1f} "
         f"| {decision:.1f} | |"
     )
-    shown: set[tuple[str, str]] = set()
-    for grid in grids:
-        for row in closed_loop_rows(grid["cells"]):
-            if row["mode"] != "critic":
-                continue
-            label = f"{row['training']}, standardised" if _standardised(grid["grid"], row["backbone"]) else row["training"]
-            if row["backbone"] == "scratch_cnn":
-                label = "trained with the critic (grid)"
-            if (row["backbone"], label) in shown:
-                continue
-            shown.add((row["backbone"], label))
-            lines.append(
-                f"| {row['backbone']} | {label} | {row['seeds']} | {row['violations']} | {row['share']} "
-                f"| {row['return_kept']} | {row['interventions']} | {row['decision_ms']} | {row['size_mb']} |"
-            )
+    for row, label in _grid_rows_once(grids):
+        if row["mode"] != "critic":
+            continue
+        label = "trained with the critic (grid)" if row["backbone"] == "scratch_cnn" else label
+        lines.append(
+            f"| {row['backbone']} | {label} | {row['seeds']} | {row['violations']} | {row['share']} "
+            f"| {row['return_kept']} | {row['interventions']} | {row['decision_ms']} | {row['size_mb']} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -381,8 +372,6 @@ def dubins_backbones(records: list[dict[str, Any]]) -> str:
     (``sb3-hjsafe report``), each the mean and spread over its critic seeds. A row an earlier file already gave (the
     lookahead grid's own critic-only row) is left out: the first file holding a row is its source. Every record's
     PID drives the same 50 recoverable test starts; the header gives the first's."""
-    from sb3_hjsafe.grid.report import closed_loop_rows
-
     quickstart, grids = records[0], records[1:]
     pid = quickstart["seeds"][0]["recoverable"]["unshielded"]
     lines = [
@@ -404,20 +393,30 @@ def dubins_backbones(records: list[dict[str, Any]]) -> str:
         f"| {both('recoverable.shielded.interventions_per_episode', '.1f')} | | {both('brs_iou', '.2f')} "
         f"| {decision:.1f} | |"
     )
-    shown: set[tuple[str, str, str]] = set()
+    for row, label in _grid_rows_once(grids):
+        rule = "critic-only" if row["mode"] == "critic" else row["mode"]
+        lines.append(
+            f"| {row['backbone']} | {label} | {rule} | {row['seeds']} | {row['violations']} | {row['share']} "
+            f"| {row['success']} | {row['interventions']} | {row['brs_iou_discounted']} | {row['brs_iou']} "
+            f"| {row['decision_ms']} | {row['size_mb']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _grid_rows_once(grids: list[dict[str, Any]]) -> list[tuple[dict[str, Any], str]]:
+    """The closed-loop rows of grid results files (``sb3-hjsafe report``), each with its training label ("frozen,
+    standardised" where the grid standardises that backbone's tokens); a row an earlier file already gave (same
+    backbone, label and mode) is left out, so the first file holding a row is its source."""
+    from sb3_hjsafe.grid.report import closed_loop_rows
+
+    rows, shown = [], set()
     for grid in grids:
         for row in closed_loop_rows(grid["cells"]):
             label = f"{row['training']}, standardised" if _standardised(grid["grid"], row["backbone"]) else row["training"]
-            if (row["backbone"], label, row["mode"]) in shown:
-                continue
-            shown.add((row["backbone"], label, row["mode"]))
-            rule = "critic-only" if row["mode"] == "critic" else row["mode"]
-            lines.append(
-                f"| {row['backbone']} | {label} | {rule} | {row['seeds']} | {row['violations']} | {row['share']} "
-                f"| {row['success']} | {row['interventions']} | {row['brs_iou_discounted']} | {row['brs_iou']} "
-                f"| {row['decision_ms']} | {row['size_mb']} |"
-            )
-    return "\n".join(lines) + "\n"
+            if (row["backbone"], label, row["mode"]) not in shown:
+                shown.add((row["backbone"], label, row["mode"]))
+                rows.append((row, label))
+    return rows
 
 
 def _standardised(grid: dict[str, Any], backbone: str) -> bool:
