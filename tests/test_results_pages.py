@@ -53,8 +53,13 @@ def test_the_readmes_headline_numbers_are_those_of_the_results_files():
     apple = json.loads((ROOT / "benchmarks/results/maniskill_filter.json").read_text())
     (group,) = apple["over_seeds"].values()
     violations, success = group["kept_violations"], group["kept_success"]
-    kept = f"{violations['mean']:.0%} ± {violations['sd']:.0%} of the script's violations"
-    assert f"{kept} at {success['mean']:.0%} ± {success['sd']:.0%} of its success" in readme
+    assert f"(Scratch {violations['mean']:.0%} ± {violations['sd']:.0%} at {success['mean']:.0%} ± {success['sd']:.0%})" in readme
+    # ManiSkill's documented filter: the frozen EfficientNet-Lite0 row of the page's paper-form table
+    from benchmarks.pages import maniskill_backbones
+
+    (table,) = [table for table in TABLES if table.render is maniskill_backbones]
+    (row,) = [line.split(" | ") for line in table.generated().splitlines() if line.startswith("| efficientnet_lite0 |")]
+    assert f"EfficientNet-Lite0: {row[4]} of the script's violations at {row[6]} of its success" in readme
 
 
 def test_the_readmes_pre_trained_numbers_are_those_of_the_dubins_grid():
