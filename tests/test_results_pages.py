@@ -53,7 +53,8 @@ def test_the_readmes_headline_numbers_are_those_of_the_results_files():
     apple = json.loads((ROOT / "benchmarks/results/maniskill_filter.json").read_text())
     (group,) = apple["over_seeds"].values()
     violations, success = group["kept_violations"], group["kept_success"]
-    assert f"(Scratch {violations['mean']:.0%} ± {violations['sd']:.0%} at {success['mean']:.0%} ± {success['sd']:.0%})" in readme
+    scratch = f"(Scratch {violations['mean']:.0%} ± {violations['sd']:.0%} at {success['mean']:.0%} ± {success['sd']:.0%})"
+    assert scratch in readme
     # ManiSkill's documented filter: the frozen EfficientNet-Lite0 row of the page's paper-form table
     from benchmarks.pages import maniskill_backbones
 
