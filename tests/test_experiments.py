@@ -348,3 +348,28 @@ def test_probe_highway_fast_draws_the_same_view_at_more_pixels():
     assert backbone_options("dinov2_cls", 64)["image_size"] == 56  # the shipped sizes at the shipped frames
     assert backbone_options("dinov2_cls", 128)["image_size"] == 126  # the largest multiple of its 14 px patch
     assert backbone_options("efficientnet_lite0", 128)["image_size"] == 128
+
+
+def test_classifier_margin_swap_gives_a_critic_another_backbones_classifier_as_its_margin(tmp_path, monkeypatch):
+    """A critic on a small scratch encoder trains on the h(z) of a classifier on another (tiny) backbone, read from
+    the raw frames: the stored margins are the classifier's own outputs for the stored images."""
+    from experiments import classifier_margin_swap as swap
+    from sb3_hjsafe.backbones import make_backbone
+    from sb3_hjsafe.classifier import FailureClassifier
+
+    side = 40
+    classifier = FailureClassifier(make_backbone("scratch_cnn", size="tiny"), (3, side, side), backbone_kwargs={"size": "tiny"})
+    monkeypatch.setenv(swap.CLASSIFIER_VARIABLE, str(classifier.save(tmp_path / "classifier.safetensors")))
+    swap._classifier.cache_clear()
+    env = gym.make("sb3_hjsafe/DubinsCar-v0", image_size=side)
+    reference = "experiments.classifier_margin_swap:classifier_margin"
+    model = HJDQN("CnnPolicy", env, margin=reference, backbone="scratch_cnn", finetune=True, backbone_kwargs={"size": "XS"},
+                  buffer_size=200, learning_starts=40, batch_size=8, policy_kwargs={"net_arch": [16]}, seed=0)  # fmt: skip
+    model.learn(48)
+    n = model.replay_buffer.pos
+    expected = classifier.predict_margin(model.replay_buffer.observations[:n, 0])
+    np.testing.assert_allclose(model.replay_buffer.margins[:n, 0], expected, rtol=1e-5, atol=1e-5)
+    assert len(np.unique(np.round(expected, 4))) > 1  # the margins vary with the frames
+    monkeypatch.setenv(swap.CLASSIFIER_VARIABLE, str(tmp_path / "missing.safetensors"))
+    with pytest.raises(FileNotFoundError, match=f"no failure classifier at .*missing.safetensors .*{swap.CLASSIFIER_VARIABLE}"):
+        swap.classifier_margin(env.observation_space.sample(), {})
