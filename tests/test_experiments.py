@@ -357,8 +357,8 @@ def test_classifier_margin_swap_gives_a_critic_another_backbones_classifier_as_i
     from sb3_hjsafe.backbones import make_backbone
     from sb3_hjsafe.classifier import FailureClassifier
 
-    side = 40
-    classifier = FailureClassifier(make_backbone("scratch_cnn", size="tiny"), (3, side, side), backbone_kwargs={"size": "tiny"})
+    side, tiny = 40, {"size": "tiny"}
+    classifier = FailureClassifier(make_backbone("scratch_cnn", **tiny), (3, side, side), backbone_kwargs=tiny)
     monkeypatch.setenv(swap.CLASSIFIER_VARIABLE, str(classifier.save(tmp_path / "classifier.safetensors")))
     swap._classifier.cache_clear()
     env = gym.make("sb3_hjsafe/DubinsCar-v0", image_size=side)
@@ -371,5 +371,6 @@ def test_classifier_margin_swap_gives_a_critic_another_backbones_classifier_as_i
     np.testing.assert_allclose(model.replay_buffer.margins[:n, 0], expected, rtol=1e-5, atol=1e-5)
     assert len(np.unique(np.round(expected, 4))) > 1  # the margins vary with the frames
     monkeypatch.setenv(swap.CLASSIFIER_VARIABLE, str(tmp_path / "missing.safetensors"))
-    with pytest.raises(FileNotFoundError, match=f"no failure classifier at .*missing.safetensors .*{swap.CLASSIFIER_VARIABLE}"):
+    missing = f"no failure classifier at .*missing.safetensors .*{swap.CLASSIFIER_VARIABLE}"
+    with pytest.raises(FileNotFoundError, match=missing):
         swap.classifier_margin(env.observation_space.sample(), {})
