@@ -812,7 +812,11 @@ TABLES = (
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_spread.json", filter_spread),
     Table(
         "docs/results/maniskill.md",
-        ("benchmarks/results/maniskill_filter.json", "benchmarks/results/maniskill_standardized.json"),
+        (
+            "benchmarks/results/maniskill_filter.json",
+            "benchmarks/results/maniskill_standardized.json",
+            "benchmarks/results/maniskill_standardized_last_block.json",
+        ),
         maniskill_backbones,
     ),
     Table("docs/notes/history_maniskill.md", "benchmarks/results/maniskill_filter_before_fix.json", maniskill),
