@@ -704,6 +704,12 @@ TABLES = (
     ),
     Table(
         "docs/results/dubins.md",
+        "benchmarks/results/dubins_standardized_patch.json",
+        grid_closed_loop,
+        "sb3-hjsafe report benchmarks/results/dubins_standardized_patch.json",
+    ),
+    Table(
+        "docs/results/dubins.md",
         "benchmarks/results/dubins_standardized_replay.json",
         grid_closed_loop,
         "sb3-hjsafe report benchmarks/results/dubins_standardized_replay.json",
@@ -749,6 +755,7 @@ TABLES = (
         (
             "benchmarks/results/dubins_seeds_advantage_polyak.json",
             "benchmarks/results/dubins_standardized.json",
+            "benchmarks/results/dubins_standardized_patch.json",
             "benchmarks/results/dubins_standardized_lookahead.json",
             "benchmarks/results/dubins_standardized_last_stage.json",
             "benchmarks/results/dubins_standardized_wmr.json",
