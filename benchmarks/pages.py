@@ -812,7 +812,11 @@ TABLES = (
     Table("docs/results/cargoal.md", "benchmarks/results/car_goal_filter_confirmation.json", car_goal),
     Table(
         "docs/results/cargoal.md",
-        ("benchmarks/results/car_goal_filter_advantage_checkpoints.json", "benchmarks/results/car_goal_standardized.json"),
+        (
+            "benchmarks/results/car_goal_filter_advantage_checkpoints.json",
+            "benchmarks/results/car_goal_standardized.json",
+            "benchmarks/results/car_goal_standardized_last_block.json",
+        ),
         car_goal_backbones,
     ),
     Table("docs/results/maniskill.md", "benchmarks/results/maniskill_filter.json", maniskill),
