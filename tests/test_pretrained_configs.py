@@ -134,18 +134,11 @@ def test_continuous_dubins_pretrained_config_trains_saves_loads_and_shields(tmp_
     shield_a_few_steps(ShieldedPolicy(reference_controller(env_id)(env), critic, tau=0.0), env)
 
 
-#: ManiSkill's documented filters, each a row of a standardised grid as one config file: (file, grid, its cell)
-MANISKILL_DOCUMENTED = {
-    "frozen efficientnet": (
-        "maniskill/hjddpg_frozen_efficientnet.yml",
-        "maniskill_standardized.yml",
-        "train/efficientnet_lite0-frozen-seed0",
-    ),
-}
+#: ManiSkill's documented filter: the frozen EfficientNet-Lite0 row of its standardised grid, as one config file
+MANISKILL_DOCUMENTED = "maniskill/hjddpg_frozen_efficientnet.yml"
 
 
-@pytest.mark.parametrize(("documented", "grid", "cell"), list(MANISKILL_DOCUMENTED.values()), ids=list(MANISKILL_DOCUMENTED))
-def test_each_documented_maniskill_config_is_its_grids_row(documented, grid, cell, tmp_path):
+def test_the_documented_maniskill_config_is_the_grids_efficientnet_row(tmp_path):
     """The file's hyperparameters are those the grid's cell trained with: the cell's config with its command's
     overrides, the margin's classifier path and the step count aside (the grid passes them on its command line)."""
     from sb3_hjsafe.cli.common import key_value
@@ -154,23 +147,22 @@ def test_each_documented_maniskill_config_is_its_grids_row(documented, grid, cel
     from sb3_hjsafe.zoo.config import load_hyperparameters
 
     env_id = TASKS["maniskill"][1]
-    plan = plan_grid(load_grid(CONFIGS / "grids" / grid), tmp_path / "grid")
-    (step,) = [s for s in plan.cells() if s.name == cell]
+    plan = plan_grid(load_grid(CONFIGS / "grids" / "maniskill_standardized.yml"), tmp_path / "grid")
+    (step,) = [s for s in plan.cells() if s.name == "train/efficientnet_lite0-frozen-seed0"]
     argv = list(step.argv)
     overrides = dict(key_value(item) for item in argv[argv.index("--hyperparams") + 1 :])
-    cell_hyperparams = {**load_hyperparameters(CONFIGS.parent / argv[argv.index("--config") + 1], env_id), **overrides}
-    shipped = load_hyperparameters(CONFIGS / documented, env_id)
-    assert shipped.pop("n_timesteps") == int(argv[argv.index("--n-timesteps") + 1])
-    assert "classifier" in shipped.pop("margin") and "classifier" in cell_hyperparams.pop("margin")
-    cell_hyperparams.pop("n_timesteps")
-    assert shipped == cell_hyperparams
+    cell = {**load_hyperparameters(CONFIGS.parent / argv[argv.index("--config") + 1], env_id), **overrides}
+    documented = load_hyperparameters(CONFIGS / MANISKILL_DOCUMENTED, env_id)
+    assert documented.pop("n_timesteps") == int(argv[argv.index("--n-timesteps") + 1])
+    assert "classifier" in documented.pop("margin") and "classifier" in cell.pop("margin")
+    cell.pop("n_timesteps")
+    assert documented == cell
 
 
 @pytest.mark.expensive
-@pytest.mark.parametrize("documented", [case[0] for case in MANISKILL_DOCUMENTED.values()], ids=list(MANISKILL_DOCUMENTED))
-def test_each_documented_maniskill_config_trains_saves_loads_and_shields(documented, tmp_path):
+def test_the_documented_maniskill_config_trains_saves_loads_and_shields(tmp_path):
     algo, env_id, _, changes = TASKS["maniskill"]
-    model_path, critic = trained_critic(algo, env_id, documented, tmp_path / "run", changes)
+    model_path, critic = trained_critic(algo, env_id, MANISKILL_DOCUMENTED, tmp_path / "run", changes)
     assert critic.critic.features_extractor.standardize_tokens
     env = gym.make(env_id, **trained_observation_options(model_path, env_id))
     shield_a_few_steps(ShieldedPolicy(reference_controller(env_id)(env), critic, tau=0.0), env)

@@ -1,8 +1,8 @@
 # CarGoal's DINOv2-S CLS critic (56 px) with its last block trained at a tenth of the head's rate (the paper's
 # fine-tuning on CPU terms) on standardised tokens (standardize_tokens, fitted with the pre-trained top's statistics
 # on the replay buffer's first transitions before the first gradient step, and fixed): the frozen DINOv2-S row of
-# car_goal_standardized.yml with its last block trained, the lever that took ManiSkill's DINOv2-S row inside its
-# target (maniskill_standardized_last_block.yml). Otherwise unchanged: the recipe
+# car_goal_standardized.yml with its last block trained, the lever that gave ManiSkill's DINOv2-S row the task's
+# fewest violations (maniskill_standardized_last_block.yml). Otherwise unchanged: the recipe
 # (zoo_configs/cargoal/hjdqn_pretrained.yml, the true margin, 60,000 steps), the task's shipped protocol and rule
 # around the PPO agent (car_goal_pretrained.yml says how it is trained), three seeds. Fixed before any of its cells
 # ran.
